@@ -1,0 +1,327 @@
+"""Newton-Euler quadrotor dynamics on SE(3) (paper §2, equations 1-4), mixing and integrators.
+
+    dxi/dt = V                                           (1)
+    m dV/dt = -T R e3 + m g e3 + D_xi                    (2)
+    dR/dt = R hat(Omega)                                 (3)
+    J dOmega/dt = -Omega x J Omega + tau_a + D_eta       (4)
+
+NED inertial frame, FRD body frame, R body -> inertial, thrust T > 0 along -R e3.
+
+Rotor numbering follows the paper's mixing (DESIGN §2): tau_phi = d[(f2+f4)-(f1+f3)],
+tau_theta = d[(f3+f4)-(f1+f2)], tau_psi = Q2+Q3-Q1-Q4 with Q_i = c_tf f_i.  In FRD this puts rotors
+3, 4 at the front, 2, 4 on the left (y < 0), and rotors 1, 4 spinning opposite to 2, 3.
+
+`step(params, state, command, exo, dt)` advances one physics step from a rotor-force command;
+it is pure, jittable, vmappable and differentiable.  The integrator is a static choice.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from . import so3
+from .params import VehicleParams
+
+__all__ = [
+    "State",
+    "Exogenous",
+    "hover_state",
+    "wrench",
+    "allocate",
+    "saturate",
+    "rotor_speeds",
+    "aerodynamic_force",
+    "gyroscopic_moment",
+    "accelerations",
+    "motor_response",
+    "step",
+    "rollout_open_loop",
+    "INTEGRATORS",
+]
+
+INTEGRATORS = ("rk4", "euler")
+
+# Spin sense sigma_i of rotor i about +e3 (body down).  A rotor spinning with sigma_i = +1 exerts a
+# reaction torque -Q_i e3 on the body; tau_psi = Q2+Q3-Q1-Q4 therefore means sigma = (+,-,-,+).
+# The paper's gyroscopic sum writes (-1)^(i+1), i.e. (+,-,+,-), which contradicts its own yaw
+# mixing; we use the spin senses implied by the mixing so that both effects are consistent.
+_SPIN = (1.0, -1.0, -1.0, 1.0)
+
+
+class State(NamedTuple):
+    """State of one vehicle.
+
+    Attributes:
+      p: (3,) position of the centre of mass, NED, m.
+      v: (3,) velocity, NED, m/s.
+      R: (3, 3) attitude, body (FRD) -> inertial (NED).
+      Omega: (3,) body angular rate, rad/s.
+      rotor: (4,) actual rotor thrusts f_i, N (the motor-lag state).
+    """
+
+    p: Array
+    v: Array
+    R: Array
+    Omega: Array
+    rotor: Array
+
+
+class Exogenous(NamedTuple):
+    """What the environment imposes during one physics step (held constant over the step).
+
+    Attributes:
+      wind: (3,) air velocity, NED, m/s (the aerodynamic force uses wind minus vehicle velocity).
+      force: (3,) extra inertial force, N (added to D_xi).
+      torque: (3,) extra body torque, N m (added to D_eta).
+    """
+
+    wind: Array
+    force: Array
+    torque: Array
+
+    @staticmethod
+    def zero(dtype=None) -> "Exogenous":
+        z = jnp.zeros(3, dtype=dtype)
+        return Exogenous(z, z, z)
+
+
+def hover_state(params: VehicleParams, position=(0.0, 0.0, -1.5), yaw: float = 0.0,
+                dtype=None) -> State:
+    """Vehicle at rest at `position` (NED, m) with heading `yaw` (rad), rotors at m g / 4."""
+    dtype = dtype or jnp.zeros(()).dtype
+    f0 = jnp.full(4, params.mass * params.gravity / 4.0, dtype=dtype)
+    return State(
+        p=jnp.asarray(position, dtype=dtype),
+        v=jnp.zeros(3, dtype=dtype),
+        R=so3.from_euler_zyx(jnp.asarray(yaw, dtype), jnp.asarray(0.0, dtype),
+                             jnp.asarray(0.0, dtype)),
+        Omega=jnp.zeros(3, dtype=dtype),
+        rotor=f0,
+    )
+
+
+# --- mixing -----------------------------------------------------------------------------------
+
+
+def wrench(params: VehicleParams, f: Array) -> tuple[Array, Array]:
+    """Total thrust T (N) and body torque tau_a (3,) N m from rotor thrusts f (4,) N (paper §2)."""
+    d = params.moment_arm
+    c = params.c_tf
+    T = f[0] + f[1] + f[2] + f[3]
+    tau = jnp.stack([
+        d * ((f[1] + f[3]) - (f[0] + f[2])),
+        d * ((f[2] + f[3]) - (f[0] + f[1])),
+        c * (f[1] + f[2] - f[0] - f[3]),
+    ])
+    return T, tau
+
+
+def allocate(params: VehicleParams, thrust: Array, torque: Array) -> Array:
+    """Rotor thrusts f (4,) N that produce `thrust` (N) and body `torque` (3,) N m (unclipped).
+
+    The mixing matrix M has orthogonal rows, so M^-1 = M^T diag(1/4, 1/4d^2, 1/4d^2, 1/4c^2).
+    """
+    d = params.moment_arm
+    c = params.c_tf
+    t0 = thrust / 4.0
+    r = torque[0] / (4.0 * d)
+    q = torque[1] / (4.0 * d)
+    y = torque[2] / (4.0 * c)
+    return jnp.stack([t0 - r - q - y, t0 + r - q + y, t0 - r + q + y, t0 + r + q - y])
+
+
+def saturate(params: VehicleParams, f: Array) -> tuple[Array, Array]:
+    """Clip rotor thrusts to [f_min, f_max]; returns (clipped (4,), saturated flag (bool))."""
+    fc = jnp.clip(f, params.f_min, params.f_max)
+    return fc, jnp.any(fc != f)
+
+
+def rotor_speeds(params: VehicleParams, f: Array) -> Array:
+    """Rotor speeds omega_i = sqrt(f_i / k_T), rad/s, from thrusts f (4,) N."""
+    x = jnp.maximum(f, 0.0) / params.thrust_coeff
+    pos = x > 0
+    # Double where: sqrt has an infinite gradient at 0 (an idle rotor).
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+# --- forces and moments -----------------------------------------------------------------------
+
+
+def aerodynamic_force(params: VehicleParams, R: Array, v: Array, wind: Array
+                      ) -> tuple[Array, Array]:
+    """Aerodynamic force D_xi = R W^T F_A (inertial, N) and moments (L, M, N) (body, N m).
+
+    The air-relative velocity in the body frame is u_b = R^T (v - wind) (airspeed V = |u_b|), the
+    angle of attack alpha = atan2(w, u) and sideslip beta = asin(v / V) give the body -> wind
+    matrix W of the paper; its first row is u_b / V.  In wind axes F_A = (-D, Y, -L) with
+    D = q C_D A, Y = q C_Y A beta, L = q C_L A alpha, q = rho V^2 / 2 (the paper lists the same
+    three forces as (L, Y, D)).  With the default coefficients only the drag acts and
+    D_xi = rho C_D A V (wind - v) / 2.  Moments: q * aero_moment * (beta, alpha, beta).
+    """
+    ub = so3.matTvec(R, v - wind)
+    u, vv, w = ub[0], ub[1], ub[2]
+    V = so3.norm(ub)
+    q_over_V = 0.5 * params.air_density * V  # q / V: drag = q_over_V * C_D A * u_b, smooth at V=0
+    # Angles, NaN-safe at zero airspeed (double where on every division and atan2).
+    uw_sq = u * u + w * w
+    ok = uw_sq > 1e-12
+    uw = jnp.sqrt(jnp.where(ok, uw_sq, 1.0))
+    ca = jnp.where(ok, u / uw, 1.0)
+    sa = jnp.where(ok, w / uw, 0.0)
+    okV = V > 1e-6
+    Vs = jnp.where(okV, V, 1.0)
+    sb = jnp.where(okV, vv / Vs, 0.0)
+    cb = jnp.where(okV, uw / Vs, 1.0)
+    alpha = jnp.where(ok, jnp.arctan2(jnp.where(ok, w, 0.0), jnp.where(ok, u, 1.0)), 0.0)
+    beta = jnp.arcsin(jnp.clip(sb, -1.0, 1.0))
+    q = 0.5 * params.air_density * V * V
+    # W^T F_A with F_A = (-D, Y, -L); row0 of W = u_b / V, so -D row0 = -(q/V) C_D A u_b.
+    drag_b = -params.drag_area * q_over_V * ub
+    Y = q * params.side_area * beta
+    L = q * params.lift_area * alpha
+    row1 = jnp.stack([-ca * sb, cb, -sa * sb])
+    row2 = jnp.stack([-sa, jnp.zeros_like(sa), ca])
+    F_b = drag_b + Y * row1 - L * row2
+    M_b = q * params.aero_moment * jnp.stack([beta, alpha, beta])
+    return so3.matvec(R, F_b), M_b
+
+
+def gyroscopic_moment(params: VehicleParams, Omega: Array, f: Array) -> Array:
+    """Gyroscopic moment of the rotors on the body, N m (paper §2; spin senses per `_SPIN`).
+
+    Rotor i has angular momentum I_r sigma_i omega_i e3 in the body; its reaction on the body is
+    -Omega x (sum_i I_r sigma_i omega_i e3).  Zero when the four rotors are balanced (Remark 1).
+    """
+    w = rotor_speeds(params, f)
+    h = params.rotor_inertia * (_SPIN[0] * w[0] + _SPIN[1] * w[1] + _SPIN[2] * w[2]
+                                + _SPIN[3] * w[3])
+    # Omega x (h e3) = h (Omega_y, -Omega_x, 0)
+    return -h * jnp.stack([Omega[1], -Omega[0], jnp.zeros_like(Omega[0])])
+
+
+def accelerations(params: VehicleParams, R: Array, v: Array, Omega: Array, f: Array,
+                  exo: Exogenous) -> tuple[Array, Array]:
+    """(dV/dt (3,) NED m/s^2, dOmega/dt (3,) body rad/s^2) from equations (2) and (4)."""
+    T, tau = wrench(params, f)
+    D_xi, M_aero = aerodynamic_force(params, R, v, exo.wind)
+    m = params.mass
+    Re3 = jnp.stack([R[0, 2], R[1, 2], R[2, 2]])
+    e3 = jnp.stack([jnp.zeros_like(T), jnp.zeros_like(T), jnp.ones_like(T)])
+    dv = (-T / m) * Re3 + params.gravity * e3 + (D_xi + exo.force) / m
+    J = params.inertia
+    D_eta = gyroscopic_moment(params, Omega, f) + M_aero + exo.torque
+    rhs = -so3.cross(Omega, so3.matvec(J, Omega)) + tau + D_eta
+    dOmega = so3.matvec(so3.inverse(J), rhs)
+    return dv, dOmega
+
+
+def motor_response(params: VehicleParams, rotor: Array, command: Array, dt: float
+                   ) -> tuple[Array, Array]:
+    """First-order motor lag over one step of length dt with the command held.
+
+    Returns (rotor thrust at the end of the step, its mean over the step), both (4,) N.  The
+    exact solution f(t) = c + (f0 - c) exp(-t / tau) is used; tau = 0 means ideal motors.
+    """
+    tau = params.motor_tau
+    pos = tau > 0
+    tau_s = jnp.where(pos, tau, 1.0)  # double where: no division by tau = 0 in value or gradient
+    decay = jnp.where(pos, jnp.exp(-dt / tau_s), 0.0)
+    mean_w = jnp.where(pos, tau_s / dt * (1.0 - jnp.exp(-dt / tau_s)), 0.0)
+    end = command + (rotor - command) * decay
+    mean = command + (rotor - command) * mean_w
+    return end, mean
+
+
+# --- integrators ------------------------------------------------------------------------------
+
+
+def _euler(params, state: State, f: Array, exo: Exogenous, dt) -> tuple:
+    """Semi-implicit (symplectic) Euler with the exponential map for the attitude."""
+    dv, dW = accelerations(params, state.R, state.v, state.Omega, f, exo)
+    v = state.v + dt * dv
+    Omega = state.Omega + dt * dW
+    p = state.p + dt * v
+    R = so3.matmul(state.R, so3.exp(dt * Omega))
+    return p, v, R, Omega
+
+
+def _rk4(params, state: State, f: Array, exo: Exogenous, dt) -> tuple:
+    """Runge-Kutta-Munthe-Kaas of order 4: classic RK4 on (p, v, u, Omega) with R = R0 exp(u).
+
+    u is the body-frame rotation vector from the step's start; it obeys du/dt = dexp_inv(u, Omega)
+    (truncated as RKMK-4 allows), so every stage attitude R0 exp(u) is exactly on SO(3).
+    """
+    R0 = state.R
+
+    def f_(u, v, Om):
+        R = R0 if u is None else so3.matmul(R0, so3.exp(u))
+        dv, dW = accelerations(params, R, v, Om, f, exo)
+        du = Om if u is None else so3.dexp_inv(u, Om)
+        return v, dv, du, dW
+
+    p0, v0, W0 = state.p, state.v, state.Omega
+    k1 = f_(None, v0, W0)
+    k2 = f_(0.5 * dt * k1[2], v0 + 0.5 * dt * k1[1], W0 + 0.5 * dt * k1[3])
+    k3 = f_(0.5 * dt * k2[2], v0 + 0.5 * dt * k2[1], W0 + 0.5 * dt * k2[3])
+    k4 = f_(dt * k3[2], v0 + dt * k3[1], W0 + dt * k3[3])
+
+    def comb(i):
+        return (dt / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+    p = p0 + comb(0)
+    v = v0 + comb(1)
+    u = comb(2)
+    Omega = W0 + comb(3)
+    return p, v, so3.matmul(R0, so3.exp(u)), Omega
+
+
+_STEPPERS = {"euler": _euler, "rk4": _rk4}
+
+
+def step(params: VehicleParams, state: State, command: Array, exo: Exogenous | None, dt,
+         integrator: str = "rk4", renormalize: bool = True) -> State:
+    """Advance one vehicle by one physics step.
+
+    Args:
+      params: vehicle parameters.
+      state: current `State`.
+      command: (4,) commanded rotor thrusts, N; clipped to [f_min, f_max] (use `allocate` to
+        build it from a total thrust and body torque).
+      exo: `Exogenous` (wind, extra force and torque) held over the step; None for still air.
+      dt: step length, s.
+      integrator: "rk4" (RKMK-4, stays on SO(3)) or "euler" (semi-implicit Euler with exp);
+        a static choice (mark it static under `jax.jit`).
+      renormalize: apply one Newton-Schulz correction to R (static; a rollout that takes several
+        physics substeps per control step may do it on the last substep only).
+
+    Returns:
+      The `State` after dt.  Rotor thrusts follow the first-order lag exactly; the body feels
+      their mean over the step.
+    """
+    if integrator not in _STEPPERS:
+        raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
+    if exo is None:
+        exo = Exogenous.zero(state.p.dtype)
+    cmd, _ = saturate(params, command)
+    rotor, f_mean = motor_response(params, state.rotor, cmd, dt)
+    p, v, R, Omega = _STEPPERS[integrator](params, state, f_mean, exo, dt)
+    if renormalize:
+        R = so3.reorthonormalize(R)
+    return State(p, v, R, Omega, rotor)
+
+
+def rollout_open_loop(params: VehicleParams, state: State, commands: Array, dt,
+                      integrator: str = "rk4", exo: Exogenous | None = None) -> State:
+    """Apply a (N, 4) sequence of rotor-force commands; returns the stacked states (N leading)."""
+
+    def body(s, c):
+        s = step(params, s, c, exo, dt, integrator)
+        return s, s
+
+    _, traj = jax.lax.scan(body, state, commands)
+    return traj
+

@@ -1,0 +1,147 @@
+"""Vehicle parameters: a validated pytree with the Parrot AR.Drone 2.0 preset (DESIGN §2)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from ._pytree import concrete_array, pytree_dataclass
+from .errors import JaxquadError
+
+__all__ = ["VehicleParams", "ardrone2", "GRAVITY"]
+
+GRAVITY = 9.80665  # m/s^2, standard gravity
+
+
+@pytree_dataclass
+class VehicleParams:
+    """Physical parameters of one quadrotor (SI units; body frame FRD).
+
+    Every field is a pytree leaf, so it can be vmapped over (parameter uncertainty) or
+    differentiated.  Construction validates concrete values (mass > 0, inertia symmetric positive
+    definite, motor range ordered, time constants >= 0, ...) and raises `JaxquadError`.  Use
+    `ardrone2(**overrides)` for the nominal vehicle.
+
+    Attributes:
+      mass: m, kg.
+      inertia: J, (3, 3) kg m^2, body frame.
+      arm: distance centre of mass -> rotor axis, m (X layout: rotors at 45 deg to the body axes).
+      thrust_coeff: k_T, rotor thrust f = k_T w^2, N/(rad/s)^2.
+      torque_coeff: k_Q, rotor reaction torque Q = k_Q w^2, N m/(rad/s)^2 (c_tf = k_Q / k_T, m).
+      f_min, f_max: motor thrust range per rotor, N.
+      motor_tau: first-order motor time constant, s (0 = ideal motors).
+      rotor_inertia: I_r, kg m^2 (gyroscopic moment).
+      drag_area: C_D A, m^2 (isotropic drag of the airframe).
+      side_area: C_Y A, m^2 per rad of sideslip (side force; 0 by default).
+      lift_area: C_L A, m^2 per rad of angle of attack (lift; 0 by default).
+      aero_moment: (3,) C A l, m^3, aerodynamic moments (L, M, N) per (beta, alpha, beta) and
+        dynamic pressure (optional, 0 by default).
+      air_density: rho, kg/m^3.
+      gravity: g, m/s^2 (along +e3, NED).
+      tilt_max: largest tilt of the commanded thrust axis from vertical, rad.
+    """
+
+    mass: Any = 0.42
+    inertia: Any = dataclasses.field(
+        default_factory=lambda: np.diag([2.2376e-3, 2.9852e-3, 4.8037e-3]))
+    arm: Any = 0.1785
+    thrust_coeff: Any = 8.048e-6
+    torque_coeff: Any = 2.423e-7
+    f_min: Any = 0.0
+    f_max: Any = 1.6
+    motor_tau: Any = 0.0
+    rotor_inertia: Any = 2e-5
+    drag_area: Any = 0.0151
+    side_area: Any = 0.0
+    lift_area: Any = 0.0
+    aero_moment: Any = dataclasses.field(default_factory=lambda: np.zeros(3))
+    air_density: Any = 1.225
+    gravity: Any = GRAVITY
+    tilt_max: Any = 0.5
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    # Derived quantities (not leaves: computed from the leaves so gradients flow through them).
+    @property
+    def moment_arm(self) -> Array:
+        """Perpendicular distance rotor -> roll/pitch axis, d = arm sin(45 deg), m (X layout)."""
+        return self.arm * math.sqrt(0.5)
+
+    @property
+    def c_tf(self) -> Array:
+        """Torque-to-thrust ratio Q_i / f_i = k_Q / k_T, m."""
+        return self.torque_coeff / self.thrust_coeff
+
+    @property
+    def weight(self) -> Array:
+        """m g, N."""
+        return self.mass * self.gravity
+
+    def replace(self, **changes: Any) -> "VehicleParams":
+        """A copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def astype(self, dtype: Any) -> "VehicleParams":
+        """All leaves as JAX arrays of `dtype` (float32 / float64)."""
+        import jax
+
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=dtype), self)
+
+
+def ardrone2(**overrides: Any) -> VehicleParams:
+    """The nominal Parrot AR.Drone 2.0 (indoor hull), DESIGN §2; any field can be overridden.
+
+    Sources: m = 0.42 kg (indoor hull; 0.38-0.44 kg reported); J = diag(2.2376e-3, 2.9852e-3,
+    4.8037e-3) kg m^2 (Q. Li, TU Delft MSc thesis, 2014, without hull); arm 0.1785 m (X layout);
+    k_T = 8.048e-6 N/(rad/s)^2 and k_Q = 2.423e-7 N m/(rad/s)^2 (c_tf ~ 0.030 m); rotor thrust
+    0-1.6 N (thrust/weight ~ 1.5); rotor inertia ~2e-5 kg m^2 (estimate); C_D A = 0.0151 m^2
+    (Paparazzi's AR.Drone 2 model); firmware tilt limit 0.5 rad.
+    """
+    unknown = set(overrides) - {f.name for f in dataclasses.fields(VehicleParams)}
+    if unknown:
+        raise JaxquadError(f"unknown vehicle parameter(s): {', '.join(sorted(unknown))}")
+    return VehicleParams(**overrides)
+
+
+def _validate(p: VehicleParams) -> None:
+    def check(name: str, cond, msg: str) -> None:
+        if not cond:
+            raise JaxquadError(f"vehicle parameter {name}: {msg}")
+
+    vals = {f.name: concrete_array(getattr(p, f.name)) for f in dataclasses.fields(p)}
+    for name, v in vals.items():
+        if v is not None:
+            check(name, np.all(np.isfinite(v)), f"must be finite (got {v.tolist()})")
+    scalar_pos = ["mass", "arm", "thrust_coeff", "torque_coeff", "air_density", "gravity"]
+    for name in scalar_pos:
+        v = vals[name]
+        if v is not None:
+            check(name, np.all(v > 0), f"must be > 0 (got {v.tolist()})")
+    for name in ["motor_tau", "rotor_inertia", "drag_area"]:
+        v = vals[name]
+        if v is not None:
+            check(name, np.all(v >= 0), f"must be >= 0 (got {v.tolist()})")
+    J = vals["inertia"]
+    if J is not None:
+        check("inertia", J.shape[-2:] == (3, 3), f"must be a 3x3 matrix (got shape {J.shape})")
+        check("inertia", np.allclose(J, np.swapaxes(J, -1, -2), rtol=1e-9, atol=1e-12),
+              "must be symmetric")
+        check("inertia", np.all(np.linalg.eigvalsh(J) > 0), "must be positive definite")
+    lo, hi = vals["f_min"], vals["f_max"]
+    if lo is not None and hi is not None:
+        check("f_min", np.all(lo >= 0), f"must be >= 0 (got {lo.tolist()})")
+        check("f_max", np.all(hi > lo), f"must exceed f_min (got f_min={lo.tolist()}, "
+              f"f_max={hi.tolist()})")
+    t = vals["tilt_max"]
+    if t is not None:
+        check("tilt_max", np.all((t > 0) & (t < np.pi / 2)), f"must be in (0, pi/2) rad "
+              f"(got {t.tolist()})")
+    a = vals["aero_moment"]
+    if a is not None:
+        check("aero_moment", a.shape[-1:] == (3,), f"must have 3 components (got {a.shape})")

@@ -1,0 +1,311 @@
+"""SO(3) and 3-vector algebra used everywhere in the loop.
+
+Every 3-vector / 3x3 operation inside a rollout goes through the few helpers here (`dot`,
+`cross`, `matvec`, `matmul`, ...), written out by components instead of with `@`.  Under `vmap`
+XLA then sees only elementwise arithmetic, slices and concatenations -- no small `dot` ops -- and
+fuses a whole closed-loop step into one loop (a prototype measured 3.7x more steps/s than the same
+code with `@`).  Changing the layout later means changing this file only.
+
+Conventions: vectors are arrays of shape (..., 3) only at the API boundary of a single vehicle,
+i.e. shape (3,); matrices (3, 3).  `R` maps body (FRD) to inertial (NED).
+
+NaN safety: where a norm or an angle meets zero (normalize, exp, log), the double-`where` pattern
+is used: the unsafe branch is evaluated on a harmless substitute input, so that neither its value
+nor its gradient can be NaN, and then discarded by the outer `where`.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import Array
+
+__all__ = [
+    "dot",
+    "cross",
+    "norm",
+    "normalize",
+    "matvec",
+    "matTvec",
+    "matmul",
+    "matTmul",
+    "matmulT",
+    "transpose",
+    "outer",
+    "hat",
+    "vee",
+    "skew_vee",
+    "trace",
+    "eye",
+    "exp",
+    "log",
+    "project",
+    "from_columns",
+    "euler_zyx",
+    "from_euler_zyx",
+    "orthogonality_error",
+    "rotation_angle",
+    "inverse",
+    "dexp_inv",
+    "reorthonormalize",
+]
+
+
+def _v(*components: Array) -> Array:
+    return jnp.stack(jnp.broadcast_arrays(*components))
+
+
+# --- vectors ---------------------------------------------------------------------------------
+
+
+def dot(a: Array, b: Array) -> Array:
+    """Inner product of two 3-vectors (shape (3,)) -> scalar."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def cross(a: Array, b: Array) -> Array:
+    """Cross product a x b of two 3-vectors (shape (3,))."""
+    return _v(a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def norm(a: Array, eps: float = 0.0) -> Array:
+    """Euclidean norm of a 3-vector; with eps > 0, sqrt(|a|^2 + eps^2) (smooth at 0)."""
+    sq = dot(a, a) + eps * eps
+    # Double where: the gradient of sqrt at 0 is infinite; evaluate it on 1 instead and zero it.
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def normalize(a: Array, fallback: Array | None = None, tol: float = 1e-9) -> tuple[Array, Array]:
+    """Unit vector along a, NaN-safe.
+
+    Args:
+      a: (3,) vector.
+      fallback: (3,) unit vector returned where |a| <= tol (default e3).
+      tol: norm below which `a` counts as zero.
+
+    Returns:
+      (unit, n): the unit vector (3,) and the norm |a| (scalar).
+    """
+    sq = dot(a, a)
+    ok = sq > tol * tol
+    n_safe = jnp.sqrt(jnp.where(ok, sq, 1.0))  # never sqrt(0): finite gradient
+    if fallback is None:
+        fallback = jnp.array([0.0, 0.0, 1.0], dtype=a.dtype)
+    unit = jnp.where(ok, a / n_safe, fallback)
+    return unit, jnp.where(ok, n_safe, 0.0)
+
+
+# --- matrices (row-major, R[i, j]) ------------------------------------------------------------
+
+
+def _m(rows: list[list[Array]]) -> Array:
+    return jnp.stack([_v(*r) for r in rows])
+
+
+def eye(dtype=None) -> Array:
+    """3x3 identity."""
+    return jnp.eye(3, dtype=dtype)
+
+
+def matvec(A: Array, v: Array) -> Array:
+    """A v for A (3, 3), v (3,)."""
+    return _v(*[A[i, 0] * v[0] + A[i, 1] * v[1] + A[i, 2] * v[2] for i in range(3)])
+
+
+def matTvec(A: Array, v: Array) -> Array:
+    """A^T v for A (3, 3), v (3,)."""
+    return _v(*[A[0, i] * v[0] + A[1, i] * v[1] + A[2, i] * v[2] for i in range(3)])
+
+
+def matmul(A: Array, B: Array) -> Array:
+    """A B for two (3, 3) matrices."""
+    return _m([[A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j] for j in range(3)]
+               for i in range(3)])
+
+
+def matTmul(A: Array, B: Array) -> Array:
+    """A^T B for two (3, 3) matrices."""
+    return _m([[A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j] for j in range(3)]
+               for i in range(3)])
+
+
+def matmulT(A: Array, B: Array) -> Array:
+    """A B^T for two (3, 3) matrices."""
+    return _m([[A[i, 0] * B[j, 0] + A[i, 1] * B[j, 1] + A[i, 2] * B[j, 2] for j in range(3)]
+               for i in range(3)])
+
+
+def transpose(A: Array) -> Array:
+    """A^T of a (3, 3) matrix."""
+    return _m([[A[j, i] for j in range(3)] for i in range(3)])
+
+
+def outer(a: Array, b: Array) -> Array:
+    """a b^T for two 3-vectors."""
+    return _m([[a[i] * b[j] for j in range(3)] for i in range(3)])
+
+
+def trace(A: Array) -> Array:
+    """Trace of a (3, 3) matrix."""
+    return A[0, 0] + A[1, 1] + A[2, 2]
+
+
+def from_columns(c0: Array, c1: Array, c2: Array) -> Array:
+    """The matrix [c0 c1 c2] whose columns are the given 3-vectors."""
+    return _m([[c0[i], c1[i], c2[i]] for i in range(3)])
+
+
+def hat(w: Array) -> Array:
+    """Skew-symmetric matrix hat(w) with hat(w) b = w x b; w (3,) -> (3, 3)."""
+    z = jnp.zeros_like(w[0])
+    return _m([[z, -w[2], w[1]], [w[2], z, -w[0]], [-w[1], w[0], z]])
+
+
+def vee(S: Array) -> Array:
+    """Inverse of `hat` for a skew-symmetric (3, 3) matrix -> (3,)."""
+    return _v(S[2, 1], S[0, 2], S[1, 0])
+
+
+def skew_vee(A: Array) -> Array:
+    """(A - A^T)^vee / 2: the vee of the skew part of any (3, 3) matrix."""
+    return 0.5 * _v(A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1])
+
+
+# --- exponential and logarithm ----------------------------------------------------------------
+
+# Below these squared angles the Taylor series replace the closed forms; chosen so that the
+# dropped terms are below float64 rounding of the kept ones (theta^6/5040 vs 1 at theta^2 = 1e-3).
+_SMALL_SQ = 1e-3
+
+
+def _exp_coeffs(theta_sq: Array) -> tuple[Array, Array]:
+    """A = sin(t)/t and B = (1 - cos(t))/t^2, finite with finite gradients at t = 0."""
+    small = theta_sq < _SMALL_SQ
+    ts = jnp.where(small, 1.0, theta_sq)  # double where: keep 0 away from the division
+    t = jnp.sqrt(ts)
+    a_big = jnp.sin(t) / t
+    b_big = (1.0 - jnp.cos(t)) / ts
+    x = theta_sq
+    a_small = 1.0 - x / 6.0 * (1.0 - x / 20.0 * (1.0 - x / 42.0))
+    b_small = 0.5 * (1.0 - x / 12.0 * (1.0 - x / 30.0 * (1.0 - x / 56.0)))
+    return jnp.where(small, a_small, a_big), jnp.where(small, b_small, b_big)
+
+
+def exp(w: Array) -> Array:
+    """Rotation exp(hat(w)) (Rodrigues' formula); w (3,) rotation vector in rad -> (3, 3)."""
+    a, b = _exp_coeffs(dot(w, w))
+    W = hat(w)
+    W2 = outer(w, w) - dot(w, w) * eye(w.dtype)  # hat(w)^2 = w w^T - |w|^2 I
+    return eye(w.dtype) + a * W + b * W2
+
+
+def log(R: Array) -> Array:
+    """Rotation vector w (3,) with exp(hat(w)) = R, for R in SO(3); |w| in [0, pi].
+
+    Finite value and gradient at angle 0 (Taylor branch) and near pi (the axis is then taken
+    from the symmetric part of R instead of the vanishing skew part).
+    """
+    c = jnp.clip(0.5 * (trace(R) - 1.0), -1.0, 1.0)
+    s_vec = skew_vee(R)  # = sin(theta) * axis
+    s = norm(s_vec)
+    theta = jnp.arctan2(s, c)
+    # Regime 1 (theta not near pi): w = theta / sin(theta) * s_vec.
+    t_sq = theta * theta
+    small = t_sq < _SMALL_SQ
+    near_pi = c < -0.99
+    safe_s = jnp.where(small | near_pi, 1.0, s)
+    safe_t = jnp.where(small | near_pi, 1.0, theta)
+    factor = jnp.where(small, 1.0 + t_sq / 6.0 + 7.0 * t_sq * t_sq / 360.0, safe_t / safe_s)
+    w_regular = factor * s_vec
+    # Regime 2 (theta near pi): R + R^T - 2c I = 2(1 - c) a a^T; take the largest diagonal column.
+    B = 0.5 * (R + transpose(R)) - c * eye(R.dtype)
+    diag = _v(B[0, 0], B[1, 1], B[2, 2])
+    k = jnp.argmax(diag)
+    col = B[:, k]
+    axis, _ = normalize(col)
+    # Fix the sign of the axis with the (small but reliable) skew part.
+    sgn = jnp.where(dot(axis, s_vec) < 0, -1.0, 1.0)
+    w_pi = sgn * theta * axis
+    return jnp.where(near_pi, w_pi, w_regular)
+
+
+def rotation_angle(R: Array) -> Array:
+    """Rotation angle of R in [0, pi] (rad)."""
+    c = jnp.clip(0.5 * (trace(R) - 1.0), -1.0, 1.0)
+    return jnp.arctan2(norm(skew_vee(R)), c)
+
+
+def project(M: Array) -> Array:
+    """Nearest rotation to a (3, 3) matrix (polar decomposition via SVD); not for the hot loop."""
+    U, _, Vt = jnp.linalg.svd(M)
+    d = jnp.sign(jnp.linalg.det(U @ Vt))
+    D = jnp.diag(jnp.array([1.0, 1.0, 1.0], dtype=M.dtype).at[2].set(d))
+    return U @ D @ Vt
+
+
+def orthogonality_error(R: Array) -> tuple[Array, Array]:
+    """(max |R^T R - I|, |det R - 1|) for a (3, 3) matrix."""
+    E = matTmul(R, R) - eye(R.dtype)
+    return jnp.max(jnp.abs(E)), jnp.abs(jnp.linalg.det(R) - 1.0)
+
+
+# --- Euler angles (display only) --------------------------------------------------------------
+
+
+def euler_zyx(R: Array) -> Array:
+    """ZYX Euler angles (yaw psi, pitch theta, roll phi) in rad of R = Rz(psi) Ry(theta) Rx(phi).
+
+    For plots and reports only: the state is the rotation matrix.
+    """
+    yaw = jnp.arctan2(R[1, 0], R[0, 0])
+    pitch = -jnp.arcsin(jnp.clip(R[2, 0], -1.0, 1.0))
+    roll = jnp.arctan2(R[2, 1], R[2, 2])
+    return _v(yaw, pitch, roll)
+
+
+def from_euler_zyx(yaw: Array | float, pitch: Array | float, roll: Array | float) -> Array:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) (the paper's R in §2, angles in rad)."""
+    yaw, pitch, roll = (jnp.asarray(a) for a in jnp.broadcast_arrays(yaw, pitch, roll))
+    cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+    cp, sp = jnp.cos(pitch), jnp.sin(pitch)
+    cr, sr = jnp.cos(roll), jnp.sin(roll)
+    return _m([
+        [cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
+        [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
+        [-sp, sr * cp, cr * cp],
+    ])
+
+
+def inverse(A: Array) -> Array:
+    """Inverse of a (3, 3) matrix by its adjugate (component form, no LAPACK call)."""
+    c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+    c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+    c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+    det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+    inv = _m([
+        [c00, A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2], A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]],
+        [c01, A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0], A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]],
+        [c02, A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1], A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]],
+    ])
+    return inv / det
+
+
+def dexp_inv(u: Array, w: Array) -> Array:
+    """du/dt for R = R0 exp(hat(u)) moving with body rate w, truncated after the u^2 term.
+
+    du/dt = w + u x w / 2 + u x (u x w) / 12 + O(|u|^4 |w|) (the inverse right Jacobian of SO(3));
+    the truncation keeps the RKMK method of order 4 (Munthe-Kaas: terms up to order p - 2).
+    """
+    uw = cross(u, w)
+    return w + 0.5 * uw + cross(u, uw) / 12.0
+
+
+def reorthonormalize(R: Array) -> Array:
+    """One Newton-Schulz step towards the nearest rotation: R (3 I - R^T R) / 2.
+
+    Cheap (two component-form products) and quadratically convergent: applied once per step it
+    keeps |R^T R - I| at rounding level in float32 over millions of steps, where the plain product
+    of exponentials random-walks away from SO(3) (4e-4 after 10^6 steps, measured).
+    """
+    S = matTmul(R, R)
+    return matmul(R, 1.5 * eye(R.dtype) - 0.5 * S)

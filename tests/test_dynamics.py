@@ -1,0 +1,195 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxquad import dynamics as D
+from jaxquad import so3
+from jaxquad.errors import JaxquadError
+from jaxquad.params import VehicleParams, ardrone2
+
+step_jit = jax.jit(D.step, static_argnames="integrator")
+rollout = jax.jit(D.rollout_open_loop, static_argnames="integrator")
+
+
+def test_params_validation_messages():
+    for kw, word in [(dict(mass=-1.0), "mass"), (dict(mass=float("nan")), "mass"),
+                     (dict(inertia=np.array([[1, 0.1, 0], [0, 1, 0], [0, 0, 1.0]])), "symmetric"),
+                     (dict(inertia=np.diag([1.0, -1.0, 1.0])), "positive definite"),
+                     (dict(f_min=2.0, f_max=1.0), "f_max"), (dict(motor_tau=-0.01), "motor_tau"),
+                     (dict(tilt_max=2.0), "tilt_max")]:
+        with pytest.raises(JaxquadError, match=word):
+            ardrone2(**kw)
+    with pytest.raises(JaxquadError, match="unknown vehicle parameter"):
+        ardrone2(wingspan=1.0)
+    p = ardrone2(mass=0.4)
+    assert p.mass == 0.4 and p.replace(arm=0.2).arm == 0.2
+    with pytest.raises(JaxquadError):
+        p.replace(arm=-0.2)
+    # JAX may rebuild the pytree with any leaves (vmap axis specs): no validation there
+    stacked = jax.tree_util.tree_map(lambda x: jnp.stack([jnp.asarray(x)] * 2), p)
+    m = jax.vmap(lambda q: q.mass, in_axes=(jax.tree_util.tree_map(lambda _: 0, p),))(stacked)
+    assert m.shape == (2,)
+
+
+def test_hover_is_an_equilibrium(x64):
+    p = ardrone2()
+    s0 = D.hover_state(p, yaw=0.7)
+    cmd = jnp.full(4, p.weight / 4)
+    for integ in D.INTEGRATORS:
+        traj = rollout(p, s0, jnp.tile(cmd, (10_000, 1)), 1e-3, integ)
+        assert np.abs(traj.p - s0.p).max() < 1e-9
+        assert np.abs(traj.R - s0.R).max() < 1e-9
+        assert np.abs(traj.Omega).max() < 1e-12
+
+
+def test_free_fall_and_constant_thrust_closed_form(x64):
+    p = ardrone2(drag_area=0.0)
+    s0 = D.hover_state(p)
+    n, dt = 2000, 1e-3
+    t = dt * np.arange(1, n + 1)
+    for thrust in [0.0, 1.3 * p.weight]:
+        cmd = jnp.full(4, thrust / 4)
+        a = p.gravity - thrust / p.mass  # along +z (down)
+        k = np.arange(1, n + 1)
+        # RK4 is exact for a constant acceleration; semi-implicit Euler gives a dt^2 k(k+1)/2
+        for integ, expected in [("rk4", 0.5 * a * t**2), ("euler", 0.5 * a * dt**2 * k * (k + 1))]:
+            traj = rollout(p, s0, jnp.tile(cmd, (n, 1)), dt, integ)
+            np.testing.assert_allclose(traj.p[:, 2], -1.5 + expected, atol=1e-10)
+            np.testing.assert_allclose(traj.v[:, 2], a * t, atol=1e-9)
+
+
+def _torque_free_params():
+    # asymmetric body, no drag, no rotor effects: a free rigid body once rotors are off
+    return ardrone2(rotor_inertia=0.0, drag_area=0.0, gravity=1e-300)
+
+
+def _energy_momentum(p, traj):
+    J = np.asarray(p.inertia)
+    W = np.asarray(traj.Omega)
+    E = 0.5 * np.einsum("ni,ij,nj->n", W, J, W)
+    # spatial angular momentum R J Omega is conserved; its norm equals |J Omega|
+    L = np.linalg.norm(np.einsum("ij,nj->ni", J, W), axis=1)
+    return E, L
+
+
+def test_torque_free_body_conserves_energy_and_momentum(x64):
+    p = _torque_free_params()
+    s0 = D.hover_state(p)._replace(Omega=jnp.array([3.0, 0.5, -2.0]), rotor=jnp.zeros(4))
+    traj = rollout(p, s0, jnp.zeros((10_000, 4)), 1e-3, "rk4")
+    E, L = _energy_momentum(p, traj)
+    assert np.abs(E / E[0] - 1).max() < 1e-8
+    assert np.abs(L / L[0] - 1).max() < 1e-8
+    # the spatial angular momentum vector itself is constant
+    Ls = np.einsum("nij,jk,nk->ni", np.asarray(traj.R), np.asarray(p.inertia), np.asarray(traj.Omega))
+    assert np.abs(Ls - Ls[0]).max() / np.linalg.norm(Ls[0]) < 1e-8
+
+
+def test_rk4_convergence_order(x64):
+    p = _torque_free_params().replace(gravity=9.8)
+    s0 = D.hover_state(p)._replace(Omega=jnp.array([4.0, -1.0, 2.5]), v=jnp.array([1.0, 0.0, 0.0]),
+                                   rotor=jnp.full(4, 0.9))
+    T = 1.0
+    # uneven rotor thrusts: tumbling with thrust and torque
+    cmd = jnp.array([0.8, 1.1, 0.95, 1.05])
+
+    def final(n):
+        tr = rollout(p, s0, jnp.tile(cmd, (n, 1)), T / n, "rk4")
+        return np.concatenate([np.asarray(tr.p[-1]), np.asarray(tr.R[-1]).ravel()])
+
+    ref = final(4096)
+    ns = [32, 64, 128]
+    errs = [np.abs(final(n) - ref).max() for n in ns]
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all((orders > 3.5) & (orders < 4.5)), (errs, orders)
+
+
+def test_so3_stays_orthonormal_float32_million_steps():
+    p = _torque_free_params().astype(jnp.float32)
+    s0 = D.hover_state(p, dtype=jnp.float32)._replace(
+        Omega=jnp.array([3.0, 0.5, -2.0], jnp.float32), rotor=jnp.zeros(4, jnp.float32))
+
+    @jax.jit
+    def run(s):
+        def body(s, _):
+            return D.step(p, s, jnp.zeros(4, jnp.float32), None, 1e-3, "euler"), None
+        return jax.lax.scan(body, s, None, length=1_000_000)[0]
+
+    s = run(s0)
+    err, det = so3.orthogonality_error(s.R)
+    assert s.R.dtype == jnp.float32
+    assert err < 1e-5 and det < 1e-5, (err, det)
+
+
+def test_mixing_roundtrip_and_clipping(x64):
+    p = ardrone2()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        f = rng.uniform(0.1, 1.5, 4)
+        T, tau = D.wrench(p, jnp.array(f))
+        np.testing.assert_allclose(D.allocate(p, T, tau), f, atol=1e-12)
+        fc, sat = D.saturate(p, jnp.array(f))
+        assert not sat and np.all(fc == f)
+    f = D.allocate(p, 6.0, jnp.array([0.0, 0.0, 0.0]))  # 1.5 N each: inside
+    assert not D.saturate(p, f)[1]
+    f = D.allocate(p, 4.0, jnp.array([0.5, 0.0, 0.0]))
+    fc, sat = D.saturate(p, f)
+    assert sat and fc.min() >= p.f_min and fc.max() <= p.f_max
+    # mixing sense (DESIGN §2): rotors 3, 4 in front give +pitch, 2, 4 on the left give +roll
+    _, tau = D.wrench(p, jnp.array([0.0, 0.0, 1.0, 1.0]))
+    assert tau[1] > 0 and abs(tau[0]) < 1e-15
+    _, tau = D.wrench(p, jnp.array([0.0, 1.0, 0.0, 1.0]))
+    assert tau[0] > 0 and abs(tau[1]) < 1e-15
+
+
+def test_drag_pushes_along_relative_wind(x64):
+    p = ardrone2()
+    R = so3.from_euler_zyx(0.3, 0.1, -0.2)
+    v, wind = jnp.array([1.0, -0.5, 0.2]), jnp.array([3.0, 1.0, 0.0])
+    F, M = D.aerodynamic_force(p, R, v, wind)
+    rel = np.asarray(wind - v)
+    np.testing.assert_allclose(F, 0.5 * p.air_density * p.drag_area * np.linalg.norm(rel) * rel,
+                               rtol=1e-12)
+    assert np.all(M == 0)
+    # finite gradient at zero airspeed, with side force and lift switched on
+    q = p.replace(side_area=0.01, lift_area=0.02, aero_moment=np.array([1e-3, 1e-3, 1e-3]))
+    g = jax.grad(lambda vv: D.aerodynamic_force(q, R, vv, wind)[0].sum())(wind)
+    assert np.all(np.isfinite(g))
+
+
+def test_motor_lag(x64):
+    p = ardrone2(motor_tau=0.02)
+    end, mean = D.motor_response(p, jnp.zeros(4), jnp.ones(4), 0.02)
+    np.testing.assert_allclose(end, 1 - np.exp(-1), rtol=1e-12)
+    np.testing.assert_allclose(mean, 1 - (1 - np.exp(-1)), rtol=1e-12)
+    end0, mean0 = D.motor_response(ardrone2(), jnp.zeros(4), jnp.ones(4), 0.001)
+    assert np.all(end0 == 1) and np.all(mean0 == 1)
+    g = jax.grad(lambda tau: D.motor_response(ardrone2(motor_tau=tau), jnp.zeros(4),
+                                              jnp.ones(4), 1e-3)[0].sum())(0.0)
+    assert np.isfinite(g)
+
+
+def test_gyroscopic_moment_vanishes_when_balanced(x64):
+    p = ardrone2()
+    W = jnp.array([0.5, -0.3, 0.1])
+    assert np.abs(D.gyroscopic_moment(p, W, jnp.full(4, 1.0))).max() < 1e-15
+    g = D.gyroscopic_moment(p, W, jnp.array([1.2, 1.0, 1.0, 1.2]))  # rotors 1, 4 faster
+    assert np.abs(g).max() > 0 and abs(g[2]) < 1e-15
+
+
+def test_jit_vmap_grad_open_loop():
+    p = ardrone2().astype(jnp.float32)
+    s0 = D.hover_state(p)
+    cmds = jnp.tile(jnp.array([1.0, 1.05, 1.0, 1.05]), (1000, 1))
+
+    def loss(scale, wind):
+        exo = D.Exogenous(wind, jnp.zeros(3), jnp.zeros(3))
+        tr = D.rollout_open_loop(p, s0, cmds * scale, 1e-3, "rk4", exo)
+        return jnp.sum(tr.p[-1] ** 2) + jnp.sum(tr.R[-1])
+
+    winds = jax.random.normal(jax.random.key(0), (64, 3))
+    vals = jax.jit(jax.vmap(loss, in_axes=(None, 0)))(1.0, winds)
+    assert vals.shape == (64,) and np.all(np.isfinite(vals))
+    assert len(set(np.asarray(vals).round(6))) > 1
+    g = jax.jit(jax.grad(loss))(1.0, winds[0])
+    assert np.isfinite(g) and g != 0

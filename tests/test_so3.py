@@ -1,0 +1,126 @@
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxquad import so3
+
+vec = st.lists(st.floats(-3.0, 3.0, allow_nan=False), min_size=3, max_size=3)
+
+
+def _rand_R(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+@settings(max_examples=60, deadline=None)
+@given(vec, vec)
+def test_vector_helpers_match_numpy(a, b):
+    with jax.enable_x64(True):
+        a, b = np.array(a), np.array(b)
+        np.testing.assert_allclose(so3.cross(jnp.array(a), jnp.array(b)), np.cross(a, b), atol=1e-12)
+        np.testing.assert_allclose(so3.dot(jnp.array(a), jnp.array(b)), a @ b, atol=1e-12)
+        np.testing.assert_allclose(so3.hat(jnp.array(a)) @ b, np.cross(a, b), atol=1e-12)
+        np.testing.assert_allclose(so3.vee(so3.hat(jnp.array(a))), a, atol=1e-15)
+
+
+def test_matrix_helpers_match_numpy(x64):
+    rng = np.random.default_rng(0)
+    A, B, v = rng.normal(size=(3, 3)), rng.normal(size=(3, 3)), rng.normal(size=3)
+    np.testing.assert_allclose(so3.matmul(A, B), A @ B, atol=1e-12)
+    np.testing.assert_allclose(so3.matTmul(A, B), A.T @ B, atol=1e-12)
+    np.testing.assert_allclose(so3.matmulT(A, B), A @ B.T, atol=1e-12)
+    np.testing.assert_allclose(so3.matvec(A, v), A @ v, atol=1e-12)
+    np.testing.assert_allclose(so3.matTvec(A, v), A.T @ v, atol=1e-12)
+    np.testing.assert_allclose(so3.inverse(A), np.linalg.inv(A), rtol=1e-10)
+    np.testing.assert_allclose(so3.trace(A), np.trace(A))
+
+
+@settings(max_examples=60, deadline=None)
+@given(vec)
+def test_exp_is_rotation_and_log_inverts_it(w):
+    with jax.enable_x64(True):
+        w = np.array(w)
+        th = np.linalg.norm(w)
+        if th > np.pi - 1e-3:  # log returns the rotation vector of angle <= pi: stay inside
+            w = w / th * (th % (np.pi - 1e-3))
+        R = so3.exp(jnp.array(w))
+        err, det = so3.orthogonality_error(R)
+        assert err < 1e-12 and det < 1e-12
+        np.testing.assert_allclose(so3.log(R), w, atol=1e-8)
+
+
+def test_exp_matches_matrix_series(x64):
+    w = np.array([0.4, -1.1, 0.7])
+    W = np.array(so3.hat(jnp.array(w)))
+    series = sum(np.linalg.matrix_power(W, k) / math.factorial(k) for k in range(30))
+    np.testing.assert_allclose(so3.exp(jnp.array(w)), series, atol=1e-12)
+
+
+def test_value_and_gradient_finite_at_zero_and_near_pi(x64):
+    for th in [0.0, 1e-9, 1e-4, 0.5, np.pi - 1e-3, np.pi - 1e-7]:
+        w = jnp.array([th, 0.0, 0.0]) if th else jnp.zeros(3)
+        g_exp = jax.jacfwd(so3.exp)(w)
+        g_log = jax.jacfwd(so3.log)(so3.exp(w))
+        assert np.all(np.isfinite(g_exp)) and np.all(np.isfinite(g_log)), th
+        assert np.all(np.isfinite(jax.grad(lambda x: so3.log(so3.exp(x)).sum())(w)))
+    # d exp / dw at 0 is hat(.) : exp(eps w) ~ I + eps hat(w)
+    J0 = jax.jacfwd(so3.exp)(jnp.zeros(3))
+    for i in range(3):
+        np.testing.assert_allclose(J0[:, :, i], so3.hat(jnp.eye(3)[i]), atol=1e-15)
+    # the gradient of log through exp is the identity near 0 (log(exp(w)) = w)
+    np.testing.assert_allclose(jax.jacfwd(lambda x: so3.log(so3.exp(x)))(jnp.full(3, 1e-6)),
+                               np.eye(3), atol=1e-9)
+
+
+def test_log_near_pi_is_accurate(x64):
+    axis = np.array([1.0, 2.0, -2.0]) / 3.0
+    for th in [np.pi - 1e-2, np.pi - 1e-5, np.pi]:
+        w = so3.log(so3.exp(jnp.array(axis * th)))
+        np.testing.assert_allclose(np.linalg.norm(w), th, atol=1e-7)
+        np.testing.assert_allclose(np.abs(np.array(w) @ axis), th, atol=1e-6)
+
+
+def test_normalize_is_nan_safe():
+    u, n = so3.normalize(jnp.zeros(3))
+    np.testing.assert_allclose(u, [0, 0, 1])
+    assert n == 0
+    g = jax.grad(lambda a: so3.normalize(a)[0].sum())(jnp.zeros(3))
+    assert np.all(np.isfinite(g))
+    g = jax.grad(lambda a: so3.norm(a))(jnp.zeros(3))
+    assert np.all(np.isfinite(g))
+
+
+def test_euler_roundtrip_and_project(x64):
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        ypr = rng.uniform([-3, -1.5, -3], [3, 1.5, 3])
+        R = so3.from_euler_zyx(*ypr)
+        np.testing.assert_allclose(so3.euler_zyx(R), ypr, atol=1e-10)
+    R = _rand_R(rng)
+    noisy = R + 1e-3 * rng.normal(size=(3, 3))
+    P = so3.project(jnp.array(noisy))
+    err, det = so3.orthogonality_error(P)
+    assert err < 1e-12 and det < 1e-12
+    assert np.abs(P - R).max() < 5e-3
+
+
+def test_dexp_inv_matches_finite_difference(x64):
+    # R(t) = R0 exp(u(t)) with body rate w  =>  exp(u + h du) ~ exp(u) exp(h w)
+    u = jnp.array([0.01, -0.02, 0.015])
+    w = jnp.array([0.3, 0.2, -0.4])
+    du = so3.dexp_inv(u, w)
+    h = 1e-6
+    lhs = so3.exp(u + h * du)
+    rhs = so3.exp(u) @ so3.exp(h * w)
+    # truncation error of dexp_inv is O(|u|^4 |w|) ~ 1e-8 relative
+    assert np.abs(lhs - rhs).max() / h < 1e-7

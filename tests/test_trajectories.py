@@ -1,0 +1,316 @@
+"""Properties of the reference trajectories (jaxquad.trajectories)."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+
+import jax
+import jax.experimental
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxquad import trajectories as tr
+from jaxquad.errors import JaxquadError
+
+
+def x64():
+    """Scoped float64 (never leaked globally); the API moved between JAX versions."""
+    legacy = getattr(jax.experimental, "enable_x64", None)
+    if legacy is not None:
+        return legacy()
+    if hasattr(jax, "enable_x64"):
+        return jax.enable_x64(True)
+    return contextlib.nullcontext()  # pragma: no cover
+
+
+WAYPOINTS = tr.Waypoints(points=((0.0, 0.0, -1.0), (2.0, 1.0, -1.5), (2.0, -1.0, -2.0),
+                                 (0.0, 0.0, -1.0)),
+                         times=(1.0, 4.0, 6.5, 10.0), yaw=0.3)
+
+
+def _poly(t):
+    return jnp.stack([t**3, 2.0 * t**2 - t, 5.0 - 0.25 * t**4])
+
+
+POLY = tr.FromFunction(_poly, yaw_fn=lambda t: 0.1 * t)
+
+ALL = {
+    "hover": tr.Hover(position=(0.5, -0.2, -1.5), yaw=0.4),
+    "circle": tr.Circle(),
+    "circle_cw": tr.Circle(radius=2.0, period=10.0, center=(1.0, -2.0), phase=0.7,
+                           clockwise=True),
+    "lemniscate": tr.Lemniscate(),
+    "helix": tr.Helix(),
+    "waypoints": WAYPOINTS,
+    "function": tr.FromFunction(lambda t: jnp.stack([jnp.sin(t), jnp.cos(0.5 * t), t * t])),
+}
+
+
+# One compiled (vmapped) evaluation per trajectory, shared by all tests.
+_EVAL = {}
+
+
+def evaluate(traj, ts):
+    if traj not in _EVAL:
+        _EVAL[traj] = jax.jit(jax.vmap(traj))
+    return _EVAL[traj](ts)
+
+
+# --- circle -----------------------------------------------------------------------------------
+
+
+def test_circle_geometry_matches_paper():
+    c = tr.Circle()
+    ts = jnp.linspace(0.0, 50.0, 1001)
+    r = evaluate(c, ts)
+    p, v, a = np.asarray(r.p), np.asarray(r.v), np.asarray(r.a)
+    np.testing.assert_allclose(np.hypot(p[:, 0], p[:, 1]), 1.5, atol=1e-5)  # radius
+    np.testing.assert_allclose(p[:, 2], -1.5, atol=0)  # altitude 1.5 m, NED
+    speed = np.linalg.norm(v, axis=1)
+    np.testing.assert_allclose(speed, 2 * math.pi * 1.5 / 25.0, rtol=1e-5)
+    assert abs(speed[0] - 0.377) < 5e-4 and abs(c.speed - 0.377) < 5e-4
+    np.testing.assert_allclose(np.linalg.norm(a, axis=1), speed**2 / 1.5, rtol=1e-4)  # v^2/r
+    # Centripetal: a points to the centre.
+    np.testing.assert_allclose(a[:, :2], -(2 * math.pi / 25.0) ** 2 * p[:, :2], atol=1e-6)
+    assert c.period == 25.0 and c.duration_hint == 25.0
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0.0, 200.0))
+def test_circle_period(t):
+    with x64():
+        c = tr.Circle()
+        t = jnp.float64(t)
+        np.testing.assert_allclose(c.position(t + c.period), c.position(t), atol=1e-9)
+
+
+def test_circle_sense_and_center():
+    # Default: from north toward east (angle increases); clockwise=True reverses the velocity.
+    ccw, cw = tr.Circle(), tr.Circle(clockwise=True)
+    r0, r1 = ccw(0.0), cw(0.0)
+    np.testing.assert_allclose(r0.p, [1.5, 0.0, -1.5], atol=1e-6)
+    assert r0.v[1] > 0.3 and abs(r0.v[0]) < 1e-6
+    np.testing.assert_allclose(r1.v, -r0.v, atol=1e-7)
+    c = tr.Circle(center=(1.0, -2.0), phase=math.pi / 2)
+    np.testing.assert_allclose(c.initial_position(), [1.0, -0.5, -1.5], atol=1e-6)
+
+
+@pytest.mark.parametrize("traj", [ALL["circle"], ALL["circle_cw"], ALL["helix"],
+                                  tr.Helix(climb_rate=-0.2, clockwise=True, phase=1.0)])
+def test_closed_forms_match_autodiff(traj):
+    with x64():
+        ts = jnp.linspace(-3.0, 40.0, 37, dtype=jnp.float64)
+        closed = jax.jit(jax.vmap(traj))(ts)
+        auto = jax.jit(jax.vmap(traj.autodiff))(ts)
+        for name in ("p", "v", "a", "j", "yaw"):
+            np.testing.assert_allclose(getattr(closed, name), getattr(auto, name),
+                                       rtol=1e-12, atol=1e-14, err_msg=name)
+
+
+def test_helix_climbs():
+    h = tr.Helix(climb_rate=0.1, altitude=1.0)
+    r = evaluate(h, jnp.array([0.0, 10.0]))
+    np.testing.assert_allclose(r.p[:, 2], [-1.0, -2.0], rtol=1e-6)  # z decreasing = climbing
+    np.testing.assert_allclose(r.v[:, 2], -0.1, rtol=1e-6)
+    np.testing.assert_allclose(np.hypot(r.p[:, 0], r.p[:, 1]), 1.0, rtol=1e-6)
+
+
+# --- lemniscate -------------------------------------------------------------------------------
+
+
+def test_lemniscate_extent_and_period():
+    lem = tr.Lemniscate()
+    assert abs(lem.period - 34.29) < 5e-3
+    with x64():
+        ts = jnp.linspace(0.0, lem.period, 20001, dtype=jnp.float64)
+        p = np.asarray(jax.vmap(lem.position)(ts))
+        np.testing.assert_allclose(p[-1], p[0], atol=1e-9)  # one lap
+        np.testing.assert_allclose(lem.position(ts[123] + lem.period), p[123], atol=1e-9)
+    assert abs(p[:, 0].max() - 1.77) < 0.01 and abs(p[:, 0].min() + 1.77) < 0.01
+    assert abs(p[:, 1].max() - 0.75) < 0.01 and abs(p[:, 1].min() + 0.75) < 0.01
+    np.testing.assert_allclose(p[:, 2], -1.5)
+    np.testing.assert_allclose(p[0], [0.0, 0.0, -1.5], atol=1e-12)  # starts at the crossing
+    # Half a lap later it is back at the crossing (figure eight), not before.
+    half = lem.period / 2
+    np.testing.assert_allclose(lem.position(half)[:2], [0.0, 0.0], atol=1e-5)
+
+
+# --- derivatives against finite differences ---------------------------------------------------
+
+
+def _fd_check(traj, ts, h=1e-4):
+    """Central differences of p -> v, v -> a, a -> j agree with the returned derivatives."""
+    n = ts.shape[0]
+    both = jax.jit(jax.vmap(traj))(jnp.concatenate([ts, ts + h, ts - h]))
+    r, rp, rm = (jax.tree.map(lambda x, k=k: x[k * n:(k + 1) * n], both) for k in range(3))
+    for lo, hi in (("p", "v"), ("v", "a"), ("a", "j")):
+        fd = (np.asarray(getattr(rp, lo)) - np.asarray(getattr(rm, lo))) / (2 * h)
+        an = np.asarray(getattr(r, hi))
+        scale = max(np.abs(an).max(), 1e-3)  # relative to the derivative's magnitude
+        err = np.abs(fd - an).max() / scale
+        assert err < 1e-6, (type(traj).__name__, hi, err)
+
+
+@pytest.mark.parametrize("name", list(ALL))
+def test_derivatives_match_finite_differences(name):
+    traj = ALL[name]
+    with x64():
+        ts = jnp.asarray([-0.5, 0.3, 1.7, 2.9, 5.2, 7.7, 9.1, 12.0, 17.3, 31.0], jnp.float64)
+        _fd_check(traj, ts)
+        assert traj(ts[0]).p.dtype == jnp.float64
+
+
+def test_finite_difference_check_can_fail():
+    # A deliberately wrong velocity must be caught by the same check.
+    class Wrong(tr.Circle):
+        def __call__(self, t):
+            r = super().__call__(t)
+            return r._replace(v=r.v * (1 + 1e-4))
+
+    with x64(), pytest.raises(AssertionError):
+        _fd_check(Wrong(), jnp.asarray([0.3, 4.0], jnp.float64))
+
+
+# --- waypoints --------------------------------------------------------------------------------
+
+
+def test_waypoints_pass_through_at_rest():
+    w = WAYPOINTS
+    ts = jnp.asarray(w.times)
+    r = evaluate(w, ts)
+    np.testing.assert_allclose(r.p, np.asarray(w.points), atol=1e-6)
+    for name in ("v", "a", "j"):
+        np.testing.assert_allclose(getattr(r, name), 0.0, atol=1e-6, err_msg=name)
+    np.testing.assert_allclose(r.yaw, 0.3, rtol=1e-6)
+    # Hold before the first time and after the last.
+    r = evaluate(w, jnp.asarray([-5.0, 0.0, 10.5, 100.0]))
+    np.testing.assert_allclose(r.p[:2], np.asarray([w.points[0]] * 2), atol=1e-6)
+    np.testing.assert_allclose(r.p[2:], np.asarray([w.points[-1]] * 2), atol=1e-6)
+    np.testing.assert_allclose(r.v, 0.0, atol=1e-7)
+    assert w.duration_hint == 10.0
+    np.testing.assert_allclose(w.initial_position(), w.points[0], atol=1e-6)
+
+
+def test_waypoints_moving_between_points():
+    w = WAYPOINTS
+    mid = 0.5 * (w.times[0] + w.times[1])  # s(1/2) = 1/2: the segment midpoint
+    r = jax.tree.map(lambda x: x[0], evaluate(w, jnp.asarray([mid, mid])))
+    np.testing.assert_allclose(r.p, 0.5 * (np.asarray(w.points[0]) + np.asarray(w.points[1])),
+                               atol=1e-6)
+    assert np.linalg.norm(r.v) > 0.5  # peak speed 35/16 * |dP| / dT
+    np.testing.assert_allclose(np.linalg.norm(r.v), 35 / 16 * math.sqrt(5.25) / 3.0, rtol=1e-5)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(0.0, 1.0))
+def test_septic_step_monotone_and_bounded(tau):
+    s = float(tr.septic_step(jnp.float32(tau)))
+    assert -1e-6 <= s <= 1 + 1e-6
+    ds = float(jax.grad(tr.septic_step)(jnp.float32(tau)))
+    assert ds >= -1e-5
+
+
+@pytest.mark.parametrize("points, times", [
+    (((0.0, 0.0, 0.0),), (0.0,)),  # one point
+    (((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)), (0.0, 0.0)),  # not strictly increasing
+    (((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (2.0, 0.0, 0.0)), (0.0, 2.0, 1.0)),  # decreasing
+    (((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)), (0.0, 1.0, 2.0)),  # count mismatch
+    (((0.0, 0.0), (1.0, 0.0)), (0.0, 1.0)),  # not 3-D
+    (((0.0, 0.0, float("nan")), (1.0, 0.0, 0.0)), (0.0, 1.0)),  # not finite
+])
+def test_waypoints_invalid(points, times):
+    with pytest.raises(JaxquadError):
+        tr.Waypoints(points=points, times=times)
+
+
+def test_invalid_parameters():
+    for bad in (lambda: tr.Circle(radius=-1.0), lambda: tr.Circle(period=0.0),
+                lambda: tr.Lemniscate(laps_per_min=0.0), lambda: tr.Hover(position=(0, 0)),
+                lambda: tr.Helix(center=(0.0, 0.0, 0.0)), lambda: tr.FromFunction(3.0)):
+        with pytest.raises(JaxquadError):
+            bad()
+
+
+# --- user functions ---------------------------------------------------------------------------
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-3.0, 3.0))
+def test_from_function_exact_polynomial(t):
+    with x64():
+        r = POLY(jnp.float64(t))
+        np.testing.assert_allclose(r.p, [t**3, 2 * t**2 - t, 5 - 0.25 * t**4], rtol=1e-12,
+                                   atol=1e-12)
+        np.testing.assert_allclose(r.v, [3 * t**2, 4 * t - 1, -t**3], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(r.a, [6 * t, 4.0, -3 * t**2], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(r.j, [6.0, 0.0, -6 * t], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(r.yaw, 0.1 * t, rtol=1e-12, atol=1e-15)
+
+
+def test_hover_is_constant():
+    hv = tr.Hover()
+    r = evaluate(hv, jnp.linspace(0.0, 10.0, 4))
+    np.testing.assert_allclose(r.p, [[0.0, 0.0, -1.5]] * 4)
+    for name in ("v", "a", "j"):
+        np.testing.assert_allclose(getattr(r, name), 0.0)
+    assert tr.Hover(point=(1, 2, 3)) == tr.Hover(position=(1.0, 2.0, 3.0))
+
+
+# --- jit, vmap, dtypes, registry --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(ALL))
+def test_jit_vmap_shapes_and_dtype(name):
+    traj = ALL[name]
+    ts = jnp.linspace(0.0, 12.0, 7)
+    r = evaluate(traj, ts)
+    for f in ("p", "v", "a", "j"):
+        assert getattr(r, f).shape == (7, 3) and getattr(r, f).dtype == jnp.float32
+    assert r.yaw.shape == (7,) and r.yaw.dtype == jnp.float32
+    # vmap agrees with single calls (eager).
+    one = traj(ts[3])
+    np.testing.assert_allclose(r.p[3], one.p, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(r.j[3], one.j, rtol=1e-4, atol=1e-5)
+    assert traj(3).p.dtype == jnp.float32  # integer time -> default float
+
+
+def test_static_argument_no_retrace():
+    traces = []
+
+    def f(traj, t):
+        traces.append(1)
+        return traj(t).p
+
+    g = jax.jit(f, static_argnums=0)
+    g(tr.Circle(radius=2.0), 1.0)
+    g(tr.Circle(radius=2.0), 2.0)  # equal config, new instance: cache hit
+    assert len(traces) == 1
+    g(tr.Circle(radius=3.0), 2.0)
+    assert len(traces) == 2
+
+
+def test_scan_over_time():
+    c = tr.Lemniscate()
+
+    def step(k, _):
+        t = k * 0.005
+        return k + 1, c(t).p
+
+    _, ps = jax.lax.scan(step, jnp.zeros(()), None, length=400)
+    assert ps.shape == (400, 3) and np.isfinite(np.asarray(ps)).all()
+
+
+def test_registry():
+    assert set(tr.TRAJECTORIES) == {"hover", "circle", "lemniscate", "helix", "waypoints"}
+    assert tr.make("circle", radius=2.0) == tr.Circle(radius=2.0)
+    assert isinstance(tr.make("Lemniscate"), tr.Lemniscate)
+    with pytest.raises(JaxquadError, match=r"'spiral'.*circle.*hover.*lemniscate"):
+        tr.make("spiral")
+    with pytest.raises(JaxquadError, match="circle"):
+        tr.make("circle", radious=2.0)
+    with pytest.raises(JaxquadError):
+        tr.make("waypoints")  # points and times are required

@@ -1,0 +1,1 @@
+"""Gradient-based gain tuning for jaxquad controllers (objectives, the optax loop, `jaxquad tune`)."""
