@@ -1,4 +1,6 @@
-"""Wind and disturbance models: pure JAX functions of (draw, time, position) (DESIGN §2, §3f, §4).
+"""Wind and disturbance models: pure JAX functions of (draw, time, position).
+
+See DESIGN §2 (the model), §3f (smooth gusts) and §4 (the paper's scenarios).
 
 A disturbance *family* is a frozen, hashable dataclass of static configuration (Python floats and
 tuples), so that it can be a static argument of `jit`.  Its randomness lives in a *draw*: a small
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Any, NamedTuple
 
 import jax
@@ -106,16 +109,16 @@ def _float(name: str, value: Any, lo: float | None = None, strict: bool = False)
 def _interval(name: str, value: Any, lo: float, strict: bool = False) -> tuple[float, float]:
     a, b = _floats(name, value, 2)
     if a > b or (a <= lo if strict else a < lo):
+        bound = "" if lo == -math.inf else f" and low {'>' if strict else '>='} {lo}"
         raise JaxquadError(
-            f"{name} must be an interval (low, high) with {'>' if strict else '>='} {lo} "
-            f"<= ... and low <= high, got {value!r}")
+            f"{name} must be an interval (low, high) with low <= high{bound}, got {value!r}")
     return a, b
 
 
 def _count(name: str, value: Any, lo: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < lo:
         raise JaxquadError(f"{name} must be an integer >= {lo}, got {value!r}")
-    return value
+    return int(value)
 
 
 def _set(obj: Any, **fields: Any) -> None:
@@ -123,6 +126,16 @@ def _set(obj: Any, **fields: Any) -> None:
     # configurations hash equally and jit does not retrace.
     for k, v in fields.items():
         object.__setattr__(obj, k, v)
+
+
+def _uniform(key: Array, shape: tuple[int, ...], lo: float = 0.0, hi: float = 1.0) -> Array:
+    """Uniform numbers in [lo, hi) of the given shape from ONE flat PRNG call.
+
+    One call per sample: each is a separate threefry computation; and a flat shape, because
+    the (default) partitionable threefry compiles several times slower for n-d shapes.
+    """
+    u = jax.random.uniform(key, (math.prod(shape),), minval=lo, maxval=hi)
+    return u.reshape(shape)
 
 
 def _sines(freq: Array, phase: Array, t: Array) -> Array:
@@ -176,16 +189,20 @@ class Disturbance:
 
 @dataclasses.dataclass(frozen=True)
 class NoWind(Disturbance):
-    """Still air: zero wind, force and torque.  The draw is the empty tuple."""
+    """Still air: zero wind, force and torque.
 
-    def nominal(self) -> tuple[()]:
-        """The (empty) draw."""
-        return ()
+    The draw is a dummy scalar 0 (unused): a draw with no leaves could not be vmapped over, and
+    callers batch rollouts by vmapping over draws alone.
+    """
 
-    def sample(self, key: Array) -> tuple[()]:
-        """The (empty) draw; the key is unused."""
+    def nominal(self) -> Array:
+        """The dummy draw, a scalar 0."""
+        return jnp.zeros(())
+
+    def sample(self, key: Array) -> Array:
+        """The dummy draw, a scalar 0; the key is unused."""
         del key
-        return ()
+        return jnp.zeros(())
 
 
 # --- 2. constant wind ---------------------------------------------------------------------------
@@ -221,10 +238,10 @@ class ConstantWind(Disturbance):
 
     def sample(self, key: Array) -> Array:
         """A (3,) wind velocity with random speed and heading variation, m/s, NED."""
-        k1, k2 = jax.random.split(key)
+        u = _uniform(key, (2,), -1.0, 1.0)
         v = self.nominal()
-        scale = 1.0 + self.speed_spread * jax.random.uniform(k1, (), minval=-1.0, maxval=1.0)
-        yaw = self.direction_spread * jax.random.uniform(k2, (), minval=-1.0, maxval=1.0)
+        scale = 1.0 + self.speed_spread * u[0]
+        yaw = self.direction_spread * u[1]
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         # Rotation about NED z: the vertical component is left as it is.
         return scale * jnp.stack([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
@@ -280,7 +297,7 @@ class PersistentWind(Disturbance):
         """Phases uniform in [0, 2 pi), independent per term and per axis."""
         if not self.random_phase:
             return self.nominal()
-        return PersistentDraw(jax.random.uniform(key, (3, 4), maxval=_TWO_PI))
+        return PersistentDraw(_uniform(key, (3, 4), 0.0, _TWO_PI))
 
     def wind(self, draw: PersistentDraw, t: Any, p: Array) -> Array:
         """(3,) wind velocity, m/s NED, at time t s (independent of p)."""
@@ -355,14 +372,16 @@ class GaussianGusts(Disturbance):
 
     def sample(self, key: Array) -> GustDraw:
         """Centres uniform in t_window, widths uniform in width, signs +-1."""
-        k_t, k_w, k_s = jax.random.split(key, 3)
-        shape = (self.n_gusts, 3 if self.independent_axes else 1)
-        t0 = jax.random.uniform(k_t, shape, minval=self.t_window[0], maxval=self.t_window[1])
-        sigma = jax.random.uniform(k_w, shape, minval=self.width[0], maxval=self.width[1])
         full = (self.n_gusts, 3)
-        t0, sigma = jnp.broadcast_to(t0, full), jnp.broadcast_to(sigma, full)
+        u = _uniform(key, (3,) + full)  # centre, width, sign uniforms
+        m = 3 if self.independent_axes else 1  # one event: axis 0's numbers for every axis
+        u_t = jnp.broadcast_to(u[0, :, :m], full)
+        u_w = jnp.broadcast_to(u[1, :, :m], full)
+        (t_lo, t_hi), (w_lo, w_hi) = self.t_window, self.width
+        t0 = t_lo + (t_hi - t_lo) * u_t
+        sigma = w_lo + (w_hi - w_lo) * u_w
         if self.random_sign:
-            sign = jnp.where(jax.random.bernoulli(k_s, 0.5, full), 1.0, -1.0).astype(t0.dtype)
+            sign = jnp.where(u[2] < 0.5, -1.0, 1.0).astype(t0.dtype)
         else:
             sign = jnp.ones(full, t0.dtype)
         return GustDraw(t0, sigma, sign)
@@ -473,7 +492,7 @@ class FanJet(Disturbance):
             raise JaxquadError(f"FanJet.gusting must be in [0, 1], got {self.gusting!r}")
         _set(self,
              position=pos,
-             direction=tuple(c / n for c in d),
+             direction=tuple(c / n + 0.0 for c in d),  # + 0.0: no -0.0 in the repr
              v_max=_float("FanJet.v_max", self.v_max, 0.0),
              calibration_distance=_float("FanJet.calibration_distance",
                                          self.calibration_distance, 0.0),
@@ -503,12 +522,12 @@ class FanJet(Disturbance):
 
     def sample(self, key: Array) -> FanDraw:
         """Frequencies uniform in the band, phases uniform in [0, 2 pi)."""
-        k_f, k_p, k_g = jax.random.split(key, 3)
-        shape = (3, self.n_modes)
+        k = 3 * self.n_modes
+        u = _uniform(key, (2 * k + 1,))
         lo, hi = self.turbulence_freq
-        freq = _TWO_PI * jax.random.uniform(k_f, shape, minval=lo, maxval=hi)
-        phase = jax.random.uniform(k_p, shape, maxval=_TWO_PI)
-        return FanDraw(freq, phase, jax.random.uniform(k_g, (), maxval=_TWO_PI))
+        freq = _TWO_PI * (lo + (hi - lo) * u[:k].reshape(3, self.n_modes))
+        phase = _TWO_PI * u[k:2 * k].reshape(3, self.n_modes)
+        return FanDraw(freq, phase, _TWO_PI * u[2 * k])
 
     def mean_speed(self, p: Array) -> Array:
         """Mean (envelope on, no turbulence) jet speed at position p (3,) m NED -> scalar m/s."""
@@ -563,12 +582,13 @@ def _inv_cdf_long(q: Array) -> Array:
     return jnp.tan(0.5 * math.pi * q)
 
 
-def _inv_cdf_trans(q: Array, iters: int = 12) -> Array:
+def _inv_cdf_trans(q: Array, iters: int = 6) -> Array:
     """x = L Omega with F(x) = q for the transverse Dryden PSD (v, w).
 
     With x = tan(phi/2), F = (phi - sin(phi)/2) / pi, strictly increasing on [0, pi) with slope
     (1 - cos(phi)/2)/pi in [1/(2 pi), 3/(2 pi)]: a fixed number of Newton steps, clipped to the
-    interval, converges (used only in `sample`, never in the loop).
+    interval, converges quadratically: from phi = pi q, 4 steps reach float64 rounding for every
+    q in [0, 0.9999] (used only in `sample`, never in the loop).
     """
     target = math.pi * q
     phi = target
@@ -685,10 +705,8 @@ class Dryden(Disturbance):
 
     def sample(self, key: Array) -> DrydenDraw:
         """Frequencies drawn from the PSDs (one per stratum), phases uniform in [0, 2 pi)."""
-        k_o, k_p = jax.random.split(key)
-        shape = (3, self.n_modes)
-        return DrydenDraw(self._omegas(jax.random.uniform(k_o, shape)),
-                          jax.random.uniform(k_p, shape, maxval=_TWO_PI))
+        u = _uniform(key, (2, 3, self.n_modes))
+        return DrydenDraw(self._omegas(u[0]), _TWO_PI * u[1])
 
     def wind(self, draw: DrydenDraw, t: Any, p: Array) -> Array:
         """(3,) wind velocity, m/s NED, at time t s and position p (3,) m NED."""

@@ -1,0 +1,195 @@
+"""The `jaxquad` command line: scenarios, simulate, compare, tune, bench.
+
+A user's mistake (unknown scenario, bad gains file, ...) prints one line `jaxquad: error: ...`
+and exits with status 2; outputs are written atomically (temporary file, then rename).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .errors import JaxquadError
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse prints usage first otherwise)
+        raise JaxquadError(message)
+
+
+def enable_compilation_cache() -> None:
+    """Turn on JAX's persistent compilation cache (a second run with the same shapes skips
+    compilation).  Location: $JAXQUAD_CACHE or ~/.cache/jaxquad/xla."""
+    import jax
+
+    path = os.environ.get("JAXQUAD_CACHE", str(Path.home() / ".cache" / "jaxquad" / "xla"))
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    except Exception:  # a read-only home must not stop a simulation
+        pass
+
+
+def _read_gains(path: str | None) -> dict | None:
+    if path is None:
+        return None
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise JaxquadError(f"gains file not found: {path}")
+    except (OSError, json.JSONDecodeError) as e:
+        raise JaxquadError(f"cannot read gains file {path}: {e}")
+    if not isinstance(data, dict):
+        raise JaxquadError(f"gains file {path} must hold a JSON object")
+    return data
+
+
+def _positive(name: str, value: float | None) -> None:
+    if value is not None and not (np.isfinite(value) and value > 0):
+        raise JaxquadError(f"--{name} must be a positive number (got {value})")
+
+
+def cmd_scenarios(args) -> int:
+    from . import scenarios as scn
+
+    width = max(len(n) for n in scn.SCENARIOS)
+    for name, sc in scn.SCENARIOS.items():
+        print(f"{name:<{width}}  {sc.duration:5.1f} s  {sc.description}  [{sc.paper}]")
+    print(f"\nwinds (--wind): {', '.join(scn.WINDS)}")
+    return 0
+
+
+def metrics_dict(m) -> dict[str, Any]:
+    """A Metrics tuple as the JSON object `jaxquad simulate` writes."""
+    return {
+        "rmse_m": float(m.rmse_m),
+        "max_abs_error_m": [float(x) for x in np.asarray(m.max_abs_error_m)],
+        "attitude_error_mean": float(m.attitude_error_mean),
+        "effort_N2": float(m.effort),
+        "chattering_index": float(m.chattering_index),
+        "saturation_fraction": float(m.saturation_fraction),
+        "heading_error_max_deg": float(m.heading_error_max_deg),
+        "failed": bool(m.failed),
+    }
+
+
+def cmd_simulate(args) -> int:
+    import jax
+
+    from . import controllers as ctl
+    from . import scenarios as scn
+    from . import _io
+    from .rollout import simulate
+
+    _positive("duration", args.duration)
+    sc = scn.get(args.scenario, wind=args.wind, duration=args.duration)
+    con = ctl.make(args.controller)
+    gains = ctl.gains_from_dict(con, _read_gains(args.gains)) if args.gains else None
+    key = None if args.seed is None else jax.random.key(args.seed)
+    res = simulate(sc, con, gains, key=key, integrator=args.integrator)
+    m = metrics_dict(res.metrics)
+    m.update(scenario=sc.name, controller=args.controller,
+             wind=args.wind or type(sc.disturbance).__name__, duration_s=sc.duration,
+             transient_s=sc.transient, seed=args.seed, integrator=args.integrator)
+    out = Path(args.out)
+    log = jax.tree_util.tree_map(np.asarray, res.log)
+    arrays = {k: v for k, v in log._asdict().items() if k != "ref"}
+    arrays.update({f"ref_{k}": v for k, v in log.ref._asdict().items()})
+    from .plots import flight_figure
+
+    fig = flight_figure(log, f"{sc.name} - {args.controller} - RMSE {m['rmse_m'] * 100:.2f} cm")
+    _io.write_npz(out / "log.npz", **arrays)
+    _io.save_figure(fig, out / "flight.png")
+    _io.write_json(out / "metrics.json", m)
+    print(f"{sc.name} ({args.controller}): RMSE {m['rmse_m'] * 100:.2f} cm, max error "
+          f"{[round(x * 100, 2) for x in m['max_abs_error_m']]} cm, saturated "
+          f"{m['saturation_fraction'] * 100:.2f} %, failed {m['failed']} -> {out}")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from . import _io
+    from .compare import comparison_table, run_comparison
+
+    _positive("duration", args.duration)
+    rows = run_comparison(duration=args.duration, integrator=args.integrator)
+    table = comparison_table(rows)
+    print(table)
+    if args.out:
+        out = Path(args.out)
+        _io.write_json(out / "comparison.json", rows)
+        _io.write_text(out / "comparison.md", table + "\n")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="jaxquad", description="Differentiable quadrotor navigation on SE(3): "
+                "simulate, compare and tune the paper's super-twisting controllers.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    s = sub.add_parser("scenarios", help="list the scenario presets")
+    s.set_defaults(func=cmd_scenarios)
+
+    s = sub.add_parser("simulate", help="simulate one flight; write metrics.json, log.npz, "
+                       "flight.png")
+    s.add_argument("scenario")
+    s.add_argument("--controller", default="st", choices=["st", "pd", "smc", "lee"])
+    s.add_argument("--wind", default=None,
+                   choices=["none", "persistent", "gust", "fan", "dryden", "constant"])
+    s.add_argument("--gains", default=None, help="JSON object of gain values (or gains.json "
+                   "from `jaxquad tune`)")
+    s.add_argument("--duration", type=float, default=None, help="seconds")
+    s.add_argument("--seed", type=int, default=None, help="random disturbance draw (default: "
+                   "the paper's nominal draw)")
+    s.add_argument("--integrator", default="rk4", choices=["rk4", "euler"])
+    s.add_argument("--out", required=True, help="output folder")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("compare", help="the paper's controller comparison (Figs. 6-8): ST, PD, "
+                       "SMC, Lee under no disturbance, gusts, persistent wind")
+    s.add_argument("--duration", type=float, default=None)
+    s.add_argument("--integrator", default="rk4", choices=["rk4", "euler"])
+    s.add_argument("--out", default=None)
+    s.set_defaults(func=cmd_compare)
+
+    try:
+        from tuning.cli import add_tune_parser
+    except ImportError:  # tuning not installed (it ships in the same distribution)
+        add_tune_parser = None
+    if add_tune_parser is not None:
+        add_tune_parser(sub)
+    try:
+        from .bench import add_bench_parser
+    except ImportError:
+        add_bench_parser = None
+    if add_bench_parser is not None:
+        add_bench_parser(sub)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        enable_compilation_cache()
+        return int(args.func(args) or 0)
+    except JaxquadError as e:
+        print(f"jaxquad: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("jaxquad: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

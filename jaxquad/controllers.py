@@ -1,0 +1,535 @@
+"""Controllers behind one interface: super-twisting (the paper's), PD, first-order SMC and Lee.
+
+A controller is a pair of pure functions, in the spirit of optax's `GradientTransformation`:
+
+    cstate = controller.init(gains, params, state, ref)
+    cstate, out = controller.update(gains, params, cstate, state, ref, dt)
+
+`gains` is a pytree (its leaves reach `jax.grad`), `params` the `VehicleParams`, `state` the
+measured vehicle `State`, `ref` the `trajectories.Reference` at the current time, `dt` the control
+period (s).  `out` is a `ControlOutput` holding the total thrust and body torque (mixing and rotor
+saturation happen downstream, in the rollout) and everything worth logging.  Structural options
+(surface, desired-rate method, heading) are fixed when the controller is built.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from . import so3
+from ._pytree import concrete_array, pytree_dataclass
+from .errors import JaxquadError
+from .guidance import guidance_frame, heading_vector, limits, saturate_un
+from .params import VehicleParams
+from .trajectories import Reference
+
+__all__ = [
+    "ControlOutput", "Controller", "STGains", "PDGains", "SMCGains", "LeeGains",
+    "super_twisting", "pd", "smc", "lee", "make", "CONTROLLERS", "gains_from_dict",
+    "sliding_variable", "st_term", "attitude_errors",
+]
+
+
+class ControlOutput(NamedTuple):
+    """What a controller computes at one control step (all for one vehicle).
+
+    Attributes:
+      thrust: () total thrust command T, N.
+      torque: (3,) body torque command, N m.
+      u_n: (3,) virtual position control after saturation, NED, m/s^2.
+      u_a: (3,) virtual attitude control (commanded body angular acceleration), rad/s^2.
+      s_n: (3,) position sliding variable (or tracking error combination), m/s.
+      s_a: (3,) attitude sliding variable, rad/s.
+      R_d: (3, 3) desired attitude (guidance frame).
+      Omega_d: (3,) desired body rate, rad/s.
+      un_saturated: () bool, u_n was limited (tilt / thrust).
+    """
+
+    thrust: Array
+    torque: Array
+    u_n: Array
+    u_a: Array
+    s_n: Array
+    s_a: Array
+    R_d: Array
+    Omega_d: Array
+    un_saturated: Array
+
+
+class Controller(NamedTuple):
+    """A controller: `init`, `update`, its default gains and a name (see the module docstring)."""
+
+    init: Callable[..., Any]
+    update: Callable[..., tuple[Any, ControlOutput]]
+    default_gains: Callable[[], Any]
+    name: str
+
+
+# --- gains -------------------------------------------------------------------------------------
+
+
+def _check_gains(obj: Any, positive: tuple[str, ...], nonneg: tuple[str, ...] = ()) -> None:
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if v is None:
+            continue
+        a = concrete_array(v)
+        if a is None:
+            continue
+        if not np.all(np.isfinite(a)):
+            raise JaxquadError(f"gain {f.name} must be finite (got {a.tolist()})")
+        if a.ndim > 1 or (a.ndim == 1 and a.shape[0] not in (1, 3)):
+            raise JaxquadError(f"gain {f.name} must be a scalar or 3 per-axis values "
+                               f"(got shape {a.shape})")
+        if f.name in positive and not np.all(a > 0):
+            raise JaxquadError(f"gain {f.name} must be > 0 (got {a.tolist()})")
+        if f.name in nonneg and not np.all(a >= 0):
+            raise JaxquadError(f"gain {f.name} must be >= 0 (got {a.tolist()})")
+
+
+@pytree_dataclass
+class STGains:
+    """Super-twisting gains (scalars or (3,) per-axis arrays; all pytree leaves).
+
+    Attributes:
+      k_n: position surface slope, 1/s (s_n = e_v + k_n e_p, eq. 18).
+      H_n: bound on the rate of the lumped position disturbance, m/s^3 (eq. 21).
+      k_a: attitude surface slope, 1/s (s_a = e_Omega + k_a e_R, DESIGN §3b).
+      H_a: bound for the attitude loop, rad/s^3.
+      sharp_n, sharp_a: tanh sharpness k in sign(s) ~ tanh(k s) (Remark 4), per unit of s.
+      c_n, b_n, c_a, b_a: ST coefficients; None -> the paper's rule c = 1.5 sqrt(H), b = 1.1 H.
+    """
+
+    k_n: Any = 2.5
+    H_n: Any = 4.0
+    k_a: Any = 8.0
+    H_a: Any = 30.0
+    sharp_n: Any = 20.0
+    sharp_a: Any = 20.0
+    c_n: Any = None
+    b_n: Any = None
+    c_a: Any = None
+    b_a: Any = None
+
+    def __post_init__(self) -> None:
+        _check_gains(self, ("k_n", "H_n", "k_a", "H_a", "sharp_n", "sharp_a"),
+                     ("c_n", "b_n", "c_a", "b_a"))
+
+    def coefficients(self) -> tuple[Array, Array, Array, Array]:
+        """(c_n, b_n, c_a, b_a), by the paper's rule where not set (Levant's tuning)."""
+        c_n = 1.5 * jnp.sqrt(self.H_n) if self.c_n is None else self.c_n
+        b_n = 1.1 * self.H_n if self.b_n is None else self.b_n
+        c_a = 1.5 * jnp.sqrt(self.H_a) if self.c_a is None else self.c_a
+        b_a = 1.1 * self.H_a if self.b_a is None else self.b_a
+        return c_n, b_n, c_a, b_a
+
+
+@pytree_dataclass
+class PDGains:
+    """PD gains: position u_n = a_d - kp_n e_p - kd_n e_v; attitude on ZYX Euler angles.
+
+    Attributes: kp_n (1/s^2), kd_n (1/s), kp_a (1/s^2), kd_a (1/s); scalars or per-axis.
+    The defaults are the Ziegler-Nichols result recorded by `jaxquad.ziegler_nichols`.
+    """
+
+    kp_n: Any = 2.0
+    kd_n: Any = 2.5
+    kp_a: Any = 120.0
+    kd_a: Any = 20.0
+
+    def __post_init__(self) -> None:
+        _check_gains(self, ("kp_n", "kd_n", "kp_a", "kd_a"))
+
+
+@pytree_dataclass
+class SMCGains:
+    """Conventional first-order sliding mode: u = equivalent - K sat(s / phi).
+
+    Attributes: k_n, k_a surface slopes (1/s); K_n (m/s^2), K_a (rad/s^2) switching gains;
+    phi_n (m/s), phi_a (rad/s) boundary-layer widths.
+    """
+
+    k_n: Any = 1.5
+    K_n: Any = 1.5
+    phi_n: Any = 0.03
+    k_a: Any = 8.0
+    K_a: Any = 30.0
+    phi_a: Any = 0.15
+
+    def __post_init__(self) -> None:
+        _check_gains(self, ("k_n", "K_n", "phi_n", "k_a", "K_a", "phi_a"))
+
+
+@pytree_dataclass
+class LeeGains:
+    """Lee, Leok & McClamroch (CDC 2010) geometric SE(3) gains, normalised by m and J.
+
+    u_n = a_d - k_x e_x - k_v e_v;  J^-1 M = -k_R e_R - k_Omega e_Omega + feed-forward.
+    """
+
+    k_x: Any = 4.0
+    k_v: Any = 3.0
+    k_R: Any = 120.0
+    k_Omega: Any = 18.0
+
+    def __post_init__(self) -> None:
+        _check_gains(self, ("k_x", "k_v", "k_R", "k_Omega"))
+
+
+# --- building blocks ---------------------------------------------------------------------------
+
+
+def _sqrt_abs(s: Array) -> Array:
+    a = jnp.abs(s)
+    # double where: d sqrt(|s|)/ds is infinite at s = 0
+    return jnp.where(a > 0, jnp.sqrt(jnp.where(a > 0, a, 1.0)), 0.0)
+
+
+def st_term(s: Array, w: Array, c: Array, sharp: Array) -> Array:
+    """Super-twisting action v_ST = -c |s|^(1/2) tanh(k s) + w (eq. 22 with Remark 4's tanh).
+
+    |s|^(1/2) tanh(k s) ~ k |s|^(3/2) near 0, so the term is C^1 and its gradient finite.
+    """
+    return -c * _sqrt_abs(s) * jnp.tanh(sharp * s) + w
+
+
+def sliding_variable(e_rate: Array, e: Array, k: Array) -> Array:
+    """s = e_rate + k e (eq. 18 for position; DESIGN §3b for attitude)."""
+    return e_rate + k * e
+
+
+def attitude_errors(R: Array, R_d: Array, Omega: Array, Omega_d: Array
+                    ) -> tuple[Array, Array, Array]:
+    """Lee's body-frame errors (DESIGN §3b): e_R, e_Omega and Q = R^T R_d.
+
+    e_R = (R_d^T R - R^T R_d)^vee / 2,  e_Omega = Omega - R^T R_d Omega_d.
+    """
+    Q = so3.matTmul(R, R_d)
+    e_R = -so3.skew_vee(Q)  # (Q^T - Q)^vee / 2 = -(Q - Q^T)^vee / 2
+    e_W = Omega - so3.matvec(Q, Omega_d)
+    return e_R, e_W, Q
+
+
+def _geometric_feedforward(Q: Array, Omega: Array, Omega_d: Array, dOmega_d: Array) -> Array:
+    """-hat(Omega) R^T R_d Omega_d + R^T R_d dOmega_d (DESIGN §3b): keeps e_Omega' exact."""
+    QW = so3.matvec(Q, Omega_d)
+    return -so3.cross(Omega, QW) + so3.matvec(Q, dOmega_d)
+
+
+def _torque(params: VehicleParams, Omega: Array, u_a: Array) -> Array:
+    """tau = Omega x J Omega + J u_a (cancels the gyroscopic term of eq. 4)."""
+    J = params.inertia
+    return so3.cross(Omega, so3.matvec(J, Omega)) + so3.matvec(J, u_a)
+
+
+def _thrust(params: VehicleParams, u_n: Array, R: Array) -> Array:
+    """T = m (g e3 - u_n) . R e3 (DESIGN §3d: projection on the current body axis)."""
+    F = -u_n + jnp.stack([jnp.zeros_like(u_n[0]), jnp.zeros_like(u_n[0]),
+                          jnp.broadcast_to(params.gravity, u_n[0].shape)])
+    Re3 = jnp.stack([R[0, 2], R[1, 2], R[2, 2]])
+    return params.mass * jnp.maximum(so3.dot(F, Re3), 0.0)
+
+
+def _rates_fd(R_d: Array, R_d_prev: Array, dt) -> Array:
+    """Omega_d ~ (R_d_prev^T R_d)^vee / dt: the paper's numerical derivative of R_d (§4)."""
+    return so3.skew_vee(so3.matTmul(R_d_prev, R_d)) / dt
+
+
+class _STState(NamedTuple):
+    w_n: Array
+    w_a: Array
+    R_d: Array
+    Omega_d: Array
+
+
+class _CascadeState(NamedTuple):
+    R_d: Array
+    Omega_d: Array
+
+
+def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, state,
+             ref: Reference, R_d_prev: Array, Omega_d_prev: Array, dt, extra=None,
+             extra_rate=None):
+    """Desired attitude and rates for a position law `un_fn(p, v, ref, extra) -> u_n`.
+
+    Returns (R_d, Omega_d, dOmega_d, u_n saturated, saturated flag).
+
+    rates = "jvp" (default): Omega_d = (R_d^T dR_d/dt)^vee exactly, by a forward-mode derivative
+    of the guidance map along the motion (dp = v; dv = the acceleration the current thrust
+    axis produces, g e3 - ((g e3 - u_n) . R e3) R e3, not u_n itself: a level vehicle does not
+    yet accelerate sideways, and assuming it does flips the sign of Omega_d in transients; the
+    reference's own derivatives; d extra = extra_rate); dOmega_d by a backward
+    difference of that exact Omega_d.  rates = "fd": the paper's finite difference of R_d
+    (experiments, §4) with dOmega_d = 0, the ST absorbing the rest (DESIGN §3e).
+    """
+    g = params.gravity
+    lim = limits(params)
+
+    def frame(p, v, rp, rv, ra, ex):
+        r = ref._replace(p=rp, v=rv, a=ra)
+        u_n, sat = saturate_un(un_fn(p, v, r, ex), g, lim)
+        R_d = guidance_frame(u_n, g, heading_vector(rv, ref.yaw, heading))
+        return R_d, (u_n, sat)
+
+    primals = (state.p, state.v, ref.p, ref.v, ref.a, extra)
+    if rates == "jvp":
+        _, (u_n0, _) = frame(*primals)
+        e3 = jnp.stack([jnp.zeros_like(g), jnp.zeros_like(g), jnp.ones_like(g)])
+        Re3 = jnp.stack([state.R[0, 2], state.R[1, 2], state.R[2, 2]])
+        a_est = g * e3 - so3.dot(g * e3 - u_n0, Re3) * Re3
+        tangents = (state.v, jax.lax.stop_gradient(a_est), ref.v, ref.a, ref.j, extra_rate)
+        R_d, dR_d, (u_n, sat) = jax.jvp(frame, primals, tangents, has_aux=True)
+        Omega_d = so3.skew_vee(so3.matTmul(R_d, dR_d))
+        dOmega_d = (Omega_d - Omega_d_prev) / dt
+    elif rates == "fd":
+        R_d, (u_n, sat) = frame(*primals)
+        Omega_d = _rates_fd(R_d, R_d_prev, dt)
+        dOmega_d = jnp.zeros_like(Omega_d)
+    else:
+        raise ValueError(f"unknown desired-rate method {rates!r}; use 'jvp' or 'fd'")
+    return R_d, Omega_d, dOmega_d, u_n, sat
+
+
+def _initial_frame(un_fn, params, heading, state, ref, extra):
+    """R_d at the first step (so the first finite difference does not see a jump)."""
+    g = params.gravity
+    u_n, _ = saturate_un(un_fn(state.p, state.v, ref, extra), g, limits(params))
+    return guidance_frame(u_n, g, heading_vector(ref.v, ref.yaw, heading))
+
+
+# --- super-twisting ----------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=None)
+def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str = "tangent",
+                   anti_windup: bool = True) -> Controller:
+    """The paper's cascade of super-twisting controllers (§3.1-3.2), as corrected in DESIGN §3.
+
+    Position (eqs. 17-23, DESIGN §3d): e_p = p - p_d, e_v = v - v_d, s_n = e_v + k_n e_p,
+    u_n = a_d - k_n e_v + v_ST(s_n) (equivalent control plus ST, so ds_n/dt = v_ST + D/m),
+    dw_n/dt = -b_n tanh(k s_n); u_n saturated (Theorem 1 guard); R_d from the guidance frame.
+
+    Attitude, surface="corrected" (DESIGN §3b, Lee's body-frame errors):
+    s_a = e_Omega + k_a e_R, tau = Omega x J Omega + J [ff - k_a C e_Omega + v_ST(s_a)],
+    C = (tr(R^T R_d) I - R^T R_d) / 2, ff = -hat(Omega) R^T R_d Omega_d + R^T R_d dOmega_d.
+
+    surface="paper": the printed eqs. 27-29 taken literally (errata a, b): e_R = Skew(R R_d^T)^vee
+    (an inertial vector), e_Omega = -(Omega - Omega_d), u_a = c|s|^(1/2) sgn(s) + w, tau = J u_a.
+    On s_a = 0 this gives Omega - Omega_d = k_a e_R, which grows the error: kept so users can
+    see it fail.
+
+    Args:
+      surface: "corrected" (default) or "paper".
+      rates: "fd" (default) -- the paper's finite difference of R_d with dOmega_d = 0 -- or
+        "jvp" (Omega_d exact by forward-mode differentiation of the guidance map).  "fd" is the
+        default because it measured better in every preset (circle with the persistent wind:
+        RMSE 2.6 vs 5.3 mm, chattering 0.07 vs 0.33 N/s): the exact derivative also carries
+        the fast ST switching term into Omega_d, and its backward-differenced dOmega_d adds
+        noise, while the one-step lag of "fd" is absorbed by the ST.
+      heading: "tangent" (default; yaw along the path) or "fixed" (the reference's yaw).
+      anti_windup: freeze the position integrator w_n while u_n is saturated.
+    """
+    if surface not in ("corrected", "paper"):
+        raise ValueError(f"unknown attitude surface {surface!r}; use 'corrected' or 'paper'")
+
+    def un_law(gains: STGains):
+        c_n = gains.coefficients()[0]
+
+        def un_fn(p, v, ref, w_n):
+            e_p, e_v = p - ref.p, v - ref.v
+            s_n = sliding_variable(e_v, e_p, gains.k_n)
+            return ref.a - gains.k_n * e_v + st_term(s_n, w_n, c_n, gains.sharp_n)
+
+        return un_fn
+
+    def init(gains, params, state, ref):
+        z = jnp.zeros_like(state.p)
+        R_d = _initial_frame(un_law(gains), params, heading, state, ref, z)
+        return _STState(w_n=z, w_a=z, R_d=R_d, Omega_d=z)
+
+    def update(gains, params, cs: _STState, state, ref, dt):
+        c_n, b_n, c_a, b_a = gains.coefficients()
+        s_n = sliding_variable(state.v - ref.v, state.p - ref.p, gains.k_n)
+        dw_n = -b_n * jnp.tanh(gains.sharp_n * s_n)
+        R_d, Omega_d, dOmega_d, u_n, sat = _desired(
+            un_law(gains), params, heading, rates, state, ref, cs.R_d, cs.Omega_d, dt,
+            extra=cs.w_n, extra_rate=dw_n)
+        if anti_windup:
+            dw_n = jnp.where(sat, 0.0, dw_n)
+        w_n = cs.w_n + dt * dw_n
+        R, W = state.R, state.Omega
+        if surface == "corrected":
+            e_R, e_W, Q = attitude_errors(R, R_d, W, Omega_d)
+            s_a = sliding_variable(e_W, e_R, gains.k_a)
+            C_eW = 0.5 * (so3.trace(Q) * e_W - so3.matvec(Q, e_W))
+            u_a = (_geometric_feedforward(Q, W, Omega_d, dOmega_d) - gains.k_a * C_eW
+                   + st_term(s_a, cs.w_a, c_a, gains.sharp_a))
+            w_a = cs.w_a - dt * b_a * jnp.tanh(gains.sharp_a * s_a)
+            torque = _torque(params, W, u_a)
+        else:  # the printed equations 27-29 and 11, literally
+            e_R = so3.skew_vee(so3.matmulT(R, R_d))
+            s_a = sliding_variable(-(W - Omega_d), e_R, gains.k_a)
+            u_a = -st_term(s_a, -cs.w_a, c_a, gains.sharp_a)  # = c|s|^.5 sgn(s) + w
+            w_a = cs.w_a + dt * b_a * jnp.tanh(gains.sharp_a * s_a)
+            torque = so3.matvec(params.inertia, u_a)
+        out = ControlOutput(thrust=_thrust(params, u_n, R), torque=torque, u_n=u_n, u_a=u_a,
+                            s_n=s_n, s_a=s_a, R_d=R_d, Omega_d=Omega_d, un_saturated=sat)
+        return _STState(w_n=w_n, w_a=w_a, R_d=R_d, Omega_d=Omega_d), out
+
+    return Controller(init, update, STGains, f"st-{surface}")
+
+
+# --- baselines ----------------------------------------------------------------------------------
+
+
+def _wrap(a: Array) -> Array:
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+
+
+@functools.lru_cache(maxsize=None)
+def pd(rates: str = "fd", heading: str = "tangent") -> Controller:
+    """PD baseline (paper §3.4; gains by Ziegler-Nichols, see `jaxquad.ziegler_nichols`).
+
+    Position: u_n = a_d - kp_n e_p - kd_n e_v, then the same guidance frame.  Attitude: a classic
+    PD on the ZYX Euler-angle errors (roll, pitch, yaw) and the body rates,
+    tau = Omega x J Omega + J (kp_a e_eta - kd_a (Omega - Omega_d)).
+    """
+
+    def un_fn_of(gains):
+        def un_fn(p, v, ref, _):
+            return ref.a - gains.kp_n * (p - ref.p) - gains.kd_n * (v - ref.v)
+        return un_fn
+
+    def init(gains, params, state, ref):
+        z = jnp.zeros_like(state.p)
+        return _CascadeState(_initial_frame(un_fn_of(gains), params, heading, state, ref, None), z)
+
+    def update(gains, params, cs, state, ref, dt):
+        R_d, Omega_d, _, u_n, sat = _desired(un_fn_of(gains), params, heading, rates, state, ref,
+                                             cs.R_d, cs.Omega_d, dt)
+        eta_d, eta = so3.euler_zyx(R_d), so3.euler_zyx(state.R)
+        e = _wrap(eta_d - eta)  # (yaw, pitch, roll) errors
+        e_body = jnp.stack([e[2], e[1], e[0]])
+        e_W = state.Omega - Omega_d
+        u_a = gains.kp_a * e_body - gains.kd_a * e_W
+        s_n = (state.v - ref.v) + gains.kp_n / gains.kd_n * (state.p - ref.p)
+        out = ControlOutput(_thrust(params, u_n, state.R), _torque(params, state.Omega, u_a),
+                            u_n, u_a, s_n, -(gains.kp_a / gains.kd_a) * e_body + e_W, R_d,
+                            Omega_d, sat)
+        return _CascadeState(R_d, Omega_d), out
+
+    return Controller(init, update, PDGains, "pd")
+
+
+def _sat(x: Array) -> Array:
+    return jnp.clip(x, -1.0, 1.0)
+
+
+@functools.lru_cache(maxsize=None)
+def smc(rates: str = "fd", heading: str = "tangent") -> Controller:
+    """Conventional first-order sliding-mode control (paper §3.4), sign with a boundary layer.
+
+    The same surfaces and equivalent controls as the ST (DESIGN §3b, d), with the ST action
+    replaced by -K sat(s / phi): discontinuous-like switching, hence chattering when phi is thin.
+    """
+
+    def un_fn_of(gains):
+        def un_fn(p, v, ref, _):
+            e_p, e_v = p - ref.p, v - ref.v
+            s_n = sliding_variable(e_v, e_p, gains.k_n)
+            return ref.a - gains.k_n * e_v - gains.K_n * _sat(s_n / gains.phi_n)
+        return un_fn
+
+    def init(gains, params, state, ref):
+        z = jnp.zeros_like(state.p)
+        return _CascadeState(_initial_frame(un_fn_of(gains), params, heading, state, ref, None), z)
+
+    def update(gains, params, cs, state, ref, dt):
+        R_d, Omega_d, dOmega_d, u_n, sat = _desired(un_fn_of(gains), params, heading, rates,
+                                                    state, ref, cs.R_d, cs.Omega_d, dt)
+        s_n = sliding_variable(state.v - ref.v, state.p - ref.p, gains.k_n)
+        e_R, e_W, Q = attitude_errors(state.R, R_d, state.Omega, Omega_d)
+        s_a = sliding_variable(e_W, e_R, gains.k_a)
+        C_eW = 0.5 * (so3.trace(Q) * e_W - so3.matvec(Q, e_W))
+        u_a = (_geometric_feedforward(Q, state.Omega, Omega_d, dOmega_d) - gains.k_a * C_eW
+               - gains.K_a * _sat(s_a / gains.phi_a))
+        out = ControlOutput(_thrust(params, u_n, state.R), _torque(params, state.Omega, u_a),
+                            u_n, u_a, s_n, s_a, R_d, Omega_d, sat)
+        return _CascadeState(R_d, Omega_d), out
+
+    return Controller(init, update, SMCGains, "smc")
+
+
+@functools.lru_cache(maxsize=None)
+def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
+    """Lee, Leok & McClamroch (CDC 2010) geometric tracking control on SE(3), gains per unit
+    mass / inertia: b3d from a PD position law, b1d from the heading (as DESIGN §3c),
+    M = Omega x J Omega + J (-k_R e_R - k_Omega e_Omega + ff)."""
+
+    def un_fn_of(gains):
+        def un_fn(p, v, ref, _):
+            return ref.a - gains.k_x * (p - ref.p) - gains.k_v * (v - ref.v)
+        return un_fn
+
+    def init(gains, params, state, ref):
+        z = jnp.zeros_like(state.p)
+        return _CascadeState(_initial_frame(un_fn_of(gains), params, heading, state, ref, None), z)
+
+    def update(gains, params, cs, state, ref, dt):
+        R_d, Omega_d, dOmega_d, u_n, sat = _desired(un_fn_of(gains), params, heading, rates,
+                                                    state, ref, cs.R_d, cs.Omega_d, dt)
+        e_R, e_W, Q = attitude_errors(state.R, R_d, state.Omega, Omega_d)
+        u_a = (-gains.k_R * e_R - gains.k_Omega * e_W
+               + _geometric_feedforward(Q, state.Omega, Omega_d, dOmega_d))
+        s_n = (state.v - ref.v) + gains.k_x / gains.k_v * (state.p - ref.p)
+        out = ControlOutput(_thrust(params, u_n, state.R), _torque(params, state.Omega, u_a),
+                            u_n, u_a, s_n, e_W + gains.k_R / gains.k_Omega * e_R, R_d, Omega_d,
+                            sat)
+        return _CascadeState(R_d, Omega_d), out
+
+    return Controller(init, update, LeeGains, "lee")
+
+
+CONTROLLERS: dict[str, Callable[..., Controller]] = {
+    "st": super_twisting, "pd": pd, "smc": smc, "lee": lee,
+}
+
+
+def make(name: str, **options: Any) -> Controller:
+    """A controller by name: st | pd | smc | lee (options go to its factory)."""
+    if name not in CONTROLLERS:
+        raise JaxquadError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    return CONTROLLERS[name](**options)
+
+
+def gains_from_dict(controller: Controller, values: dict[str, Any], base: Any = None) -> Any:
+    """Gains of `controller` from a {name: value} dict (unknown names are an error).
+
+    A dict holding a "tuned" object (as `jaxquad tune` writes) uses that object.
+    """
+    if isinstance(values, dict) and isinstance(values.get("tuned"), dict):
+        values = values["tuned"]
+    if not isinstance(values, dict):
+        raise JaxquadError("gains must be a JSON object of name: value")
+    cls = controller.default_gains
+    base = cls() if base is None else base
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise JaxquadError(f"unknown gain(s) for {controller.name}: {', '.join(unknown)} "
+                           f"(known: {', '.join(sorted(names))})")
+    conv = {}
+    for k, v in values.items():
+        try:
+            conv[k] = None if v is None else (float(v) if np.ndim(v) == 0
+                                              else np.asarray(v, dtype=float))
+        except (TypeError, ValueError):
+            raise JaxquadError(f"gain {k} must be a number or a list of 3 numbers (got {v!r})")
+    return dataclasses.replace(base, **conv)

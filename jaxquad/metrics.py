@@ -1,0 +1,150 @@
+"""Tracking metrics, accumulated step by step inside the rollout (so batched studies need no log).
+
+The same `accumulate` runs inside `lax.scan` for every control step; `summarize` turns the sums
+into the reported numbers.  A run that fails (tilt beyond 90 deg, position error beyond a bound,
+or a non-finite state) is flagged; its metrics stop accumulating at the failure, so a failed run is
+counted by the caller, never a NaN inside a mean.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jax import Array
+
+from . import so3
+
+__all__ = ["Accumulator", "Metrics", "init", "accumulate", "summarize", "attitude_error",
+           "FAILURE_ERROR_M"]
+
+FAILURE_ERROR_M = 5.0  # a position error beyond this (m) counts as a failed run
+
+
+class Accumulator(NamedTuple):
+    """Running sums over control steps after the transient (all scalars unless noted)."""
+
+    n: Array            # samples counted
+    sq_err: Array       # sum |p - p_d|^2, m^2
+    max_err: Array      # (3,) max |p - p_d| per axis, m
+    att_err: Array      # sum of 1/2 tr(I - R R_d^T)
+    effort: Array       # sum of sum_i f_i^2, N^2
+    tv: Array           # sum of sum_i |f_i(k) - f_i(k-1)|, N
+    sat: Array          # control steps with rotor or u_n saturation
+    sat_excess: Array   # sum of sum_i (f_cmd,i - f_sat,i)^2, N^2 (a smooth saturation penalty)
+    heading_err: Array  # max |yaw - path tangent yaw| where the path speed > 0.1 m/s, rad
+    prev_f: Array       # (4,) previous rotor command, N
+    failed: Array       # bool
+    fail_time: Array    # s (inf when not failed)
+
+
+class Metrics(NamedTuple):
+    """Per-run metrics (one vehicle; vmapped runs give a leading batch axis).
+
+    Attributes:
+      rmse_m: position RMSE after the transient, m.
+      mse_m2: its square (smooth at 0: what objectives use), m^2.
+      max_abs_error_m: (3,) maximum absolute error per axis after the transient, m (Fig. 28).
+      attitude_error_mean: mean of 1/2 tr(I - R R_d^T) after the transient.
+      effort: mean of sum_i f_i^2, N^2.
+      chattering_index: total variation of the commanded rotor forces per second, N/s.
+      saturation_fraction: fraction of control steps with rotor or tilt/thrust saturation.
+      saturation_excess: mean of sum_i (commanded - clipped f_i)^2, N^2.
+      heading_error_max_deg: largest yaw deviation from the path tangent, deg.
+      failed: bool.
+      fail_time: s, inf if the run did not fail.
+    """
+
+    rmse_m: Array
+    mse_m2: Array
+    max_abs_error_m: Array
+    attitude_error_mean: Array
+    effort: Array
+    chattering_index: Array
+    saturation_fraction: Array
+    saturation_excess: Array
+    heading_error_max_deg: Array
+    failed: Array
+    fail_time: Array
+
+
+def attitude_error(R: Array, R_d: Array) -> Array:
+    """The paper's distance on SO(3), eq. (25): 1/2 tr(I - R R_d^T), in [0, 2]."""
+    return 0.5 * (3.0 - so3.trace(so3.matmulT(R, R_d)))
+
+
+def init(f0: Array) -> Accumulator:
+    """An empty accumulator; f0 (4,) the rotor command before the first step."""
+    z = jnp.zeros((), f0.dtype)
+    return Accumulator(z, z, jnp.zeros(3, f0.dtype), z, z, z, z, z, z, f0,
+                       jnp.zeros((), bool), jnp.full((), jnp.inf, f0.dtype))
+
+
+def _wrap(a: Array) -> Array:
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+
+
+def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_sat,
+               saturated, finite) -> Accumulator:
+    """Add one control step.
+
+    Args:
+      acc: the running `Accumulator`.
+      t: time, s.  counting: bool, t is after the transient.
+      p, p_d, v_d: (3,) position, desired position and velocity, NED.
+      R, R_d: (3, 3) attitude and desired attitude.
+      f_cmd, f_sat: (4,) rotor command before and after clipping, N.
+      saturated: bool, any saturation this step.  finite: bool, the state is finite.
+    """
+    e = p - p_d
+    tilted = R[2, 2] < 0.0  # body down axis pointing up: tilt beyond 90 deg
+    err2 = so3.dot(e, e)
+    fail_now = (~finite) | tilted | (err2 > FAILURE_ERROR_M ** 2)
+    failed = acc.failed | fail_now
+    w = jnp.where(counting & ~failed, 1.0, 0.0).astype(acc.n.dtype)
+    # Double where: values from a failed (possibly non-finite) step never enter a sum.
+    safe = ~failed
+    e = jnp.where(safe, e, 0.0)
+    err2 = jnp.where(safe, err2, 0.0)
+    f_sat_s = jnp.where(safe, f_sat, acc.prev_f)
+    f_cmd_s = jnp.where(safe, f_cmd, acc.prev_f)
+    yaw = jnp.arctan2(R[1, 0], R[0, 0])
+    speed_xy = jnp.sqrt(v_d[0] ** 2 + v_d[1] ** 2 + 1e-12)
+    yaw_t = jnp.arctan2(v_d[1], v_d[0])
+    herr = jnp.where(safe & counting & (speed_xy > 0.1), jnp.abs(_wrap(yaw - yaw_t)), 0.0)
+    att = jnp.where(safe, attitude_error(R, R_d), 0.0)
+    return Accumulator(
+        n=acc.n + w,
+        sq_err=acc.sq_err + w * err2,
+        max_err=jnp.maximum(acc.max_err, w * jnp.abs(e)),
+        att_err=acc.att_err + w * att,
+        effort=acc.effort + w * jnp.sum(f_sat_s ** 2),
+        tv=acc.tv + w * jnp.sum(jnp.abs(f_sat_s - acc.prev_f)),
+        sat=acc.sat + w * saturated.astype(acc.n.dtype),
+        sat_excess=acc.sat_excess + w * jnp.sum((f_cmd_s - f_sat_s) ** 2),
+        heading_err=jnp.maximum(acc.heading_err, herr),
+        prev_f=f_sat_s,
+        failed=failed,
+        fail_time=jnp.where(fail_now & ~acc.failed, t, acc.fail_time),
+    )
+
+
+def summarize(acc: Accumulator, control_dt: float) -> Metrics:
+    """Metrics from an accumulator (control_dt in s, for per-second rates)."""
+    n = jnp.maximum(acc.n, 1.0)
+    mse = acc.sq_err / n
+    # double where: sqrt(0) has an infinite gradient (a perfect run)
+    rmse = jnp.where(mse > 0, jnp.sqrt(jnp.where(mse > 0, mse, 1.0)), 0.0)
+    return Metrics(
+        rmse_m=rmse,
+        mse_m2=mse,
+        max_abs_error_m=acc.max_err,
+        attitude_error_mean=acc.att_err / n,
+        effort=acc.effort / n,
+        chattering_index=acc.tv / (n * control_dt),
+        saturation_fraction=acc.sat / n,
+        saturation_excess=acc.sat_excess / n,
+        heading_error_max_deg=jnp.degrees(acc.heading_err),
+        failed=acc.failed,
+        fail_time=acc.fail_time,
+    )

@@ -1,0 +1,55 @@
+"""Figures (matplotlib, Agg): one consistent style, axes labelled with units."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg", force=False)
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+__all__ = ["style", "flight_figure"]
+
+STYLE = {
+    "figure.dpi": 100, "savefig.dpi": 110, "axes.grid": True, "grid.alpha": 0.3,
+    "axes.spines.top": False, "axes.spines.right": False, "font.size": 9,
+    "legend.fontsize": 8, "legend.frameon": False,
+}
+
+
+def style() -> None:
+    """Apply jaxquad's plot style."""
+    plt.rcParams.update(STYLE)
+
+
+def _altitude(z):
+    return -np.asarray(z)
+
+
+def flight_figure(log, title: str = ""):
+    """3D path (NED shown with altitude up) and per-axis tracking of one logged run."""
+    style()
+    t = np.asarray(log.t)
+    p, r = np.asarray(log.p), np.asarray(log.ref.p)
+    fig = plt.figure(figsize=(11, 6))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    ax.plot(r[:, 0], r[:, 1], _altitude(r[:, 2]), "k--", lw=1, label="reference")
+    ax.plot(p[:, 0], p[:, 1], _altitude(p[:, 2]), "C0", lw=1.2, label="vehicle")
+    ax.set_xlabel("x north (m)")
+    ax.set_ylabel("y east (m)")
+    ax.set_zlabel("altitude (m)")
+    ax.legend(loc="upper left")
+    labels = ["x north (m)", "y east (m)", "altitude (m)"]
+    for i in range(3):
+        a = fig.add_subplot(3, 2, 2 * i + 2)
+        sgn = -1.0 if i == 2 else 1.0
+        a.plot(t, sgn * r[:, i], "k--", lw=1, label="reference")
+        a.plot(t, sgn * p[:, i], "C0", lw=1.2, label="vehicle")
+        a.set_ylabel(labels[i])
+        if i == 0:
+            a.legend(loc="upper right")
+    a.set_xlabel("time (s)")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig

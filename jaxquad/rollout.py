@@ -1,0 +1,269 @@
+"""Closed-loop rollout: reference -> controller -> mixer/saturation -> disturbance -> integrator.
+
+One data path for everything (CLI, notebooks, Monte Carlo, tuner):
+
+    cfg = RolloutConfig(scenario, controller, ...)        # static structure, hashable
+    log, metrics = rollout(cfg, gains, params, draw)      # pure; jit / vmap / grad it
+
+The control law runs every `control_dt` (default 5 ms, 200 Hz) and its rotor command is held
+over `control_dt / dt` physics steps (default dt = 1 ms, 1 kHz) under one `lax.scan` over control
+steps.  `simulate` and `simulate_batch` are the jitted conveniences.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from . import controllers as ctl
+from . import dynamics, metrics, so3
+from . import scenarios as scn
+from .errors import JaxquadError
+from .params import VehicleParams, ardrone2
+from .trajectories import Reference
+
+__all__ = ["RolloutConfig", "Log", "Result", "rollout", "initial_state", "simulate",
+           "simulate_batch", "sample_draws", "default_params"]
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """Static structure of a rollout (hashable: a new value means a new compilation).
+
+    Attributes:
+      scenario: a `scenarios.Scenario`.
+      controller: a `controllers.Controller`.
+      duration: s (None: the scenario's).
+      dt: physics step, s (1 kHz by default).
+      control_dt: control period, s (200 Hz); a whole multiple of dt.
+      integrator: "rk4" (RKMK-4) or "euler" (semi-implicit Euler with exp).
+      log: return the per-control-step `Log` (False: metrics only, for batched studies).
+    """
+
+    scenario: Any
+    controller: Any
+    duration: float | None = None
+    dt: float = 1e-3
+    control_dt: float = 5e-3
+    integrator: str = "rk4"
+    log: bool = True
+
+    def __post_init__(self) -> None:
+        if not (self.dt > 0 and self.control_dt > 0):
+            raise JaxquadError("dt and control_dt must be > 0")
+        r = self.control_dt / self.dt
+        if abs(r - round(r)) > 1e-6 or round(r) < 1:
+            raise JaxquadError(f"control_dt ({self.control_dt}) must be a whole multiple of dt "
+                               f"({self.dt})")
+        if self.integrator not in dynamics.INTEGRATORS:
+            raise JaxquadError(f"unknown integrator {self.integrator!r}; choose one of "
+                               f"{', '.join(dynamics.INTEGRATORS)}")
+        if self.total_time <= 0:
+            raise JaxquadError("duration must be > 0")
+
+    @property
+    def total_time(self) -> float:
+        return float(self.scenario.duration if self.duration is None else self.duration)
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.control_dt / self.dt))
+
+    @property
+    def n_control(self) -> int:
+        return int(round(self.total_time / self.control_dt))
+
+
+class Log(NamedTuple):
+    """Time series at the control rate (leading axis: control steps; batch axes before it).
+
+    t (s); p, v (NED, m, m/s); R, R_d (3x3); Omega, Omega_d (rad/s); ref (`Reference`);
+    s_n, s_a (sliding variables); u_n (m/s^2), u_a (rad/s^2); thrust (N); rotor (4,) commanded
+    and clipped rotor thrusts (N); yaw (rad); wind (NED m/s, at the vehicle);
+    sat_rotor, sat_un (saturation flags).
+    """
+
+    t: Array
+    p: Array
+    v: Array
+    R: Array
+    R_d: Array
+    Omega: Array
+    Omega_d: Array
+    ref: Reference
+    s_n: Array
+    s_a: Array
+    u_n: Array
+    u_a: Array
+    thrust: Array
+    rotor: Array
+    yaw: Array
+    wind: Array
+    sat_rotor: Array
+    sat_un: Array
+
+
+class Result(NamedTuple):
+    """`log` (None when not requested) and `metrics` of one or a batch of runs."""
+
+    log: Log | None
+    metrics: metrics.Metrics
+
+
+def default_params(dtype=None) -> VehicleParams:
+    """The AR.Drone 2.0 preset as arrays of the default float dtype."""
+    return ardrone2().astype(dtype or jnp.zeros(()).dtype)
+
+
+def initial_state(scenario, params: VehicleParams, dtype=None) -> dynamics.State:
+    """Initial state: at rest at the reference's start plus the scenario's offset, facing the
+    path tangent (or the reference yaw at hover), with the scenario's attitude error."""
+    dtype = dtype or jnp.zeros(()).dtype
+    ref = scenario.trajectory(jnp.zeros((), dtype))
+    speed = jnp.hypot(ref.v[0], ref.v[1])
+    yaw = jnp.where(speed > 1e-6, jnp.arctan2(ref.v[1], ref.v[0]), ref.yaw)
+    R = so3.from_euler_zyx(yaw, jnp.zeros((), dtype), jnp.zeros((), dtype))
+    R = so3.matmul(R, so3.exp(jnp.asarray(scenario.initial_attitude_error, dtype)))
+    f0 = jnp.full(4, params.mass * params.gravity / 4.0, dtype)
+    return dynamics.State(p=ref.p + jnp.asarray(scenario.initial_offset, dtype),
+                          v=jnp.zeros(3, dtype), R=R, Omega=jnp.zeros(3, dtype), rotor=f0)
+
+
+def _finite(state: dynamics.State) -> Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in state]))
+
+
+def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
+            state0: dynamics.State | None = None) -> Result:
+    """Simulate one closed-loop flight.
+
+    Args:
+      cfg: static `RolloutConfig`.
+      gains: the controller's gains pytree (differentiable leaves).
+      params: `VehicleParams`.
+      draw: a disturbance draw of `cfg.scenario.disturbance` (`sample(key)` or `nominal()`).
+      state0: initial `State` (default: `initial_state`).
+
+    Returns:
+      `Result(log, metrics)`; `log` is None when cfg.log is False.
+    """
+    sc, con = cfg.scenario, cfg.controller
+    fam, trj = sc.disturbance, sc.trajectory
+    dtype = jnp.zeros(()).dtype
+    dtc, dt, nsub = cfg.control_dt, cfg.dt, cfg.substeps
+    x0 = initial_state(sc, params, dtype) if state0 is None else state0
+    t0 = jnp.zeros((), dtype)
+    c0 = con.init(gains, params, x0, trj(t0))
+    acc0 = metrics.init(x0.rotor)
+    transient = sc.transient
+
+    def control_step(carry, k):
+        x, cs, acc = carry
+        t = k.astype(dtype) * dtc
+        ref = trj(t)
+        cs, out = con.update(gains, params, cs, x, ref, dtc)
+        f_cmd = dynamics.allocate(params, out.thrust, out.torque)
+        f_sat, sat_rotor = dynamics.saturate(params, f_cmd)
+        x_new = x
+        for i in range(nsub):  # a handful of physics substeps with the command held
+            ti = t + i * dt
+            exo = dynamics.Exogenous(fam.wind(draw, ti, x_new.p), fam.force(draw, ti, x_new.p),
+                                     fam.torque(draw, ti, x_new.p))
+            x_new = dynamics.step(params, x_new, f_sat, exo, dt, cfg.integrator,
+                                  renormalize=(i == nsub - 1))
+        finite = _finite(x_new)
+        acc = metrics.accumulate(acc, t=t, counting=t >= transient, p=x.p, p_d=ref.p,
+                                 v_d=ref.v, R=x.R, R_d=out.R_d, f_cmd=f_cmd, f_sat=f_sat,
+                                 saturated=sat_rotor | out.un_saturated, finite=finite)
+        # A failed run is frozen at its last finite state (no NaN/Inf reaches the gradient).
+        x_next = jax.tree_util.tree_map(lambda a, b: jnp.where(acc.failed, a, b), x, x_new)
+        ys = None
+        if cfg.log:
+            ys = Log(t=t, p=x.p, v=x.v, R=x.R, R_d=out.R_d, Omega=x.Omega, Omega_d=out.Omega_d,
+                     ref=ref, s_n=out.s_n, s_a=out.s_a, u_n=out.u_n, u_a=out.u_a,
+                     thrust=out.thrust, rotor=f_sat,
+                     yaw=jnp.arctan2(x.R[1, 0], x.R[0, 0]),
+                     wind=fam.wind(draw, t, x.p), sat_rotor=sat_rotor, sat_un=out.un_saturated)
+        return (x_next, cs, acc), ys
+
+    ks = jnp.arange(cfg.n_control)
+    (_, _, acc), log = jax.lax.scan(control_step, (x0, c0, acc0), ks)
+    return Result(log, metrics.summarize(acc, dtc))
+
+
+def sample_draws(family, key: Array, n: int | None = None):
+    """n disturbance draws from `key` (None: one draw, no batch axis)."""
+    if n is None:
+        return family.sample(key)
+    return jax.vmap(family.sample)(jax.random.split(key, n))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _run(cfg, gains, params, draw):
+    return rollout(cfg, gains, params, draw)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _run_batch(cfg, gains, params, draws, axes):
+    g_ax, p_ax = axes
+    return jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0))(cfg, gains, params, draws)
+
+
+def _resolve(scenario, controller, gains, params, wind, duration):
+    sc = scn.get(scenario, wind=wind, duration=duration) if isinstance(scenario, str) else (
+        scenario.with_wind(wind) if wind is not None else scenario)
+    con = ctl.make(controller) if isinstance(controller, str) else controller
+    gains = con.default_gains() if gains is None else gains
+    if isinstance(gains, dict):
+        gains = ctl.gains_from_dict(con, gains)
+    params = default_params() if params is None else params
+    return sc, con, gains, params
+
+
+def simulate(scenario="circle", controller="st", gains=None, params=None, key=None, *,
+             wind=None, duration=None, dt=1e-3, control_dt=5e-3, integrator="rk4",
+             log=True) -> Result:
+    """Simulate one flight (jitted; compiled once per configuration).
+
+    Args:
+      scenario: a preset name (see `jaxquad scenarios`) or a `Scenario`.
+      controller: "st" | "pd" | "smc" | "lee" or a `Controller`.
+      gains: the controller's gains (pytree or {name: value}); None for its defaults.
+      params: `VehicleParams` (default AR.Drone 2.0).
+      key: PRNG key for the disturbance draw; None for the nominal (paper) draw.
+      wind: override the scenario's disturbance ("none", "persistent", "gust", "fan", ...).
+      duration, dt, control_dt, integrator, log: see `RolloutConfig`.
+
+    Returns:
+      `Result(log, metrics)` of the run.
+
+    Example:
+      >>> res = simulate("circle", wind="persistent")
+      >>> float(res.metrics.rmse_m)  # doctest: +SKIP
+    """
+    sc, con, gains, params = _resolve(scenario, controller, gains, params, wind, duration)
+    cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log)
+    draw = sc.disturbance.nominal() if key is None else sc.disturbance.sample(key)
+    return _run(cfg, gains, params, draw)
+
+
+def simulate_batch(scenario="circle", controller="st", gains=None, params=None, key=None,
+                   n: int = 64, *, wind=None, duration=None, dt=1e-3, control_dt=5e-3,
+                   integrator="rk4", log=False, batch_gains=False, batch_params=False
+                   ) -> Result:
+    """Simulate `n` flights over disturbance draws from `key` (vmapped, jitted).
+
+    With batch_gains / batch_params the gains / params pytrees carry a leading axis of size n
+    too (one set per run).  Returns a `Result` whose leaves have a leading axis n.
+    """
+    sc, con, gains, params = _resolve(scenario, controller, gains, params, wind, duration)
+    cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log)
+    key = jax.random.key(0) if key is None else key
+    draws = sample_draws(sc.disturbance, key, n)
+    return _run_batch(cfg, gains, params, draws, (0 if batch_gains else None,
+                                                  0 if batch_params else None))

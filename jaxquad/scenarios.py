@@ -1,0 +1,114 @@
+"""Named scenarios of the paper (DESIGN §4): trajectory, duration, initial state, disturbance.
+
+Any trajectory can be combined with any disturbance: `get("circle", wind="persistent")` or
+`Scenario(...)` directly.  Scenarios are frozen dataclasses, hashable, so that a rollout can be
+built (and jitted) for one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from . import disturbances as dist
+from . import trajectories as traj
+from .errors import JaxquadError
+
+__all__ = ["Scenario", "SCENARIOS", "get", "names", "WINDS"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """A flight to simulate.
+
+    Attributes:
+      name: preset name.
+      trajectory: a `trajectories.Trajectory`.
+      disturbance: a `disturbances.Disturbance` family.
+      duration: s.
+      transient: s; metrics (RMSE, max error, ...) count after this time.
+      initial_offset: (3,) initial position minus the reference's, NED, m.
+      initial_attitude_error: (3,) rotation vector applied to the initial attitude, rad.
+      description: one line for `jaxquad scenarios`.
+      paper: the paper section / figures it reproduces.
+    """
+
+    name: str
+    trajectory: Any
+    disturbance: Any
+    duration: float
+    transient: float = 5.0
+    initial_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    initial_attitude_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    description: str = ""
+    paper: str = ""
+
+    def with_wind(self, wind: str | Any) -> "Scenario":
+        """The same flight under another disturbance family (a name from `WINDS` or a family)."""
+        family = dist.make(wind) if isinstance(wind, str) else wind
+        return dataclasses.replace(self, disturbance=family)
+
+    def replace(self, **changes: Any) -> "Scenario":
+        return dataclasses.replace(self, **changes)
+
+
+# Disturbance names a user can give on the command line (DESIGN §4).
+WINDS = ("none", "persistent", "gust", "fan", "dryden", "constant")
+
+# The paper's §3.3-3.4 simulations do not state their reference; we use a climbing helix (it
+# exercises all three axes and every yaw), started 0.3 m off the path so the convergence shows.
+_SIM_PATH = traj.Helix(radius=1.0, period=20.0, climb_rate=0.05, altitude=1.0)
+_CIRCLE = traj.Circle(radius=1.5, period=25.0, altitude=1.5)
+_LEMNISCATE = traj.Lemniscate(c=1.25, stretch=1.2, laps_per_min=1.75, altitude=1.5)
+_HOVER = traj.Hover(position=(0.0, 0.0, -1.5))
+
+
+def _presets() -> dict[str, Scenario]:
+    off = (0.3, -0.3, 0.2)
+    return {
+        "sim-nominal": Scenario("sim-nominal", _SIM_PATH, dist.NoWind(), 20.0, 5.0, off,
+                                description="ST on a helix, no disturbance",
+                                paper="§3.3, Fig. 4a, Fig. 6"),
+        "sim-gust": Scenario("sim-gust", _SIM_PATH, dist.GaussianGusts(), 20.0, 5.0, off,
+                             description="helix with Gaussian gusts (2.5, 2.5, 1.5 m/s)",
+                             paper="§3.3, Fig. 4b, Fig. 7"),
+        "sim-wind": Scenario("sim-wind", _SIM_PATH, dist.PersistentWind(), 20.0, 5.0, off,
+                             description="helix with the persistent wind in X and Y",
+                             paper="§3.3, Fig. 4c-d, Fig. 5, Fig. 8"),
+        "circle": Scenario("circle", _CIRCLE, dist.NoWind(), 50.0, 5.0,
+                           description="circle r = 1.5 m, 2.4 rpm, altitude 1.5 m (two laps)",
+                           paper="§4.1, Figs. 10-14"),
+        "circle-fan": Scenario("circle-fan", _CIRCLE, dist.FanJet(), 50.0, 5.0,
+                               description="the circle with the fan at (0, 3.6, 1.5) m",
+                               paper="§4.2, Figs. 15-20"),
+        "lemniscate": Scenario("lemniscate", _LEMNISCATE, dist.NoWind(), 40.0, 5.0,
+                               description="lemniscate, foci +-1.25 m, 1.5 m wide, 1.75 laps/min",
+                               paper="§4.3, Figs. 21-25"),
+        "hover-fan": Scenario("hover-fan", _HOVER, dist.FanJet(), 30.0, 5.0,
+                              description="hover at 1.5 m in the fan's jet",
+                              paper="§4.4, Figs. 26-29"),
+    }
+
+
+SCENARIOS: dict[str, Scenario] = _presets()
+
+
+def names() -> list[str]:
+    """The preset names."""
+    return list(SCENARIOS)
+
+
+def get(name: str, wind: str | None = None, duration: float | None = None) -> Scenario:
+    """A preset by name, optionally with another disturbance and duration."""
+    if name not in SCENARIOS:
+        raise JaxquadError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
+    sc = SCENARIOS[name]
+    if wind is not None:
+        if wind not in WINDS:
+            raise JaxquadError(f"unknown wind {wind!r}; choose one of {', '.join(WINDS)}")
+        sc = sc.with_wind(wind)
+    if duration is not None:
+        if not (duration > 0 and duration < 1e6):
+            raise JaxquadError(f"duration must be a positive number of seconds (got {duration})")
+        sc = sc.replace(duration=float(duration), transient=min(sc.transient, 0.5 * duration))
+    return sc

@@ -1,0 +1,66 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxquad.cli import main
+
+
+def test_simulate_writes_outputs(tmp_path):
+    out = tmp_path / "run"
+    assert main(["simulate", "circle", "--duration", "6", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    for k in ["rmse_m", "max_abs_error_m", "attitude_error_mean", "chattering_index",
+              "saturation_fraction", "failed"]:
+        assert k in m
+    assert len(m["max_abs_error_m"]) == 3 and m["rmse_m"] < 0.01
+    log = np.load(out / "log.npz")
+    assert log["p"].shape == (1200, 3) and log["ref_p"].shape == (1200, 3)
+    assert (out / "flight.png").stat().st_size > 10_000
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+def test_simulate_accepts_tuner_gains_file(tmp_path):
+    gf = tmp_path / "gains.json"
+    gf.write_text(json.dumps({"initial": {"k_n": 2.0}, "tuned": {"k_n": 3.0, "H_n": 5.0}}))
+    assert main(["simulate", "circle", "--duration", "3", "--gains", str(gf),
+                 "--out", str(tmp_path / "o")]) == 0
+
+
+@pytest.mark.parametrize("argv, word", [
+    (["simulate", "nowhere", "--out", "X"], "unknown scenario"),
+    (["simulate", "circle", "--wind", "tornado", "--out", "X"], "invalid choice"),
+    (["simulate", "circle", "--duration", "-1", "--out", "X"], "duration"),
+    (["simulate", "circle", "--gains", "missing.json", "--out", "X"], "not found"),
+    (["simulate", "circle"], "--out"),
+    (["frobnicate"], "invalid choice"),
+])
+def test_bad_input_one_line_exit_2(tmp_path, capsys, argv, word):
+    argv = [a if a != "X" else str(tmp_path / "never") for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("jaxquad: error:") and len(err.splitlines()) == 1 and word in err
+    assert not (tmp_path / "never").exists()
+
+
+def test_bad_gains_file_content(tmp_path, capsys):
+    gf = tmp_path / "g.json"
+    for text, word in [("{not json", "cannot read"), ('{"k_x": 1}', "unknown gain"),
+                       ('{"k_n": -1}', "k_n"), ('{"k_n": "fast"}', "k_n")]:
+        gf.write_text(text)
+        assert main(["simulate", "circle", "--gains", str(gf), "--out",
+                     str(tmp_path / "never")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and word in err, err
+    assert not (tmp_path / "never").exists()
+
+
+def test_console_script_scenarios():
+    r = subprocess.run([sys.executable, "-m", "jaxquad.cli", "scenarios"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0
+    for name in ["sim-nominal", "sim-gust", "sim-wind", "circle", "circle-fan", "lemniscate",
+                 "hover-fan"]:
+        assert name in r.stdout

@@ -1,0 +1,88 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxquad import controllers as C
+from jaxquad import scenarios as scn
+from jaxquad import so3
+from jaxquad.errors import JaxquadError
+from jaxquad.rollout import simulate
+
+
+def test_gain_validation():
+    for kw in [dict(k_n=-1.0), dict(H_a=float("nan")), dict(k_a=0.0), dict(k_n=[1.0, 2.0])]:
+        with pytest.raises(JaxquadError):
+            C.STGains(**kw)
+    g = C.STGains(k_n=[1.0, 2.0, 3.0], c_n=2.0)
+    c_n, b_n, c_a, b_a = g.coefficients()
+    assert c_n == 2.0 and np.isclose(b_n, 1.1 * 4.0)
+    assert np.isclose(c_a, 1.5 * np.sqrt(g.H_a)) and np.isclose(b_a, 1.1 * g.H_a)
+    with pytest.raises(JaxquadError, match="unknown gain"):
+        C.gains_from_dict(C.super_twisting(), {"k_x": 1.0})
+    got = C.gains_from_dict(C.super_twisting(), {"tuned": {"k_n": 3.0}, "initial": {}})
+    assert got.k_n == 3.0
+    with pytest.raises(JaxquadError, match="unknown controller"):
+        C.make("pid")
+
+
+def test_st_term_smooth_with_finite_gradient():
+    g = jax.grad(lambda s: C.st_term(s, 0.0, 2.0, 20.0))(0.0)
+    assert np.isfinite(g) and g == 0.0
+    # near zero the action is ~ -c k |s|^(3/2) sgn(s): continuous
+    s = jnp.array([-1e-3, 1e-3])
+    np.testing.assert_allclose(C.st_term(s, 0.0, 2.0, 20.0),
+                               -2.0 * np.sqrt(1e-3) * np.tanh(20 * s), rtol=1e-6)
+
+
+def test_attitude_errors_match_lee(x64):
+    R = so3.from_euler_zyx(0.3, -0.2, 0.1)
+    R_d = so3.from_euler_zyx(-0.1, 0.05, 0.2)
+    e_R, e_W, Q = C.attitude_errors(R, R_d, jnp.array([0.1, 0.2, 0.3]), jnp.array([0.0, 0.1, 0]))
+    M = np.asarray(R_d).T @ np.asarray(R) - np.asarray(R).T @ np.asarray(R_d)
+    np.testing.assert_allclose(e_R, 0.5 * np.array([M[2, 1], M[0, 2], M[1, 0]]), atol=1e-12)
+    np.testing.assert_allclose(e_W, np.array([0.1, 0.2, 0.3]) - np.asarray(R).T @ np.asarray(R_d)
+                               @ np.array([0.0, 0.1, 0]), atol=1e-12)
+
+
+def _hover_with_attitude_error(deg):
+    sc = scn.get("hover-fan", wind="none", duration=4.0)
+    return sc.replace(initial_attitude_error=(np.radians(deg), 0.0, 0.0), transient=0.0)
+
+
+def test_literal_paper_surface_diverges_where_corrected_converges():
+    """Errata (a), (b): from a 15 deg roll error the printed surface drives the attitude away
+    (towards 180 deg) while the corrected one converges."""
+    sc = _hover_with_attitude_error(15.0)
+    good = simulate(sc, C.super_twisting(surface="corrected"))
+    bad = simulate(sc, C.super_twisting(surface="paper"))
+
+    def angle(log):
+        return np.degrees([float(so3.rotation_angle(so3.matmulT(R, Rd)))
+                           for R, Rd in zip(np.asarray(log.R), np.asarray(log.R_d))])
+
+    a_good, a_bad = angle(good.log), angle(bad.log)
+    assert a_good[0] > 10 and a_good[-100:].max() < 1.0
+    assert a_bad.max() > 90.0 or bool(bad.metrics.failed)
+
+
+@pytest.mark.parametrize("controller", ["st", "pd", "smc", "lee"])
+def test_every_controller_tracks_the_circle(controller):
+    m = simulate("circle", controller, duration=12.0).metrics
+    assert not bool(m.failed)
+    assert float(m.rmse_m) < 0.02, float(m.rmse_m)
+
+
+def test_both_desired_rate_methods_converge():
+    sc = scn.get("sim-nominal", duration=10.0)
+    for rates in ("fd", "jvp"):
+        m = simulate(sc, C.super_twisting(rates=rates)).metrics
+        assert float(m.rmse_m) < 0.01, (rates, float(m.rmse_m))
+
+
+def test_per_axis_gains_are_accepted():
+    g = dataclasses.replace(C.STGains(), k_n=jnp.array([2.5, 2.5, 3.0]))
+    m = simulate("circle", "st", g, duration=8.0).metrics
+    assert float(m.rmse_m) < 0.01

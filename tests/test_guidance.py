@@ -1,0 +1,70 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxquad import so3
+from jaxquad.guidance import guidance_frame, heading_vector, limits, saturate_un
+from jaxquad.params import ardrone2
+
+P = ardrone2()
+LIM = limits(P)
+G = P.gravity
+big = st.floats(-1e3, 1e3, allow_nan=False)
+small = st.floats(-3.0, 3.0, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(big, big, big, small, small, st.floats(-np.pi, np.pi))
+def test_guidance_frame_is_a_rotation_for_every_admitted_u_n(ux, uy, uz, vx, vy, yaw):
+    with jax.enable_x64(True):
+        u, _ = saturate_un(jnp.array([ux, uy, uz]), G, LIM)
+        F = G * jnp.array([0.0, 0.0, 1.0]) - u
+        h = heading_vector(jnp.array([vx, vy, 0.0]), jnp.asarray(yaw))
+        R_d = guidance_frame(u, G, h)
+        err, det = so3.orthogonality_error(R_d)
+        assert err < 1e-6 and det < 1e-6
+        n_g = R_d[:, 2]
+        assert float(so3.dot(n_g, F)) > 0  # Theorem 1: n_g along g e3 - u_n, never zero
+        # tilt and thrust limits hold
+        tilt = np.arccos(np.clip(float(F[2]) / float(so3.norm(F)), -1, 1))
+        assert tilt <= float(LIM.tilt_max) + 1e-9
+        assert float(so3.norm(F)) <= float(LIM.f_max) + 1e-9
+        assert float(F[2]) >= float(LIM.f_vertical_min) - 1e-9
+
+
+def test_u_n_equal_to_g_e3_is_guarded(x64):
+    # the singular command of Theorem 1: u_n = g e3 (free fall asked for)
+    u, sat = saturate_un(jnp.array([0.0, 0.0, G]), G, LIM)
+    assert bool(sat) and float(G - u[2]) >= float(LIM.f_vertical_min) - 1e-12
+    R_d = guidance_frame(u, G, jnp.array([1.0, 0.0, 0.0]))
+    assert np.all(np.isfinite(R_d))
+    g = jax.grad(lambda z: guidance_frame(saturate_un(jnp.array([0.0, 0.0, z]), G, LIM)[0], G,
+                                          jnp.array([1.0, 0.0, 0.0])).sum())(G)
+    assert np.isfinite(g)
+
+
+def test_heading_parallel_to_n_g_falls_back(x64):
+    R_d = guidance_frame(jnp.zeros(3), G, jnp.array([0.0, 0.0, 1.0]))  # h || n_g = e3
+    err, det = so3.orthogonality_error(R_d)
+    assert err < 1e-12 and det < 1e-12
+    np.testing.assert_allclose(R_d, np.eye(3), atol=1e-12)  # falls back to heading e1
+
+
+def test_hover_frame_faces_the_heading(x64):
+    # DESIGN §3c: at hover with heading e1 the frame is the identity (the printed eq. 13 gives
+    # a 90 deg yaw offset)
+    np.testing.assert_allclose(guidance_frame(jnp.zeros(3), G, jnp.array([1.0, 0, 0])),
+                               np.eye(3), atol=1e-12)
+    R_d = guidance_frame(jnp.zeros(3), G, heading_vector(jnp.array([0.0, 0.377, 0.0]),
+                                                         jnp.asarray(0.0)))
+    yaw = float(so3.euler_zyx(R_d)[0])
+    assert abs(np.degrees(yaw) - 90.0) < 0.2  # faces along the path tangent
+
+
+def test_saturation_is_identity_inside_limits(x64):
+    u = jnp.array([0.5, -0.3, 0.2])
+    us, sat = saturate_un(u, G, LIM)
+    assert not bool(sat)
+    np.testing.assert_array_equal(us, u)

@@ -1,0 +1,99 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad import controllers as C
+from jaxquad import metrics as M
+from jaxquad import rollout as ro
+from jaxquad import scenarios as scn
+from jaxquad.errors import JaxquadError
+
+
+def test_circle_tracking_numbers():
+    """Issue numbers, small version: circle RMSE after 5 s < 1 cm, yaw within 5 deg of the
+    path tangent; with the persistent wind RMSE < 5 cm, max < 15 cm, saturated < 1 %."""
+    m = ro.simulate("circle", duration=15.0).metrics
+    assert float(m.rmse_m) < 0.01 and float(m.heading_error_max_deg) < 5.0
+    m = ro.simulate("circle", wind="persistent", duration=15.0).metrics
+    assert float(m.rmse_m) < 0.05
+    assert float(np.max(m.max_abs_error_m)) < 0.15
+    assert float(m.saturation_fraction) < 0.01
+
+
+def test_log_fields_and_shapes():
+    res = ro.simulate("sim-wind", duration=2.0)
+    n = 400
+    L = res.log
+    assert L.t.shape == (n,) and L.p.shape == (n, 3) and L.R.shape == (n, 3, 3)
+    assert L.rotor.shape == (n, 4) and L.ref.p.shape == (n, 3) and L.wind.shape == (n, 3)
+    np.testing.assert_allclose(L.t[1] - L.t[0], 0.005, rtol=1e-5)
+    assert np.all(np.isfinite(L.p))
+    # the logged wind is the paper's persistent wind
+    t = np.asarray(L.t)
+    v = np.sin(0.8 * np.pi * t) + np.cos(0.2 * np.pi * t) + np.sin(0.4 * np.pi * t) + np.cos(
+        0.6 * np.pi * t)
+    np.testing.assert_allclose(L.wind[:, 0], v, atol=1e-5)
+
+
+def test_batch_over_keys_and_gains():
+    res = ro.simulate_batch("circle", "st", key=jax.random.key(1), n=8, wind="persistent",
+                            duration=3.0)
+    assert res.metrics.rmse_m.shape == (8,)
+    assert np.all(np.isfinite(res.metrics.rmse_m))
+    assert len(set(np.round(np.asarray(res.metrics.rmse_m), 7))) > 1  # different draws
+    gains = jax.tree_util.tree_map(lambda x: jnp.stack([jnp.asarray(x)] * 8), C.STGains())
+    res2 = ro.simulate_batch("circle", "st", gains=gains, key=jax.random.key(1), n=8,
+                             wind="persistent", duration=3.0, batch_gains=True)
+    np.testing.assert_allclose(res2.metrics.rmse_m, res.metrics.rmse_m, rtol=1e-4)
+
+
+def test_same_key_same_result_and_no_retrace():
+    k = jax.random.key(3)
+    a = ro.simulate("sim-gust", key=k, duration=2.0).metrics
+    size = ro._run._cache_size()
+    b = ro.simulate("sim-gust", key=k, duration=2.0).metrics
+    assert ro._run._cache_size() == size  # the second call did not compile again
+    np.testing.assert_array_equal(np.asarray(a.rmse_m), np.asarray(b.rmse_m))
+
+
+def test_failure_is_flagged_and_metrics_stay_finite():
+    # the literal paper surface from a 60 deg error flips the vehicle: flagged, finite metrics
+    sc = scn.get("hover-fan", wind="none", duration=6.0).replace(
+        initial_attitude_error=(1.0, 0.0, 0.0), transient=0.0)
+    m = ro.simulate(sc, C.super_twisting(surface="paper")).metrics
+    assert bool(m.failed)
+    assert np.isfinite(float(m.fail_time))
+    for x in m:
+        assert np.all(np.isfinite(np.asarray(x)) | np.isinf(np.asarray(x)))
+    assert np.isfinite(float(m.rmse_m))
+
+
+def test_gradient_through_rollout_is_finite():
+    sc = scn.get("circle", wind="persistent", duration=1.0)
+    cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False)
+    p = ro.default_params()
+    draw = sc.disturbance.nominal()
+
+    def loss(g):
+        return ro.rollout(cfg, g, p, draw).metrics.mse_m2
+
+    g = jax.jit(jax.grad(loss))(C.STGains())
+    leaves = jax.tree_util.tree_leaves(g)
+    assert len(leaves) == 6 and all(np.isfinite(float(x)) for x in leaves)
+
+
+def test_config_validation():
+    sc = scn.get("circle")
+    for kw in [dict(dt=0.0), dict(control_dt=0.0015), dict(integrator="verlet")]:
+        try:
+            ro.RolloutConfig(sc, C.super_twisting(), **kw)
+        except JaxquadError:
+            continue
+        raise AssertionError(kw)
+
+
+def test_attitude_error_metric():
+    R = jnp.eye(3)
+    assert float(M.attitude_error(R, R)) == 0.0
+    Rz = jnp.array([[-1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]])
+    assert float(M.attitude_error(R, Rz)) == 2.0
