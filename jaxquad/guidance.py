@@ -74,8 +74,12 @@ def saturate_un(u_n: Array, g: Array, lim: Limits) -> tuple[Array, Array]:
     big = h_sq > h_max * h_max
     h = jnp.sqrt(jnp.where(big, h_sq, 1.0))
     scale = jnp.where(big, h_max / h, 1.0)
-    u_sat = jnp.stack([u_n[0] * scale, u_n[1] * scale, g - Fz_s])
-    return u_sat, big | (Fz_s != Fz)
+    clipped = Fz_s != Fz
+    # unchanged components are passed through exactly (g - (g - u) is not u in floating point)
+    u_sat = jnp.stack([jnp.where(big, u_n[0] * scale, u_n[0]),
+                       jnp.where(big, u_n[1] * scale, u_n[1]),
+                       jnp.where(clipped, g - Fz_s, u_n[2])])
+    return u_sat, big | clipped
 
 
 def heading_vector(v_d: Array, yaw: Array, mode: str = "tangent", blend_speed: float = 0.05

@@ -43,6 +43,9 @@ class RolloutConfig:
       control_dt: control period, s (200 Hz); a whole multiple of dt.
       integrator: "rk4" (RKMK-4) or "euler" (semi-implicit Euler with exp).
       log: return the per-control-step `Log` (False: metrics only, for batched studies).
+      unroll_substeps: write the physics substeps out in the graph (faster forward runs, lets
+        XLA fuse a whole control step) instead of an inner `lax.scan` (a graph 1/substeps the
+        size: much faster to compile, above all for gradients).
     """
 
     scenario: Any
@@ -52,6 +55,7 @@ class RolloutConfig:
     control_dt: float = 5e-3
     integrator: str = "rk4"
     log: bool = True
+    unroll_substeps: bool = False
 
     def __post_init__(self) -> None:
         if not (self.dt > 0 and self.control_dt > 0):
@@ -169,13 +173,21 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
         cs, out = con.update(gains, params, cs, x, ref, dtc)
         f_cmd = dynamics.allocate(params, out.thrust, out.torque)
         f_sat, sat_rotor = dynamics.saturate(params, f_cmd)
-        x_new = x
-        for i in range(nsub):  # a handful of physics substeps with the command held
+
+        def physics(xs, i, renormalize):  # one physics step with the command held
             ti = t + i * dt
-            exo = dynamics.Exogenous(fam.wind(draw, ti, x_new.p), fam.force(draw, ti, x_new.p),
-                                     fam.torque(draw, ti, x_new.p))
-            x_new = dynamics.step(params, x_new, f_sat, exo, dt, cfg.integrator,
-                                  renormalize=(i == nsub - 1))
+            exo = dynamics.Exogenous(fam.wind(draw, ti, xs.p), fam.force(draw, ti, xs.p),
+                                     fam.torque(draw, ti, xs.p))
+            return dynamics.step(params, xs, f_sat, exo, dt, cfg.integrator,
+                                 renormalize=renormalize)
+
+        if cfg.unroll_substeps:
+            x_new = x
+            for i in range(nsub):
+                x_new = physics(x_new, i, i == nsub - 1)
+        else:
+            x_new = jax.lax.fori_loop(0, nsub, lambda i, xs: physics(xs, i, False), x)
+            x_new = x_new._replace(R=so3.reorthonormalize(x_new.R))
         finite = _finite(x_new)
         acc = metrics.accumulate(acc, t=t, counting=t >= transient, p=x.p, p_d=ref.p,
                                  v_d=ref.v, R=x.R, R_d=out.R_d, f_cmd=f_cmd, f_sat=f_sat,

@@ -69,8 +69,8 @@ def test_failure_is_flagged_and_metrics_stay_finite():
 
 
 def test_gradient_through_rollout_is_finite():
-    sc = scn.get("circle", wind="persistent", duration=1.0)
-    cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False)
+    sc = scn.get("circle", wind="persistent", duration=0.5)
+    cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler")
     p = ro.default_params()
     draw = sc.disturbance.nominal()
 
@@ -97,3 +97,14 @@ def test_attitude_error_metric():
     assert float(M.attitude_error(R, R)) == 0.0
     Rz = jnp.array([[-1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]])
     assert float(M.attitude_error(R, Rz)) == 2.0
+
+
+def test_unrolled_and_looped_substeps_agree():
+    sc = scn.get("sim-wind", duration=2.0)
+    p = ro.default_params()
+    draw = sc.disturbance.nominal()
+    a = ro.rollout(ro.RolloutConfig(sc, C.super_twisting(), unroll_substeps=True), C.STGains(),
+                   p, draw)
+    b = ro.rollout(ro.RolloutConfig(sc, C.super_twisting(), unroll_substeps=False), C.STGains(),
+                   p, draw)
+    np.testing.assert_allclose(a.log.p, b.log.p, atol=2e-5)

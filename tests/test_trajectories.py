@@ -209,7 +209,7 @@ def test_waypoints_moving_between_points():
 @given(st.floats(0.0, 1.0))
 def test_septic_step_monotone_and_bounded(tau):
     s = float(tr.septic_step(jnp.float32(tau)))
-    assert -1e-6 <= s <= 1 + 1e-6
+    assert -1e-5 <= s <= 1 + 1e-5  # float32 rounding of the polynomial near tau = 1
     ds = float(jax.grad(tr.septic_step)(jnp.float32(tau)))
     assert ds >= -1e-5
 
