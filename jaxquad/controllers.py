@@ -136,7 +136,10 @@ class PDGains:
     """PD gains: position u_n = a_d - kp_n e_p - kd_n e_v; attitude on ZYX Euler angles.
 
     Attributes: kp_n (1/s^2), kd_n (1/s), kp_a (1/s^2), kd_a (1/s); scalars or per-axis.
-    The defaults are the Ziegler-Nichols result recorded by `jaxquad.ziegler_nichols`.
+    The defaults are hand-set (stable, well damped).  `jaxquad.ziegler_nichols.tune()` runs the
+    ZN procedure; on this vehicle with ideal motors its gains sit at the stability limit of the
+    sampled 200 Hz loop (Ku = 2 / control_dt) and the resulting PD fails in closed loop, so they
+    are not the defaults (see that module).
     """
 
     kp_n: Any = 2.0
@@ -395,7 +398,7 @@ def _wrap(a: Array) -> Array:
 
 @functools.lru_cache(maxsize=None)
 def pd(rates: str = "fd", heading: str = "tangent") -> Controller:
-    """PD baseline (paper §3.4; gains by Ziegler-Nichols, see `jaxquad.ziegler_nichols`).
+    """PD baseline (paper §3.4; see `PDGains` on Ziegler-Nichols).
 
     Position: u_n = a_d - kp_n e_p - kd_n e_v, then the same guidance frame.  Attitude: a classic
     PD on the ZYX Euler-angle errors (roll, pitch, yaw) and the body rates,

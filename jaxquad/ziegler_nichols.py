@@ -9,8 +9,12 @@ which is exactly a PD on the angle / position (the integral of the rate error is
 position error): kd = 0.45 Ku, kp = kd * 1.2 / Tu.  The attitude loop is tuned first (roll
 axis, the same gains on all three), then the velocity loop with that attitude PD closed.
 
-`tune()` returns the gains and the numbers it found (Ku, Tu per loop); the defaults of
-`controllers.PDGains` were produced by it for the AR.Drone 2.0 preset at 1 kHz / 200 Hz.
+`tune()` returns the gains and the numbers it found (Ku, Tu per loop).  Measured for the
+AR.Drone 2.0 preset at 1 kHz / 200 Hz with ideal motors: Ku_rate = 400 1/s (= 2 / control_dt,
+the sampled loop's own limit), Tu_rate = 0.01 s, Ku_vel = 124 1/s, Tu_vel = 1.38 s, giving
+kp_a = 21600, kd_a = 180, kp_n = 48.7, kd_n = 56 -- a PD that fails in closed loop.  With a
+20 ms motor lag the numbers change (Ku_rate 417, Tu_rate 0.045 s) but the PD still fails.  So
+`controllers.PDGains` keeps hand-set defaults; this is an open problem, not a solved one.
 """
 
 from __future__ import annotations
