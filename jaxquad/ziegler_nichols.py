@@ -19,7 +19,6 @@ kp_a = 21600, kd_a = 180, kp_n = 48.7, kd_n = 56 -- a PD that fails in closed lo
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -120,11 +119,6 @@ def _ultimate(sim, k_lo: float, k_hi: float, dt: float, iters: int = 40) -> tupl
             k_lo = k
     Ku = float(np.sqrt(k_lo * k_hi))
     return Ku, _period(np.asarray(sim(Ku)), dt)
-
-
-@functools.lru_cache(maxsize=4)
-def _tune_cached(dt: float, control_dt: float) -> ZNResult:
-    return tune(ardrone2(), dt, control_dt)
 
 
 def tune(params: VehicleParams | None = None, dt: float = 1e-3, control_dt: float = 5e-3,
