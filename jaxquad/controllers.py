@@ -307,6 +307,21 @@ def _initial_frame(un_fn, params, heading, state, ref, extra):
     return guidance_frame(u_n, g, heading_vector(ref.v, ref.yaw, heading))
 
 
+def _cascade_init(un_fn_of: Callable, heading: str) -> Callable:
+    """`init` of the stateless-position baselines: the first R_d and a zero Omega_d."""
+
+    def init(gains, params, state, ref):
+        z = jnp.zeros_like(state.p)
+        return _CascadeState(_initial_frame(un_fn_of(gains), params, heading, state, ref, None), z)
+
+    return init
+
+
+def _c_times(Q: Array, e_W: Array) -> Array:
+    """C e_Omega with C = (tr(R^T R_d) I - R^T R_d) / 2, so that de_R/dt = C e_Omega."""
+    return 0.5 * (so3.trace(Q) * e_W - so3.matvec(Q, e_W))
+
+
 # --- super-twisting ----------------------------------------------------------------------------
 
 
@@ -371,7 +386,7 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
         if surface == "corrected":
             e_R, e_W, Q = attitude_errors(R, R_d, W, Omega_d)
             s_a = sliding_variable(e_W, e_R, gains.k_a)
-            C_eW = 0.5 * (so3.trace(Q) * e_W - so3.matvec(Q, e_W))
+            C_eW = _c_times(Q, e_W)
             u_a = (_geometric_feedforward(Q, W, Omega_d, dOmega_d) - gains.k_a * C_eW
                    + st_term(s_a, cs.w_a, c_a, gains.sharp_a))
             w_a = cs.w_a - dt * b_a * jnp.tanh(gains.sharp_a * s_a)
@@ -410,9 +425,7 @@ def pd(rates: str = "fd", heading: str = "tangent") -> Controller:
             return ref.a - gains.kp_n * (p - ref.p) - gains.kd_n * (v - ref.v)
         return un_fn
 
-    def init(gains, params, state, ref):
-        z = jnp.zeros_like(state.p)
-        return _CascadeState(_initial_frame(un_fn_of(gains), params, heading, state, ref, None), z)
+    init = _cascade_init(un_fn_of, heading)
 
     def update(gains, params, cs, state, ref, dt):
         R_d, Omega_d, _, u_n, sat = _desired(un_fn_of(gains), params, heading, rates, state, ref,
@@ -450,9 +463,7 @@ def smc(rates: str = "fd", heading: str = "tangent") -> Controller:
             return ref.a - gains.k_n * e_v - gains.K_n * _sat(s_n / gains.phi_n)
         return un_fn
 
-    def init(gains, params, state, ref):
-        z = jnp.zeros_like(state.p)
-        return _CascadeState(_initial_frame(un_fn_of(gains), params, heading, state, ref, None), z)
+    init = _cascade_init(un_fn_of, heading)
 
     def update(gains, params, cs, state, ref, dt):
         R_d, Omega_d, dOmega_d, u_n, sat = _desired(un_fn_of(gains), params, heading, rates,
@@ -460,7 +471,7 @@ def smc(rates: str = "fd", heading: str = "tangent") -> Controller:
         s_n = sliding_variable(state.v - ref.v, state.p - ref.p, gains.k_n)
         e_R, e_W, Q = attitude_errors(state.R, R_d, state.Omega, Omega_d)
         s_a = sliding_variable(e_W, e_R, gains.k_a)
-        C_eW = 0.5 * (so3.trace(Q) * e_W - so3.matvec(Q, e_W))
+        C_eW = _c_times(Q, e_W)
         u_a = (_geometric_feedforward(Q, state.Omega, Omega_d, dOmega_d) - gains.k_a * C_eW
                - gains.K_a * _sat(s_a / gains.phi_a))
         out = ControlOutput(_thrust(params, u_n, state.R), _torque(params, state.Omega, u_a),
@@ -481,9 +492,7 @@ def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
             return ref.a - gains.k_x * (p - ref.p) - gains.k_v * (v - ref.v)
         return un_fn
 
-    def init(gains, params, state, ref):
-        z = jnp.zeros_like(state.p)
-        return _CascadeState(_initial_frame(un_fn_of(gains), params, heading, state, ref, None), z)
+    init = _cascade_init(un_fn_of, heading)
 
     def update(gains, params, cs, state, ref, dt):
         R_d, Omega_d, dOmega_d, u_n, sat = _desired(un_fn_of(gains), params, heading, rates,
