@@ -46,6 +46,10 @@ class RolloutConfig:
       unroll_substeps: write the physics substeps out in the graph (faster forward runs, lets
         XLA fuse a whole control step) instead of an inner `lax.scan` (a graph 1/substeps the
         size: much faster to compile, above all for gradients).
+      remat_chunk: if > 0, scan over chunks of about this many control steps, each under
+        `jax.checkpoint`, so a reverse-mode gradient stores one carry per chunk and recomputes
+        inside it: memory ~ sqrt of the horizon instead of linear (the chunk is the largest
+        divisor of the step count not above the value).
     """
 
     scenario: Any
@@ -56,6 +60,7 @@ class RolloutConfig:
     integrator: str = "rk4"
     log: bool = True
     unroll_substeps: bool = False
+    remat_chunk: int = 0
 
     def __post_init__(self) -> None:
         if not (self.dt > 0 and self.control_dt > 0):
@@ -203,8 +208,18 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
                      wind=fam.wind(draw, t, x.p), sat_rotor=sat_rotor, sat_un=out.un_saturated)
         return (x_next, cs, acc), ys
 
-    ks = jnp.arange(cfg.n_control)
-    (_, _, acc), log = jax.lax.scan(control_step, (x0, c0, acc0), ks)
+    n = cfg.n_control
+    carry0 = (x0, c0, acc0)
+    if cfg.remat_chunk > 0 and not cfg.log:
+        c = max(d for d in range(1, min(cfg.remat_chunk, n) + 1) if n % d == 0)
+
+        @jax.checkpoint
+        def chunk(carry, ks):
+            return jax.lax.scan(control_step, carry, ks)[0], None
+
+        (_, _, acc), log = jax.lax.scan(chunk, carry0, jnp.arange(n).reshape(n // c, c))
+    else:
+        (_, _, acc), log = jax.lax.scan(control_step, carry0, jnp.arange(n))
     return Result(log, metrics.summarize(acc, dtc))
 
 

@@ -1,5 +1,7 @@
 import os
 
+import tempfile
+
 import jax
 import pytest
 
@@ -14,3 +16,10 @@ def x64():
     """Run a test in float64 (verification precision) without leaking x64 to other tests."""
     with jax.enable_x64(True):
         yield
+
+
+# One persistent compilation cache for the session: the many rollouts built from equal
+# configurations (fresh closures each) then compile once.
+jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="jaxquad-test-xla-"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

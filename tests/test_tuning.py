@@ -1,0 +1,116 @@
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxquad import controllers as C
+from jaxquad import rollout as ro
+from jaxquad import scenarios as scn
+from jaxquad.cli import main
+from tuning import config as tc
+from tuning.loop import run
+from tuning.objective import CostWeights, GainSpace, aggregate, make_objective
+
+QUICK = {"scenario": "sim-wind", "duration": 3.0, "iterations": 4,
+         "draws": {"train": 2, "validation": 3, "seed": 7},
+         "tune": {"checkpoint_every": 2, "validate_every": 2, "start_scale": 0.3}}
+
+
+@pytest.mark.parametrize("scenario", ["circle", "sim-gust"])
+def test_gradient_matches_central_differences_float64(x64, scenario):
+    """jax.grad of the objective vs central differences, all four ST gains, 2 s horizon."""
+    sc = scn.get(scenario, wind="persistent" if scenario == "circle" else None, duration=2.0)
+    cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler",
+                           remat_chunk=50)
+    space = GainSpace.build(C.STGains(), ("k_n", "H_n", "k_a", "H_a"))
+    params = ro.default_params(jnp.float64)
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(0), 2)
+    obj = make_objective(cfg, space, params, CostWeights(saturation=0.0, failure=0.0))
+    f = jax.jit(lambda th: obj(th, draws)[0])
+    theta = space.to_theta(C.STGains()) + jnp.array([0.1, -0.2, 0.15, 0.05])
+    g = np.asarray(jax.jit(jax.grad(lambda th: obj(th, draws)[0]))(theta))
+    h = 1e-5
+    fd = np.array([(float(f(theta.at[i].add(h))) - float(f(theta.at[i].add(-h)))) / (2 * h)
+                   for i in range(4)])
+    rel = np.abs(g - fd) / np.max(np.abs(fd))
+    assert np.all(rel < 1e-4), (g, fd, rel)
+    assert np.all(g != 0)
+
+
+def test_aggregates():
+    c = jnp.array([1.0, 2.0, 3.0, 10.0])
+    assert float(aggregate(c, "mean")) == 4.0
+    assert float(aggregate(c, "cvar", alpha=0.25)) == 10.0
+    assert float(aggregate(c, "cvar", alpha=0.5)) == 6.5
+    sm = float(aggregate(c, "smoothmax", temperature=0.05))
+    assert 4.0 < sm <= 10.0 + 1e-6 and sm > 9.0
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(-30, 30), min_size=4, max_size=4))
+def test_gain_space_stays_inside_bounds(theta):
+    space = GainSpace.build(C.STGains(), ("k_n", "H_n", "k_a", "H_a"), {"k_n": (0.5, 5.0)})
+    g = space.to_gains(jnp.asarray(theta, jnp.float32))
+    assert 0.5 * (1 - 1e-5) <= float(g.k_n) <= 5.0 * (1 + 1e-5)
+    for n in ("H_n", "k_a", "H_a"):
+        v, v0 = float(getattr(g, n)), getattr(C.STGains(), n)
+        assert v0 / 20 * (1 - 1e-5) <= v <= v0 * 20 * (1 + 1e-5)
+    back = space.to_gains(space.to_theta(C.STGains()))
+    np.testing.assert_allclose(float(back.k_a), C.STGains().k_a, rtol=1e-4)
+
+
+def test_tune_improves_and_resume_matches_uninterrupted(tmp_path):
+    cfg = tc.from_dict(QUICK)
+    full = run(cfg, tmp_path / "a", progress=False)
+    v = full["validation"]
+    assert v["tuned_rmse_m"] < v["initial_rmse_m"]
+    assert set(full["tuned"]) == {"k_n", "H_n", "k_a", "H_a"}
+    assert run(cfg, tmp_path / "b", progress=False, stop_after=2) is None  # "killed"
+    assert not (tmp_path / "b" / "gains.json").exists()
+    resumed = run(cfg, tmp_path / "b", resume=True, progress=False)
+    assert resumed["tuned"] == full["tuned"]  # bit-identical gains
+    again = run(cfg, tmp_path / "c", progress=False)
+    assert again["tuned"] == full["tuned"]  # deterministic for a seed
+    rows = (tmp_path / "a" / "history.csv").read_text().splitlines()
+    assert rows[0].startswith("iteration,train_cost,validation_cost,grad_norm")
+    assert len(rows) == 5
+    # the tuned gains.json is accepted by simulate --gains
+    assert main(["simulate", "circle", "--duration", "2", "--gains",
+                 str(tmp_path / "a" / "gains.json"), "--out", str(tmp_path / "sim")]) == 0
+    g = json.loads((tmp_path / "a" / "gains.json").read_text())
+    assert g["seeds"]["seed"] == 7 and g["config"]["draws"]["train"] == 2
+
+
+@pytest.mark.parametrize("text, word", [
+    ('scenario = "circle"\nfoo = 1\n', "unknown config key foo"),
+    ('[draws]\ntrain = -3\n', "draws.train"),
+    ('[draws]\ntrain = "many"\n', "draws.train"),
+    ('iterations = 0\n', "iterations"),
+    ('duration = nan\n', "duration"),
+    ('scenario = "mars"\n', "unknown scenario"),
+    ('controller = "pid"\n', "controller"),
+    ('[optimizer]\nname = "adamm"\n', "unknown optimizer"),
+    ('[optimizer]\nlearning_rate = -0.1\n', "learning_rate"),
+    ('[tune]\ngains = ["k_z"]\n', "no gain"),
+    ('[tune]\nbounds = { k_n = [2.0, 1.0] }\n', "bounds"),
+    ('[cost]\nposition = -1.0\n', "cost.position"),
+    ('[cost]\nwhatever = 1.0\n', "unknown config key cost.whatever"),
+    ('scenario = "circle\n', "cannot parse"),
+])
+def test_bad_configs_one_line_exit_2_nothing_written(tmp_path, capsys, text, word):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    out = tmp_path / "out"
+    assert main(["tune", str(p), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and word in err, err
+    assert not out.exists()
+
+
+def test_missing_config_file(tmp_path, capsys):
+    assert main(["tune", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o")]) == 2
+    assert "not found" in capsys.readouterr().err

@@ -1,0 +1,33 @@
+"""`jaxquad tune CONFIG.toml --out DIR [--resume]`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from jaxquad.errors import JaxquadError
+
+
+def add_tune_parser(sub) -> None:
+    s = sub.add_parser("tune", help="tune controller gains by gradient over disturbance draws; "
+                       "write gains.json, history.csv, report.png")
+    s.add_argument("config", help="TOML file (see README; examples in tuning/configs/)")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--resume", action="store_true", help="continue from DIR's last checkpoint")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_tune)
+
+
+def cmd_tune(args) -> int:
+    from .config import load
+    from .loop import run
+
+    cfg = load(args.config)  # validated before anything is written
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise JaxquadError(f"--out {out} exists and is not a folder")
+    res = run(cfg, out, resume=args.resume, progress=not args.quiet)
+    v = res["validation"]
+    print(f"tuned {res['controller']} on {res['scenario']}: validation RMSE "
+          f"{v['initial_rmse_m'] * 100:.3f} -> {v['tuned_rmse_m'] * 100:.3f} cm "
+          f"({res['iterations_run']} iterations) -> {out / 'gains.json'}")
+    return 0

@@ -1,0 +1,168 @@
+"""The `jaxquad tune` configuration: TOML, every key documented and validated.
+
+A mistake (unknown key, wrong type, out-of-range value, unreadable file) raises `JaxquadError`
+with one line naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from typing import Any
+
+from jaxquad.errors import JaxquadError
+
+__all__ = ["TuneConfig", "load", "from_dict", "SCHEMA"]
+
+# section -> key -> (type, default, check, help)
+_POS = ("> 0", lambda v: v > 0)
+_NONNEG = (">= 0", lambda v: v >= 0)
+_ANY = ("", lambda v: True)
+
+SCHEMA: dict[str, dict[str, tuple]] = {
+    "": {
+        "scenario": (str, "circle", _ANY, "a preset name (jaxquad scenarios)"),
+        "wind": (str, None, _ANY, "override the preset's disturbance"),
+        "controller": (str, "st", _ANY, "st | pd | smc | lee"),
+        "duration": (float, 30.0, _POS, "seconds per rollout"),
+        "iterations": (int, 50, _POS, "optimizer steps"),
+        "integrator": (str, "euler", _ANY, "euler | rk4 (physics integrator while tuning)"),
+    },
+    "draws": {
+        "train": (int, 32, _POS, "training disturbance draws"),
+        "validation": (int, 64, _POS, "held-out draws (another key)"),
+        "seed": (int, 0, _NONNEG, "PRNG seed of both draw sets"),
+    },
+    "optimizer": {
+        "name": (str, "adam", _ANY, "any optax optimizer by name"),
+        "learning_rate": (float, 0.05, _POS, "peak learning rate"),
+        "schedule": (str, "constant", _ANY, "constant | cosine | exponential"),
+        "clip_norm": (float, 1.0, _POS, "global gradient-norm clip"),
+    },
+    "tune": {
+        "gains": (list, None, _ANY, "names of the gains to tune (default: all of the "
+                  "controller's primary gains)"),
+        "checkpoint_every": (int, 10, _POS, "iterations between checkpoints"),
+        "validate_every": (int, 5, _POS, "iterations between validation evaluations"),
+        "patience": (int, 4, _POS, "validations without improvement before stopping"),
+        "gradient": (str, "reverse", _ANY, "reverse | forward"),
+        "remat_chunk": (int, 100, _NONNEG, "control steps per checkpointed chunk (0: none)"),
+        "start_scale": (float, 1.0, _POS, "multiply the initial gains (0.2: a poor start)"),
+        "bounds": (dict, None, _ANY, "{gain = [lo, hi]} (default: initial / 20 .. * 20)"),
+    },
+    "cost": {
+        "position": (float, 1.0, _NONNEG, "weight of the position MSE (m^2)"),
+        "attitude": (float, 0.0, _NONNEG, "weight of the mean attitude error"),
+        "effort": (float, 0.0, _NONNEG, "weight of the mean sum of f_i^2 (N^2)"),
+        "chattering": (float, 0.0, _NONNEG, "weight of the chattering index (N/s)"),
+        "saturation": (float, 1e-2, _NONNEG, "weight of the rotor saturation excess (N^2)"),
+        "failure": (float, 10.0, _NONNEG, "cost of a failed run"),
+        "aggregate": (str, "mean", _ANY, "mean | cvar | smoothmax over draws"),
+        "alpha": (float, 0.25, (" in (0, 1]", lambda v: 0 < v <= 1), "CVaR level"),
+    },
+}
+
+_CHOICES = {
+    ("", "controller"): ("st", "pd", "smc", "lee"),
+    ("", "integrator"): ("euler", "rk4"),
+    ("optimizer", "schedule"): ("constant", "cosine", "exponential"),
+    ("tune", "gradient"): ("reverse", "forward"),
+    ("cost", "aggregate"): ("mean", "cvar", "smoothmax"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """A validated configuration; `sections` maps section -> {key: value} with defaults filled."""
+
+    sections: dict[str, dict[str, Any]]
+
+    def __getitem__(self, section: str) -> dict[str, Any]:
+        return self.sections[section]
+
+    def as_dict(self) -> dict[str, Any]:
+        out = dict(self.sections[""])
+        out.update({k: dict(v) for k, v in self.sections.items() if k})
+        return out
+
+
+def _name(section: str, key: str) -> str:
+    return f"{section}.{key}" if section else key
+
+
+def _check_value(section: str, key: str, value: Any) -> Any:
+    typ, _, (rule, ok), _ = SCHEMA[section][key]
+    name = _name(section, key)
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise JaxquadError(f"config key {name} must be a number (got {value!r})")
+        value = float(value)
+        if not math.isfinite(value):
+            raise JaxquadError(f"config key {name} must be finite (got {value})")
+    elif typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise JaxquadError(f"config key {name} must be an integer (got {value!r})")
+    elif not isinstance(value, typ):
+        raise JaxquadError(f"config key {name} must be a {typ.__name__} (got {value!r})")
+    if not ok(value):
+        raise JaxquadError(f"config key {name} must be {rule.strip()} (got {value!r})")
+    choices = _CHOICES.get((section, key))
+    if choices and value not in choices:
+        raise JaxquadError(f"config key {name} must be one of {', '.join(choices)} "
+                           f"(got {value!r})")
+    return value
+
+
+def from_dict(data: dict[str, Any]) -> TuneConfig:
+    """Validate a parsed TOML document."""
+    if not isinstance(data, dict):
+        raise JaxquadError("the config must be a TOML table")
+    sections: dict[str, dict[str, Any]] = {s: {} for s in SCHEMA}
+    for key, value in data.items():
+        if key in SCHEMA and key:
+            if not isinstance(value, dict):
+                raise JaxquadError(f"config key {key} must be a table [{key}]")
+            for k, v in value.items():
+                if k not in SCHEMA[key]:
+                    raise JaxquadError(f"unknown config key {key}.{k} (known: "
+                                       f"{', '.join(SCHEMA[key])})")
+                sections[key][k] = _check_value(key, k, v)
+        elif key in SCHEMA[""]:
+            sections[""][key] = _check_value("", key, value)
+        else:
+            raise JaxquadError(f"unknown config key {key} (known: "
+                               f"{', '.join(list(SCHEMA[''])+[s for s in SCHEMA if s])})")
+    for s, keys in SCHEMA.items():
+        for k, (_, default, _, _) in keys.items():
+            sections[s].setdefault(k, default)
+    gains = sections["tune"]["gains"]
+    if gains is not None:
+        if not gains or not all(isinstance(g, str) for g in gains):
+            raise JaxquadError("config key tune.gains must be a non-empty list of gain names")
+        if len(set(gains)) != len(gains):
+            raise JaxquadError("config key tune.gains lists a gain twice")
+    bounds = sections["tune"]["bounds"] or {}
+    for g, b in bounds.items():
+        if (not isinstance(b, list) or len(b) != 2
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in b)):
+            raise JaxquadError(f"config key tune.bounds.{g} must be [lo, hi] (got {b!r})")
+        if not (0 < b[0] < b[1] and math.isfinite(b[1])):
+            raise JaxquadError(f"config key tune.bounds.{g} must satisfy 0 < lo < hi (got {b})")
+    return TuneConfig(sections)
+
+
+def load(path: str) -> TuneConfig:
+    """Read and validate a TOML file."""
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise JaxquadError(f"config file not found: {path}")
+    except IsADirectoryError:
+        raise JaxquadError(f"config path is a folder, not a file: {path}")
+    except tomllib.TOMLDecodeError as e:
+        raise JaxquadError(f"cannot parse {path}: {e}".splitlines()[0])
+    except (OSError, UnicodeDecodeError) as e:
+        raise JaxquadError(f"cannot read config {path}: {e}".splitlines()[0])
+    return from_dict(data)

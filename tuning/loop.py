@@ -1,0 +1,306 @@
+"""The optax tuning loop: gradients through the closed loop, validation, early stopping,
+atomic checkpoints and exact resume.
+
+Determinism: the training and validation draws come from `fold_in(key(seed), 0)` and
+`fold_in(key(seed), 1)`; the loop is a fixed sequence of jitted calls, so the same config and seed
+give the same gains, and a resumed run continues bit-for-bit from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxquad import _io
+from jaxquad import controllers as ctl
+from jaxquad import rollout as ro
+from jaxquad import scenarios as scn
+from jaxquad.errors import JaxquadError
+
+from .config import TuneConfig
+from .objective import CostWeights, GainSpace, make_objective
+
+__all__ = ["PRIMARY_GAINS", "Tuner", "run"]
+
+PRIMARY_GAINS = {
+    "st": ("k_n", "H_n", "k_a", "H_a"),
+    "pd": ("kp_n", "kd_n", "kp_a", "kd_a"),
+    "smc": ("k_n", "K_n", "k_a", "K_a"),
+    "lee": ("k_x", "k_v", "k_R", "k_Omega"),
+}
+
+
+def _optimizer(name: str, schedule) -> optax.GradientTransformation:
+    factory = getattr(optax, name, None)
+    if name.startswith("_") or not callable(factory):
+        raise JaxquadError(f"unknown optimizer {name!r} (any optax optimizer, e.g. adam, sgd, "
+                           f"adamw, lion)")
+    try:
+        tx = factory(learning_rate=schedule)
+    except TypeError:
+        raise JaxquadError(f"optax.{name} is not an optimizer taking a learning rate")
+    if not isinstance(tx, optax.GradientTransformation):
+        raise JaxquadError(f"optax.{name} is not an optimizer")
+    return tx
+
+
+def _schedule(kind: str, lr: float, steps: int):
+    if kind == "constant":
+        return optax.constant_schedule(lr)
+    if kind == "cosine":
+        return optax.cosine_decay_schedule(lr, max(steps, 1), alpha=0.05)
+    return optax.exponential_decay(lr, transition_steps=max(steps, 1), decay_rate=0.1)
+
+
+class Tuner:
+    """Everything a tuning run needs, built from a validated `TuneConfig`."""
+
+    def __init__(self, cfg: TuneConfig):
+        top, d, o, t, c = cfg[""], cfg["draws"], cfg["optimizer"], cfg["tune"], cfg["cost"]
+        self.cfg = cfg
+        self.scenario = scn.get(top["scenario"], wind=top["wind"], duration=top["duration"])
+        self.controller = ctl.make(top["controller"])
+        names = tuple(t["gains"] or PRIMARY_GAINS[top["controller"]])
+        defaults = self.controller.default_gains()
+        known = [f.name for f in dataclasses.fields(defaults)]
+        for n in names:
+            if n not in known:
+                raise JaxquadError(f"config key tune.gains: {top['controller']} has no gain {n!r}"
+                                   f" (known: {', '.join(known)})")
+        bounds = {k: tuple(v) for k, v in (t["bounds"] or {}).items()}
+        for k in bounds:
+            if k not in names:
+                raise JaxquadError(f"config key tune.bounds.{k}: {k} is not a tuned gain")
+        self.space = GainSpace.build(defaults, names, bounds)
+        start = dataclasses.replace(defaults, **{n: float(np.mean(getattr(defaults, n)))
+                                                 * t["start_scale"] for n in names})
+        self.theta0 = self.space.to_theta(start)
+        self.initial_gains = self.space.to_gains(self.theta0)
+        self.rollout_cfg = ro.RolloutConfig(self.scenario, self.controller, log=False,
+                                            integrator=top["integrator"],
+                                            remat_chunk=t["remat_chunk"])
+        self.params = ro.default_params()
+        key = jax.random.key(d["seed"])
+        fam = self.scenario.disturbance
+        self.train_draws = ro.sample_draws(fam, jax.random.fold_in(key, 0), d["train"])
+        self.val_draws = ro.sample_draws(fam, jax.random.fold_in(key, 1), d["validation"])
+        weights = CostWeights(**{k: c[k] for k in ("position", "attitude", "effort",
+                                                   "chattering", "saturation", "failure")})
+        self.objective = make_objective(self.rollout_cfg, self.space, self.params, weights,
+                                        c["aggregate"], c["alpha"])
+        steps = top["iterations"]
+        self.tx = optax.apply_if_finite(optax.chain(
+            optax.clip_by_global_norm(o["clip_norm"]),
+            _optimizer(o["name"], _schedule(o["schedule"], o["learning_rate"], steps))),
+            max_consecutive_errors=10 ** 9)
+        obj = self.objective
+        if t["gradient"] == "reverse":
+            self._grad = jax.jit(jax.value_and_grad(lambda th, dr: obj(th, dr)[0]))
+        else:  # forward mode: one tangent per tuned gain (cheaper memory, fine for few gains)
+            def vg(th, dr):
+                return obj(th, dr)[0], jax.jacfwd(lambda x: obj(x, dr)[0])(th)
+            self._grad = jax.jit(vg)
+        self._eval = jax.jit(obj)
+
+        @jax.jit
+        def apply(theta, opt_state, grad):
+            updates, opt_state = self.tx.update(grad, opt_state, theta)
+            return optax.apply_updates(theta, updates), opt_state
+
+        self._apply = apply
+
+    def evaluate(self, theta, draws) -> tuple[float, dict[str, Any]]:
+        """Objective and RMSE summary (failed draws excluded from the mean, counted)."""
+        cost, m = self._eval(theta, draws)
+        rmse = np.asarray(m.rmse_m)
+        failed = np.asarray(m.failed)
+        ok = ~failed
+        return float(cost), {"rmse_m": float(rmse[ok].mean()) if ok.any() else float("nan"),
+                             "failures": int(failed.sum())}
+
+
+def _checkpoint_paths(out: Path) -> tuple[Path, Path]:
+    return out / "checkpoint.npz", out / "checkpoint.json"
+
+
+def _save_checkpoint(out: Path, it: int, theta, opt_state, state: dict) -> None:
+    leaves = jax.tree_util.tree_leaves(opt_state)
+    npz, js = _checkpoint_paths(out)
+    _io.write_npz(npz, theta=np.asarray(theta), **{f"opt_{i}": np.asarray(x)
+                                                   for i, x in enumerate(leaves)})
+    # the JSON names the npz's iteration: a crash between the two writes is detected on resume
+    _io.write_json(js, dict(state, iteration=it, n_opt_leaves=len(leaves)))
+
+
+def _load_checkpoint(out: Path, tuner: Tuner):
+    npz, js = _checkpoint_paths(out)
+    if not js.exists() or not npz.exists():
+        return None
+    try:
+        state = json.loads(js.read_text())
+        data = np.load(npz)
+        template = tuner.tx.init(tuner.theta0)
+        treedef = jax.tree_util.tree_structure(template)
+        tleaves = jax.tree_util.tree_leaves(template)
+        if state["n_opt_leaves"] != len(tleaves):
+            raise ValueError("optimizer state does not match the config")
+        leaves = [jnp.asarray(data[f"opt_{i}"], dtype=jnp.asarray(x).dtype)
+                  for i, x in enumerate(tleaves)]
+        return (state, jnp.asarray(data["theta"]), jax.tree_util.tree_unflatten(treedef, leaves))
+    except (OSError, ValueError, KeyError, json.JSONDecodeError) as e:
+        raise JaxquadError(f"cannot resume from {js}: {e}")
+
+
+def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
+        progress: bool = True, stop_after: int | None = None) -> dict[str, Any] | None:
+    """Tune, validate and (if `out`) write gains.json, history.csv, report.png and checkpoints.
+
+    Returns the gains.json content.  `stop_after` (testing an interrupted run) stops after that
+    many iterations of this call, right after a checkpoint, and returns None.
+    """
+    tuner = Tuner(cfg)
+    top, t = cfg[""], cfg["tune"]
+    out = Path(out) if out is not None else None
+    theta, opt_state = tuner.theta0, tuner.tx.init(tuner.theta0)
+    history: list[dict[str, Any]] = []
+    best = {"val_cost": math.inf, "theta": [float(x) for x in tuner.theta0], "stale": 0}
+    start = 0
+    if resume and out is not None:
+        ck = _load_checkpoint(out, tuner)
+        if ck is not None:
+            state, theta, opt_state = ck
+            if state.get("config") != cfg.as_dict():
+                raise JaxquadError("cannot resume: the config differs from the checkpoint's")
+            start, history, best = state["iteration"], state["history"], state["best"]
+            # JSON stores non-finite floats as null
+            best["val_cost"] = math.inf if best["val_cost"] is None else best["val_cost"]
+            for row in history:
+                for k, v in row.items():
+                    if v is None:
+                        row[k] = float("nan")
+    init_cost, init_val = tuner.evaluate(tuner.theta0, tuner.val_draws)
+    n_iter = top["iterations"]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_iter, initial=start, desc="tune", unit="it", dynamic_ncols=True)
+    stopped_early = bool(best.get("stopped", False))
+    it = start
+    while it < n_iter and not stopped_early:
+        cost, grad = tuner._grad(theta, tuner.train_draws)
+        gnorm = float(jnp.linalg.norm(grad))
+        theta, opt_state = tuner._apply(theta, opt_state, grad)
+        it += 1
+        row = {"iteration": it, "train_cost": float(cost), "validation_cost": float("nan"),
+               "grad_norm": gnorm,
+               "skipped": int(opt_state.total_notfinite)}
+        if it % t["validate_every"] == 0 or it == n_iter:
+            vcost, _ = tuner.evaluate(theta, tuner.val_draws)
+            row["validation_cost"] = vcost
+            if vcost < best["val_cost"]:
+                best = {"val_cost": vcost, "theta": [float(x) for x in theta], "stale": 0}
+            else:
+                best["stale"] += 1
+                if best["stale"] >= t["patience"]:
+                    stopped_early = True
+                    best["stopped"] = True
+        row.update(tuner.space.values(tuner.space.to_gains(theta)))
+        history.append(row)
+        if bar is not None:
+            bar.set_postfix(train=f"{row['train_cost']:.3g}",
+                            val=f"{best['val_cost']:.3g}")
+            bar.update(1)
+        if out is not None and (it % t["checkpoint_every"] == 0 or it == n_iter
+                                or stopped_early):
+            _save_checkpoint(out, it, theta, opt_state,
+                             {"config": cfg.as_dict(), "history": history, "best": best})
+            if stop_after is not None and it - start >= stop_after:
+                if bar is not None:
+                    bar.close()
+                return None
+    if bar is not None:
+        bar.close()
+    best_theta = jnp.asarray(best["theta"], dtype=tuner.theta0.dtype)
+    tuned_gains = tuner.space.to_gains(best_theta)
+    tuned_cost, tuned_val = tuner.evaluate(best_theta, tuner.val_draws)
+    result = {
+        "controller": top["controller"],
+        "scenario": tuner.scenario.name,
+        "initial": tuner.space.values(tuner.initial_gains),
+        "tuned": tuner.space.values(tuned_gains),
+        "validation": {"initial_rmse_m": init_val["rmse_m"], "tuned_rmse_m": tuned_val["rmse_m"],
+                       "initial_cost": init_cost, "tuned_cost": tuned_cost,
+                       "initial_failures": init_val["failures"],
+                       "tuned_failures": tuned_val["failures"],
+                       "draws": cfg["draws"]["validation"]},
+        "iterations_run": it, "stopped_early": stopped_early,
+        "skipped_updates": int(history[-1]["skipped"]) if history else 0,
+        "seeds": {"seed": cfg["draws"]["seed"], "train_key": "fold_in(key(seed), 0)",
+                  "validation_key": "fold_in(key(seed), 1)"},
+        "config": cfg.as_dict(),
+    }
+    if out is not None:
+        _write_outputs(out, tuner, result, history, tuned_gains)
+    return result
+
+
+def _write_outputs(out: Path, tuner: Tuner, result: dict, history: list[dict], tuned) -> None:
+    cols = ["iteration", "train_cost", "validation_cost", "grad_norm", "skipped",
+            *tuner.space.names]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
+    w.writeheader()
+    for row in history:
+        w.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else v)
+                    for k, v in row.items()})
+    _io.write_text(out / "history.csv", buf.getvalue())
+    _io.save_figure(_report_figure(tuner, history, tuned), out / "report.png")
+    _io.write_json(out / "gains.json", result)
+
+
+def _report_figure(tuner: Tuner, history: list[dict], tuned):
+    import matplotlib.pyplot as plt
+
+    from jaxquad.plots import style
+
+    style()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    it = [r["iteration"] for r in history]
+    axes[0].semilogy(it, [r["train_cost"] for r in history], label="train")
+    vi = [(r["iteration"], r["validation_cost"]) for r in history
+          if not math.isnan(r["validation_cost"])]
+    if vi:
+        axes[0].semilogy(*zip(*vi), "o-", label="validation")
+    axes[0].set_xlabel("iteration")
+    axes[0].set_ylabel("cost (m^2)")
+    axes[0].legend()
+    draw = jax.tree_util.tree_map(lambda x: x[0], tuner.val_draws)
+    cfg = dataclasses.replace(tuner.rollout_cfg, log=True, remat_chunk=0)
+    for gains, label, c in [(tuner.initial_gains, "initial", "C1"), (tuned, "tuned", "C0")]:
+        log = ro._run(cfg, gains, tuner.params, draw).log
+        err = np.linalg.norm(np.asarray(log.p) - np.asarray(log.ref.p), axis=1)
+        axes[1].plot(np.asarray(log.t), err * 100, c, lw=1, label=label)
+        axes[2].plot(np.asarray(log.p)[:, 1], np.asarray(log.p)[:, 0], c, lw=1, label=label)
+    r = np.asarray(log.ref.p)
+    axes[2].plot(r[:, 1], r[:, 0], "k--", lw=0.8, label="reference")
+    axes[1].set_xlabel("time (s)")
+    axes[1].set_ylabel("position error (cm)")
+    axes[1].legend()
+    axes[2].set_xlabel("y east (m)")
+    axes[2].set_ylabel("x north (m)")
+    axes[2].set_aspect("equal", adjustable="datalim")
+    axes[2].legend()
+    fig.suptitle(f"{tuner.scenario.name}: tuning on the first validation draw")
+    fig.tight_layout()
+    return fig

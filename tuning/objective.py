@@ -1,0 +1,115 @@
+"""Robust objectives of controller gains over a batch of disturbance draws.
+
+    J(gains) = aggregate_over_draws( w_pos * MSE + w_att * attitude error + w_eff * effort
+                                     + w_chat * chattering + w_sat * saturation excess
+                                     + w_fail * failed )
+
+Gains are tuned in an unconstrained space theta: gain = exp(log_lo + (log_hi - log_lo) *
+sigmoid(theta)), which keeps every gain positive and inside the user's [lo, hi] bounds with a
+smooth, invertible map.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxquad import rollout as ro
+from jaxquad.errors import JaxquadError
+
+__all__ = ["CostWeights", "GainSpace", "aggregate", "make_objective", "AGGREGATES"]
+
+AGGREGATES = ("mean", "cvar", "smoothmax")
+
+
+@dataclasses.dataclass(frozen=True)
+class CostWeights:
+    """Weights of the objective's terms (position MSE in m^2 is the reference unit)."""
+
+    position: float = 1.0
+    attitude: float = 0.0
+    effort: float = 0.0
+    chattering: float = 0.0
+    saturation: float = 1e-2
+    failure: float = 10.0
+
+
+class GainSpace(NamedTuple):
+    """The tuned gains: names, log-bounds, and the untuned base gains."""
+
+    names: tuple[str, ...]
+    log_lo: Any  # (n,)
+    log_hi: Any  # (n,)
+    base: Any    # the controller's full gains pytree
+
+    def to_gains(self, theta):
+        """Unconstrained theta (n,) -> the gains pytree."""
+        g = jnp.exp(self.log_lo + (self.log_hi - self.log_lo) * jax.nn.sigmoid(theta))
+        return dataclasses.replace(self.base, **{n: g[i] for i, n in enumerate(self.names)})
+
+    def to_theta(self, gains) -> jnp.ndarray:
+        """The gains pytree -> theta (inverse of `to_gains`; values clipped into the bounds)."""
+        vals = np.array([float(np.mean(getattr(gains, n))) for n in self.names])
+        u = (np.log(vals) - np.asarray(self.log_lo)) / (np.asarray(self.log_hi)
+                                                        - np.asarray(self.log_lo))
+        u = np.clip(u, 1e-4, 1 - 1e-4)
+        return jnp.asarray(np.log(u / (1 - u)))
+
+    def values(self, gains) -> dict[str, float]:
+        return {n: float(np.mean(getattr(gains, n))) for n in self.names}
+
+    @staticmethod
+    def build(base, names, bounds: dict[str, tuple[float, float]] | None = None,
+              spread: float = 20.0) -> "GainSpace":
+        """Bounds default to [g0 / spread, g0 * spread] around the base value g0."""
+        bounds = bounds or {}
+        lo, hi = [], []
+        for n in names:
+            v = getattr(base, n)
+            if v is None:
+                raise JaxquadError(f"gain {n} has no value to start from; set it first")
+            g0 = float(np.mean(v))
+            a, b = bounds.get(n, (g0 / spread, g0 * spread))
+            if not (0 < a < b and np.isfinite(a) and np.isfinite(b)):
+                raise JaxquadError(f"bounds of gain {n} must satisfy 0 < lo < hi (got {a}, {b})")
+            lo.append(np.log(a))
+            hi.append(np.log(b))
+        return GainSpace(tuple(names), jnp.asarray(lo), jnp.asarray(hi), base)
+
+
+def aggregate(costs, kind: str = "mean", alpha: float = 0.25, temperature: float = 0.1):
+    """Aggregate per-draw costs (n,): mean, CVaR_alpha (mean of the worst alpha-fraction), or a
+    smooth maximum (temperature * logsumexp(c / temperature) relative to the mean scale)."""
+    if kind == "mean":
+        return jnp.mean(costs)
+    if kind == "cvar":
+        k = max(1, int(np.ceil(alpha * costs.shape[0])))
+        return jnp.mean(jax.lax.top_k(costs, k)[0])
+    if kind == "smoothmax":
+        scale = jax.lax.stop_gradient(jnp.mean(costs)) + 1e-12
+        t = temperature * scale
+        return t * (jax.nn.logsumexp(costs / t) - jnp.log(costs.shape[0]))
+    raise JaxquadError(f"unknown aggregate {kind!r}; choose one of {', '.join(AGGREGATES)}")
+
+
+def per_draw_cost(m, w: CostWeights):
+    """The scalar cost of one run's `Metrics`."""
+    return (w.position * m.mse_m2 + w.attitude * m.attitude_error_mean + w.effort * m.effort
+            + w.chattering * m.chattering_index + w.saturation * m.saturation_excess
+            + w.failure * m.failed.astype(m.mse_m2.dtype))
+
+
+def make_objective(cfg: ro.RolloutConfig, space: GainSpace, params, weights: CostWeights,
+                   kind: str = "mean", alpha: float = 0.25):
+    """theta, draws -> (objective, per-draw metrics); pure, so jit / grad it."""
+
+    def objective(theta, draws):
+        gains = space.to_gains(theta)
+        m = jax.vmap(lambda d: ro.rollout(cfg, gains, params, d).metrics)(draws)
+        return aggregate(per_draw_cost(m, weights), kind, alpha), m
+
+    return objective
