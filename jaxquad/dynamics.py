@@ -156,7 +156,7 @@ def aerodynamic_force(params: VehicleParams, R: Array, v: Array, wind: Array
     """Aerodynamic force D_xi = R W^T F_A (inertial, N) and moments (L, M, N) (body, N m).
 
     The air-relative velocity in the body frame is u_b = R^T (v - wind) (airspeed V = |u_b|), the
-    angle of attack alpha = atan2(w, u) and sideslip beta = asin(v / V) give the body -> wind
+    angle of attack alpha = atan2(w, u) and sideslip beta = asin(v / V) = atan2(v, |(u, w)|) give the body -> wind
     matrix W of the paper; its first row is u_b / V.  In wind axes F_A = (-D, Y, -L) with
     D = q C_D A, Y = q C_Y A beta, L = q C_L A alpha, q = rho V^2 / 2 (the paper lists the same
     three forces as (L, Y, D)).  With the default coefficients only the drag acts and
@@ -169,15 +169,18 @@ def aerodynamic_force(params: VehicleParams, R: Array, v: Array, wind: Array
     # Angles, NaN-safe at zero airspeed (double where on every division and atan2).
     uw_sq = u * u + w * w
     ok = uw_sq > 1e-12
-    uw = jnp.sqrt(jnp.where(ok, uw_sq, 1.0))
-    ca = jnp.where(ok, u / uw, 1.0)
-    sa = jnp.where(ok, w / uw, 0.0)
+    uw = jnp.where(ok, jnp.sqrt(jnp.where(ok, uw_sq, 1.0)), 0.0)
+    ca = jnp.where(ok, u / jnp.where(ok, uw, 1.0), 1.0)
+    sa = jnp.where(ok, w / jnp.where(ok, uw, 1.0), 0.0)
     okV = V > 1e-6
     Vs = jnp.where(okV, V, 1.0)
     sb = jnp.where(okV, vv / Vs, 0.0)
     cb = jnp.where(okV, uw / Vs, 1.0)
     alpha = jnp.where(ok, jnp.arctan2(jnp.where(ok, w, 0.0), jnp.where(ok, u, 1.0)), 0.0)
-    beta = jnp.arcsin(jnp.clip(sb, -1.0, 1.0))
+    # beta = atan2(v, sqrt(u^2 + w^2)), not asin(v / V): asin has an infinite derivative when
+    # the relative wind is purely lateral, and even a zero cotangent times it is a NaN gradient
+    # (seen in 3 of 32 draws of a 30 s circle in the persistent wind).
+    beta = jnp.where(okV, jnp.arctan2(jnp.where(okV, vv, 0.0), jnp.where(okV, uw, 1.0)), 0.0)
     q = 0.5 * params.air_density * V * V
     # W^T F_A with F_A = (-D, Y, -L); row0 of W = u_b / V, so -D row0 = -(q/V) C_D A u_b.
     drag_b = -params.drag_area * q_over_V * ub

@@ -258,7 +258,11 @@ def euler_zyx(R: Array) -> Array:
     For plots and reports only: the state is the rotation matrix.
     """
     yaw = jnp.arctan2(R[1, 0], R[0, 0])
-    pitch = -jnp.arcsin(jnp.clip(R[2, 0], -1.0, 1.0))
+    # atan2 rather than asin: finite gradient at pitch = +-90 deg (asin' is infinite there)
+    c_sq = R[2, 1] * R[2, 1] + R[2, 2] * R[2, 2]
+    ok = c_sq > 0
+    c = jnp.where(ok, jnp.sqrt(jnp.where(ok, c_sq, 1.0)), 0.0)
+    pitch = -jnp.arctan2(R[2, 0], c)
     roll = jnp.arctan2(R[2, 1], R[2, 2])
     return _v(yaw, pitch, roll)
 

@@ -155,6 +155,11 @@ def test_drag_pushes_along_relative_wind(x64):
     q = p.replace(side_area=0.01, lift_area=0.02, aero_moment=np.array([1e-3, 1e-3, 1e-3]))
     g = jax.grad(lambda vv: D.aerodynamic_force(q, R, vv, wind)[0].sum())(wind)
     assert np.all(np.isfinite(g))
+    # purely lateral relative wind (sideslip 90 deg): asin' would be infinite there
+    lateral = wind - so3.matvec(R, jnp.array([0.0, 2.0, 0.0]))
+    for coeffs in [p, q]:
+        g = jax.grad(lambda vv: D.aerodynamic_force(coeffs, R, vv, wind)[0].sum())(lateral)
+        assert np.all(np.isfinite(g))
 
 
 def test_motor_lag(x64):

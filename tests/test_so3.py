@@ -124,3 +124,9 @@ def test_dexp_inv_matches_finite_difference(x64):
     rhs = so3.exp(u) @ so3.exp(h * w)
     # truncation error of dexp_inv is O(|u|^4 |w|) ~ 1e-8 relative
     assert np.abs(lhs - rhs).max() / h < 1e-7
+
+
+def test_euler_gradient_finite_at_gimbal_lock(x64):
+    R = so3.from_euler_zyx(0.3, np.pi / 2, 0.0)
+    g = jax.grad(lambda M: so3.euler_zyx(M).sum())(R)
+    assert np.all(np.isfinite(g))
