@@ -46,7 +46,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "checkpoint_every": (int, 10, _POS, "iterations between checkpoints"),
         "validate_every": (int, 5, _POS, "iterations between validation evaluations"),
         "patience": (int, 4, _POS, "validations without improvement before stopping"),
-        "gradient": (str, "reverse", _ANY, "reverse | forward"),
+        "gradient": (str, "forward", _ANY, "forward (default: 6x a rollout for 4 gains) | reverse (13x)"),
         "remat_chunk": (int, 100, _NONNEG, "control steps per checkpointed chunk (0: none)"),
         "start_scale": (float, 1.0, _POS, "multiply the initial gains (0.2: a poor start)"),
         "bounds": (dict, None, _ANY, "{gain = [lo, hi]} (default: initial / 20 .. * 20)"),
