@@ -133,6 +133,12 @@ def cmd_compare(args) -> int:
     return 0
 
 
+_PLUGINS = (("tuning.cli", "add_tune_parser"),
+            ("jaxquad.montecarlo_cli", "add_montecarlo_parser"),
+            ("jaxquad.figures", "add_figures_parser"),
+            ("jaxquad.bench", "add_bench_parser"))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="jaxquad", description="Differentiable quadrotor navigation on SE(3): "
                 "simulate, compare and tune the paper's super-twisting controllers.")
@@ -163,18 +169,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None)
     s.set_defaults(func=cmd_compare)
 
-    try:
-        from tuning.cli import add_tune_parser
-    except ImportError:  # tuning not installed (it ships in the same distribution)
-        add_tune_parser = None
-    if add_tune_parser is not None:
-        add_tune_parser(sub)
-    try:
-        from .bench import add_bench_parser
-    except ImportError:
-        add_bench_parser = None
-    if add_bench_parser is not None:
-        add_bench_parser(sub)
+    # Subcommands that live in their own modules register themselves: each module has an
+    # add_<name>_parser(sub).  A module that is absent is skipped; one that fails to import raises.
+    import importlib
+    import importlib.util
+
+    for module, fn in _PLUGINS:
+        if importlib.util.find_spec(module) is not None:
+            getattr(importlib.import_module(module), fn)(sub)
     return p
 
 
