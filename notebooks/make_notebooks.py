@@ -1,0 +1,400 @@
+"""Write the notebooks of this folder (outputs cleared) from the cell sources below.
+
+    python notebooks/make_notebooks.py
+
+Edit the cells here, not the .ipynb files, and rerun: the stored notebooks are this script's
+output.  Each notebook's first code cell reads JAXQUAD_NB_SMALL=1 (set by tests/test_notebooks.py)
+and then runs a small configuration: shorter flights, fewer draws and iterations.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import nbformat
+from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+
+HERE = Path(__file__).resolve().parent
+
+SETUP = '''\
+import os
+SMALL = os.environ.get("JAXQUAD_NB_SMALL", "") == "1"  # the test suite's small configuration
+'''
+
+
+def md(text: str):
+    return new_markdown_cell(text.strip("\n"))
+
+
+def code(text: str):
+    return new_code_cell(text.strip("\n"))
+
+
+# --------------------------------------------------------------------------------------------
+QUICKSTART = [
+    md("""
+# 01 · Quickstart: fly the paper's circle
+
+jaxquad simulates the super-twisting (ST) navigation scheme of *Robust Geometric Navigation of a
+Quadrotor UAV on SE(3)*: an AR.Drone 2.0 model, a guidance frame turning the position command
+into a desired attitude `R_d`, and ST sliding-mode controllers for position and attitude.
+Conventions: NED inertial frame (z down; the plots show altitude up), FRD body frame, SI units.
+
+This notebook flies the circle of the paper's §4.1 (radius 1.5 m, 2.4 rpm, altitude 1.5 m),
+plots it, then changes one gain and explains what changes.
+"""),
+    code(SETUP + '''
+# Parameters (the tests run the small configuration).
+DURATION = 12.0 if SMALL else 50.0   # s of flight
+WIND = "persistent"                  # the paper's persistent wind, sin/cos mix in X and Y
+'''),
+    code('''
+import numpy as np
+import matplotlib.pyplot as plt
+from jaxquad import rollout, scenarios, figures
+from jaxquad.plots import flight_figure
+
+for name in scenarios.names():
+    sc = scenarios.get(name)
+    print(f"{name:12s} {sc.duration:5.1f} s  {sc.description}")
+'''),
+    md("""
+## One flight
+
+`rollout.simulate` builds the closed loop (reference → controller → rotor mixing and saturation →
+disturbance → RK4 integration, under one `lax.scan`), jit-compiles it once and runs it. It
+returns a `Log` (time series at the 200 Hz control rate) and `Metrics` (counted after the
+scenario's transient).
+"""),
+    code('''
+res = rollout.simulate("circle", "st", wind=WIND, duration=DURATION)
+log, m = res.log, res.metrics
+print("log.p", log.p.shape, "(control steps, xyz NED, m)")
+print(f"RMSE {float(m.rmse_m) * 100:.3f} cm; max error per axis "
+      f"{np.round(np.asarray(m.max_abs_error_m) * 100, 3)} cm; failed: {bool(m.failed)}")
+fig = flight_figure(log, f"circle + {WIND} wind, ST, default gains")
+'''),
+    md("""
+The same panels as the paper's figures are in `jaxquad.figures` (the command `jaxquad figures`
+draws them all). The yaw turns with the path tangent: the guidance frame's heading is the path
+direction (DESIGN §3c).
+"""),
+    code('''
+flight = figures.Flight("circle", "st", WIND, log, m)
+figures.yaw_figure(flight, wrapped=True);
+figures.vectors_figure(flight);
+'''),
+    md("""
+## Change a gain and see why
+
+The position sliding variable is `s_n = e_v + k_n e_p` (e_p = p − p_d, e_v = v − v_d). The ST
+drives `s_n` to a small band around 0; on the surface `de_p/dt = −k_n e_p`, so the slope `k_n`
+(1/s) sets how fast a position error decays, and whatever residual `s_n` the wind leaves bounds
+the position error: `|e_p| ≲ max|s_n| / k_n` once the transient is over. Lowering `k_n` from 2.5 to 0.5 /s should therefore give a
+slower recovery and a larger error under the same wind.
+
+`H_n` (m/s³) is the ST's bound on the rate of change of the lumped disturbance: with the paper's
+rule `c = 1.5 √H`, `b = 1.1 H`, a smaller `H_n` means a weaker integral action `w_n`, which then
+lags the wind.
+"""),
+    code('''
+from jaxquad import controllers
+
+variants = {"default (k_n 2.5, H_n 4)": {},
+            "k_n = 0.5 /s": {"k_n": 0.5},
+            "H_n = 0.3 m/s^3": {"H_n": 0.3}}
+runs = {}
+for label, change in variants.items():
+    gains = controllers.gains_from_dict(controllers.make("st"), change) if change else None
+    runs[label] = rollout.simulate("circle", "st", gains, wind=WIND, duration=DURATION)
+
+fig, ax = plt.subplots(figsize=(8, 3.5))
+for label, r in runs.items():
+    e = np.linalg.norm(np.asarray(r.log.p - r.log.ref.p), axis=-1) * 100
+    ax.semilogy(np.asarray(r.log.t), np.maximum(e, 1e-4), lw=1,
+                label=f"{label}: RMSE {float(r.metrics.rmse_m) * 100:.2f} cm")
+ax.set_xlabel("time (s)"); ax.set_ylabel("|p - p_d| (cm)"); ax.legend()
+ax.set_title("the same wind, three position gains");
+'''),
+    code('''
+# Why: the residual of the sliding variable, divided by k_n, bounds the position error.
+for label, r in runs.items():
+    k_n = float(np.mean(controllers.gains_from_dict(controllers.make("st"), variants[label]).k_n))
+    after = np.asarray(r.log.t) > min(5.0, DURATION / 2)
+    s = np.abs(np.asarray(r.log.s_n))[after].max()
+    e = np.abs(np.asarray(r.log.p - r.log.ref.p))[after].max()
+    print(f"{label:26s} max|s_n| {s:.2e} m/s  max|s_n|/k_n {s / k_n * 100:.3f} cm  "
+          f"(bound)  max|e_p| {e * 100:.3f} cm")
+'''),
+    md("""
+Next: `02-gain-tuning` tunes these gains by gradient descent through the simulator;
+`03-monte-carlo` checks them over many random draws; `04-paper-errata` shows where the paper's
+printed equations fail.
+"""),
+]
+
+# --------------------------------------------------------------------------------------------
+TUNING = [
+    md("""
+# 02 · Gain tuning by gradient, step by step
+
+The whole closed loop is a differentiable JAX function of the gains, so a tracking cost over a
+batch of disturbance draws can be minimised with optax. This is what `jaxquad tune CONFIG.toml`
+does (`tuning/loop.py`); here are the same steps, one at a time:
+
+1. a static `RolloutConfig` (scenario, controller, integrator);
+2. a bounded gain space: the tuned gains are `exp(lo + (hi − lo) σ(θ))`, θ unconstrained;
+3. the objective: the mean position MSE (m²) over vmapped draws, plus a small saturation term;
+4. its gradient, checked against central finite differences in float64;
+5. an optax loop (Adam with gradient clipping);
+6. before/after flights on held-out draws.
+"""),
+    code(SETUP + '''
+DURATION = 4.0 if SMALL else 20.0       # s per rollout while tuning
+DRAWS = 2 if SMALL else 8               # training disturbance draws
+VALIDATION = 2 if SMALL else 16         # held-out draws
+ITERATIONS = 5 if SMALL else 40         # optimizer steps
+FD_DURATION = 1.0 if SMALL else 2.0     # s, for the float64 finite-difference check
+START_SCALE = 0.3                       # start from poor gains: 0.3 x the defaults
+'''),
+    code('''
+import time
+import jax, jax.numpy as jnp, numpy as np, optax
+import matplotlib.pyplot as plt
+from jaxquad import controllers as C, rollout as ro, scenarios as scn
+from tuning.objective import CostWeights, GainSpace, make_objective
+
+NAMES = ("k_n", "H_n", "k_a", "H_a")
+sc = scn.get("circle", wind="persistent", duration=DURATION)
+cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler", remat_chunk=100)
+space = GainSpace.build(C.STGains(), NAMES)       # bounds: default / 20 .. default * 20
+params = ro.default_params()
+key = jax.random.key(0)
+train = ro.sample_draws(sc.disturbance, jax.random.fold_in(key, 0), DRAWS)
+val = ro.sample_draws(sc.disturbance, jax.random.fold_in(key, 1), VALIDATION)
+objective = make_objective(cfg, space, params, CostWeights())   # (theta, draws) -> (cost, metrics)
+
+d = C.STGains()
+start = C.STGains(**{n: getattr(d, n) * START_SCALE for n in NAMES})
+theta0 = space.to_theta(start)
+print("start gains:", space.values(space.to_gains(theta0)))
+'''),
+    md("""
+## The gradient, and a check against finite differences
+
+Forward mode (`jax.jacfwd`: one tangent per tuned gain) is the tuner's default: for 4 gains it
+is cheaper than reverse mode through the long `lax.scan`. The check runs in float64 on a short
+horizon, where central differences are accurate to ~1e-9 relative.
+"""),
+    code('''
+with jax.enable_x64(True):
+    sc64 = scn.get("circle", wind="persistent", duration=FD_DURATION)
+    cfg64 = ro.RolloutConfig(sc64, C.super_twisting(), log=False, integrator="euler")
+    space64 = GainSpace.build(C.STGains(), NAMES)
+    draws64 = ro.sample_draws(sc64.disturbance, jax.random.key(0), 2)
+    obj64 = make_objective(cfg64, space64, ro.default_params(jnp.float64),
+                           CostWeights(saturation=0.0, failure=0.0))
+    f = jax.jit(lambda th: obj64(th, draws64)[0])
+    th = jnp.asarray(space64.to_theta(start), jnp.float64)
+    grad = np.asarray(jax.jit(jax.jacfwd(f))(th))
+    h = 1e-5
+    fd = np.array([(float(f(th.at[i].add(h))) - float(f(th.at[i].add(-h)))) / (2 * h)
+                   for i in range(len(NAMES))])
+rel = np.abs(grad - fd) / np.abs(fd).max()
+for n, g, q, r in zip(NAMES, grad, fd, rel):
+    print(f"d cost / d theta_{n:4s}  autodiff {g: .6e}   central diff {q: .6e}   rel.err {r:.1e}")
+assert np.all(rel < 1e-5), rel
+'''),
+    md("""
+## The optax loop
+
+One jitted function returns the cost and its gradient over the training draws; optax turns the
+gradient into an update of θ. The gains stay inside their bounds whatever θ does.
+"""),
+    code('''
+value_and_grad = jax.jit(lambda th, dr: (objective(th, dr)[0],
+                                         jax.jacfwd(lambda x: objective(x, dr)[0])(th)))
+evaluate = jax.jit(objective)
+tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(0.1))
+theta, opt_state = theta0, tx.init(theta0)
+history = []
+t0 = time.perf_counter()
+for it in range(ITERATIONS):
+    cost, g = value_and_grad(theta, train)
+    updates, opt_state = tx.update(g, opt_state, theta)
+    theta = optax.apply_updates(theta, updates)
+    history.append({"iteration": it + 1, "cost": float(cost), **space.values(space.to_gains(theta))})
+    print(f"{it + 1:3d}  train cost {float(cost):.3e} m^2  |grad| {float(jnp.linalg.norm(g)):.2e}  "
+          + "  ".join(f"{n} {history[-1][n]:.3g}" for n in NAMES))
+print(f"{ITERATIONS} iterations in {time.perf_counter() - t0:.1f} s (the first one compiles)")
+tuned = space.to_gains(theta)
+'''),
+    code('''
+fig, axs = plt.subplots(1, 2, figsize=(10, 3.2))
+it = [h["iteration"] for h in history]
+axs[0].semilogy(it, [h["cost"] for h in history], "o-")
+axs[0].set_xlabel("iteration"); axs[0].set_ylabel("training cost (m²)")
+for n in NAMES:
+    axs[1].plot(it, [h[n] / getattr(d, n) for h in history], "o-", label=n)
+axs[1].set_xlabel("iteration"); axs[1].set_ylabel("gain / default gain (-)"); axs[1].legend()
+fig.tight_layout()
+'''),
+    md("""
+## Before and after, on held-out draws
+
+Validation draws come from another key than the training draws: the improvement must hold on
+disturbances the tuner never saw.
+"""),
+    code('''
+c0, m0 = evaluate(theta0, val)
+c1, m1 = evaluate(theta, val)
+print(f"held-out RMSE: start {np.asarray(m0.rmse_m).mean() * 100:.3f} cm -> "
+      f"tuned {np.asarray(m1.rmse_m).mean() * 100:.3f} cm  (cost {float(c0):.3e} -> {float(c1):.3e})")
+assert float(c1) < float(c0)
+
+before = ro.simulate(sc, "st", space.to_gains(theta0), key=jax.random.key(123))
+after = ro.simulate(sc, "st", tuned, key=jax.random.key(123))
+fig, ax = plt.subplots(figsize=(8, 3.2))
+for lab, r in (("start gains", before), ("tuned gains", after)):
+    e = np.linalg.norm(np.asarray(r.log.p - r.log.ref.p), axis=-1) * 100
+    ax.plot(np.asarray(r.log.t), e, lw=1, label=f"{lab}: RMSE {float(r.metrics.rmse_m) * 100:.2f} cm")
+ax.set_xlabel("time (s)"); ax.set_ylabel("|p - p_d| (cm)"); ax.legend()
+ax.set_title("one held-out draw of the persistent wind, before and after tuning");
+'''),
+    md("""
+The packaged loop adds validation-based early stopping, skipped non-finite updates, atomic
+checkpoints with exact resume and the output files:
+
+```bash
+jaxquad tune tuning/configs/circle-wind.toml --out out/tuned
+jaxquad simulate circle --wind persistent --gains out/tuned/gains.json --out out/check
+```
+"""),
+]
+
+# --------------------------------------------------------------------------------------------
+ERRATA = [
+    md("""
+# 04 · Paper errata: where the printed equations must not be copied
+
+DESIGN.md §3 lists the corrections. Two are shown here by simulation:
+
+* **(a, b) the attitude surface.** The printed `s_a = e_Ω + k_a e_R` with `e_Ω = −(Ω − Ω_d)`
+  and `e_R = Skew(R R_dᵀ)^∨` gives `Ω − Ω_d = k_a e_R` on the surface: the error *grows*. Kept
+  as `super_twisting(surface="paper")` so that it can be seen to fail; the default uses Lee's
+  body-frame errors `e_R = ½(R_dᵀR − RᵀR_d)^∨`, `e_Ω = Ω − RᵀR_dΩ_d`.
+* **(c) the guidance frame's heading.** Eq. (13), `f_g = n_g × e1 / |n_g × e1|`, is
+  perpendicular to e1: at hover the vehicle would face east (a 90° yaw offset), contradicting the
+  text. jaxquad builds `b_g = n_g × h / |n_g × h|`, `f_g = b_g × n_g` from a heading h — the path
+  tangent by default, as the experiments show.
+"""),
+    code(SETUP + '''
+DURATION = 3.0 if SMALL else 6.0        # s, the attitude-error experiment
+CIRCLE_DURATION = 10.0 if SMALL else 50.0
+INITIAL_ERROR_DEG = 15.0
+'''),
+    code('''
+import numpy as np
+import jax, jax.numpy as jnp
+import matplotlib.pyplot as plt
+from jaxquad import controllers as C, rollout, scenarios, so3, guidance, plots
+plots.style()  # jaxquad's figure style
+
+# Hover without wind, starting with a 15 deg roll error (the test of the claim).
+sc = scenarios.get("hover-fan", wind="none", duration=DURATION)
+sc = sc.replace(initial_attitude_error=(np.radians(INITIAL_ERROR_DEG), 0.0, 0.0), transient=0.0)
+runs = {"corrected (default)": rollout.simulate(sc, C.super_twisting(surface="corrected")),
+        "printed eq. 27, literal": rollout.simulate(sc, C.super_twisting(surface="paper"))}
+
+def attitude_error_deg(log):
+    """Angle of R R_d^T, deg."""
+    angle = jax.vmap(lambda R, R_d: so3.rotation_angle(so3.matmulT(R, R_d)))
+    return np.degrees(np.asarray(angle(log.R, log.R_d)))
+
+fig, ax = plt.subplots(figsize=(8, 3.5))
+for lab, r in runs.items():
+    a, t = attitude_error_deg(r.log), np.asarray(r.log.t)
+    fail = ""
+    if bool(r.metrics.failed):  # a failed run is frozen at its last finite state: cut it there
+        keep = t <= float(r.metrics.fail_time)
+        a, t = a[keep], t[keep]
+        fail = f", failed (tilt > 90 deg) at {float(r.metrics.fail_time):.2f} s"
+    ax.plot(t, a, lw=1.2, label=f"{lab}: max {a.max():.0f} deg{fail}")
+ax.set_xlabel("time (s)"); ax.set_ylabel("angle of R R_dᵀ (deg)"); ax.legend()
+ax.set_title(f"attitude error from a {INITIAL_ERROR_DEG:.0f} deg initial roll error");
+'''),
+    code('''
+a_good = attitude_error_deg(runs["corrected (default)"].log)
+a_bad = attitude_error_deg(runs["printed eq. 27, literal"].log)
+print(f"corrected: {a_good[0]:.1f} deg -> {a_good[-1]:.3f} deg")
+print(f"literal:   {a_bad[0]:.1f} deg -> max {a_bad.max():.1f} deg, "
+      f"failed: {bool(runs['printed eq. 27, literal'].metrics.failed)}")
+assert a_good[-1] < 1.0 and (a_bad.max() > 90 or bool(runs["printed eq. 27, literal"].metrics.failed))
+'''),
+    md("""
+Why: on the printed surface `s_a = 0` means `−(Ω − Ω_d) + k_a e_R = 0`, i.e. the body rate
+*adds* `k_a e_R` to the error's own direction (positive feedback), and `e_R` is an inertial-frame
+vector compared with the body-frame rate. With Lee's errors, on `s_a = 0`,
+`de_R/dt = −k_a C e_R`, `C = ½(tr(RᵀR_d) I − RᵀR_d)` positive definite below 180°: the error
+decays.
+
+## The guidance frame's heading
+"""),
+    code('''
+g = 9.81
+u_n = jnp.zeros(3)                       # hover: no commanded acceleration
+n_g = (g * jnp.array([0.0, 0, 1]) - u_n) / g   # = e3 (thrust axis, down in NED)
+e1 = jnp.array([1.0, 0, 0])
+f_literal = np.cross(n_g, e1) / np.linalg.norm(np.cross(n_g, e1))   # eq. (13) as printed
+R_fixed = guidance.guidance_frame(u_n, jnp.asarray(g), e1)          # jaxquad, heading e1
+print("eq. (13) literal forward axis at hover:", np.round(f_literal, 3),
+      f"-> yaw {np.degrees(np.arctan2(f_literal[1], f_literal[0])):.0f} deg (faces east)")
+print("jaxquad forward axis f_g with heading e1:", np.round(np.asarray(R_fixed)[:, 0], 3),
+      "-> yaw 0 deg; det R_d =", round(float(np.linalg.det(np.asarray(R_fixed))), 6))
+'''),
+    md("""
+On the circle, the heading is the path tangent `h = v_d / |v_d|` (blending into the reference
+yaw at hover), so the yaw turns with the path as in the paper's Figs. 12 and 17; with
+`heading="fixed"` the vehicle keeps the reference yaw and flies the circle sideways.
+"""),
+    code('''
+fig, ax = plt.subplots(figsize=(8, 3.5))
+for heading, style in (("tangent", {"lw": 1.5}), ("fixed", {"lw": 1.5, "ls": "--"})):
+    r = rollout.simulate("circle", C.super_twisting(heading=heading), duration=CIRCLE_DURATION)
+    t, yaw = np.asarray(r.log.t), np.degrees(np.asarray(r.log.yaw))
+    print(f"heading={heading:8s} RMSE {float(r.metrics.rmse_m) * 100:.3f} cm, "
+          f"max yaw deviation from the path tangent {float(r.metrics.heading_error_max_deg):.1f} deg")
+    ax.plot(t, yaw, label=f'heading="{heading}"', **style)
+v = np.asarray(r.log.ref.v)
+ax.plot(t, np.degrees(np.arctan2(v[:, 1], v[:, 0])), "k:", lw=1, label="path tangent")
+ax.set_xlabel("time (s)"); ax.set_ylabel("yaw ψ (deg, wrapped)"); ax.legend()
+ax.set_ylim(-190, 190); ax.set_yticks([-180, -90, 0, 90, 180]);
+'''),
+]
+
+NOTEBOOKS = {
+    "01-quickstart.ipynb": QUICKSTART,
+    "02-gain-tuning.ipynb": TUNING,
+    "04-paper-errata.ipynb": ERRATA,
+}
+
+
+def build(name: str, cells) -> nbformat.NotebookNode:
+    nb = new_notebook(cells=cells)
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3",
+                                 "language": "python"}
+    nb.metadata["language_info"] = {"name": "python"}
+    for i, c in enumerate(nb.cells):  # deterministic ids: regenerating gives no diff
+        c["id"] = f"{Path(name).stem[:2]}-{i:02d}"
+    nbformat.validate(nb)
+    return nb
+
+
+def main() -> None:
+    for name, cells in NOTEBOOKS.items():
+        nbformat.write(build(name, cells), HERE / name)
+        print("wrote", HERE / name)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+"""The notebooks run end to end (small configuration), and `jaxquad figures` writes its files.
+
+Each notebook is executed with nbclient on the venv's python3 kernel (jupyter_client launches a
+kernelspec whose argv is "python" with the current interpreter), with JAXQUAD_NB_SMALL=1 so that
+its first cell picks short flights and few draws; any cell error fails the test.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from jaxquad.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+NB_TIMEOUT_S = 120  # the issue's budget per notebook here
+
+
+def test_notebooks_are_stored_without_outputs():
+    assert len(NOTEBOOKS) == 4, NOTEBOOKS
+    for path in NOTEBOOKS:
+        nb = json.loads(path.read_text())
+        for cell in nb["cells"]:
+            if cell["cell_type"] == "code":
+                assert cell["outputs"] == [] and cell["execution_count"] is None, path.name
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_runs(path, tmp_path, monkeypatch):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    monkeypatch.setenv("JAXQUAD_NB_SMALL", "1")
+    # Let the kernel pick its inline backend, as in Jupyter (conftest sets Agg for this process).
+    monkeypatch.delenv("MPLBACKEND", raising=False)
+    # The kernel imports jaxquad and tuning from the repository whatever its working folder.
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
+        [str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])))
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=NB_TIMEOUT_S, kernel_name="python3",
+                                     resources={"metadata": {"path": str(tmp_path)}})
+    t0 = time.perf_counter()
+    client.execute()  # raises CellExecutionError on the first failing cell
+    elapsed = time.perf_counter() - t0
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
+              if o.get("output_type") == "error"]
+    assert not errors, errors
+    print(f"{path.name}: {elapsed:.1f} s")
+    assert elapsed < 2 * NB_TIMEOUT_S, f"{path.name} took {elapsed:.0f} s"
+
+
+def test_figures_only_writes_png_and_pdf(tmp_path, capsys):
+    out = tmp_path / "figs"
+    rc = main(["figures", "--only", "fig28-hover-fan-max-error", "--out", str(out),
+               "--duration", "6", "--dpi", "50", "--quiet"])
+    assert rc == 0
+    files = sorted(p.name for p in out.iterdir())
+    assert files == ["fig28-hover-fan-max-error.pdf", "fig28-hover-fan-max-error.png"]
+    assert (out / files[1]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / files[0]).read_bytes()[:5] == b"%PDF-"
+    assert "1 figures (2 files)" in capsys.readouterr().out
+
+
+def test_figures_prefix_and_names_match_the_paper():
+    from jaxquad import figures
+
+    assert figures.resolve(["fig12"]) == ["fig12-circle-yaw"]
+    numbers = sorted({int(n[3:5]) for n in figures.names()})
+    assert numbers == [4, 5, 6, 7, 8] + list(range(10, 30))
+
+
+def test_figures_unknown_name_is_one_line_exit_2(tmp_path, capsys):
+    rc = main(["figures", "--only", "fig99-nope", "--out", str(tmp_path / "x")])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxquad: error: unknown figure 'fig99-nope'")
+    assert not (tmp_path / "x").exists()
