@@ -1,0 +1,849 @@
+"""Monte Carlo robustness studies: controllers x N random draws, chunked, sharded, resumable.
+
+A *study* is a scenario, a list of controllers (each with optional gains) and N draws.  Draw `i`
+is reproducible from (seed, i) alone: its key is `fold_in(key(seed), i)`, split into the keys of
+
+  * the disturbance draw (`scenario.disturbance.sample`),
+  * the vehicle-parameter errors (mass, inertia per axis, arm, thrust and torque coefficients,
+    motor lag; +- uniform fractions or relative normal std),
+  * the sensing (position / velocity / attitude / body-rate noise at every control step, a
+    control latency in whole control steps),
+  * the initial-state offsets (position, attitude; uniform per axis),
+
+so a study gives the same numbers whatever its chunk size, device count or interruption.  All
+controllers see the same draws (common random numbers).
+
+    summary = run_study({"scenario": "circle", "wind": "persistent", "draws": 1000,
+                         "controllers": ["st", "pd"], "uncertainty": {"mass": 0.1}})
+
+Execution: one jitted, vmapped function per controller evaluates a chunk of draw indices (a
+static chunk size; the last chunk is padded, so one compilation); the index axis is sharded
+across all JAX devices (`Mesh` over a "draws" axis).  Only per-draw metrics come back, plus the
+tracking-error series of the first `envelope_draws` draws (decimated to at most ~500 samples),
+so memory is bounded for any N.  With `out` every completed chunk is checkpointed atomically;
+`resume=True` reuses the checkpoints and gives bit-identical outputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import math
+import os
+import shutil
+import tomllib
+import zipfile
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _io
+from . import controllers as ctl
+from . import rollout as ro
+from . import scenarios as scn
+from . import so3
+from .errors import JaxquadError
+from .params import ardrone2
+
+__all__ = ["Study", "SCHEMA", "from_dict", "load", "run_study", "with_sensing",
+           "SensingGains", "UNCERTAIN", "sample_study_draw"]
+
+# --- configuration -----------------------------------------------------------------------------
+
+_POS = ("> 0", lambda v: v > 0)
+_NONNEG = (">= 0", lambda v: v >= 0)
+_FRAC = ("in [0, 1)", lambda v: 0 <= v < 1)
+_ANY = ("", lambda v: True)
+_NUM_OR_TABLE = "number or table"
+
+# Uncertain vehicle parameters: config key -> VehicleParams field.
+UNCERTAIN = {"mass": "mass", "inertia": "inertia", "arm": "arm",
+             "thrust_coeff": "thrust_coeff", "torque_coeff": "torque_coeff",
+             "motor_tau": "motor_tau"}
+
+# section -> key -> (type, default, check, help)
+SCHEMA: dict[str, dict[str, tuple]] = {
+    "": {
+        "scenario": (str, "circle", _ANY, "a preset name (jaxquad scenarios)"),
+        "wind": (str, None, _ANY, "override the preset's disturbance (none, persistent, gust, "
+                 "fan, dryden, constant)"),
+        "duration": (float, 30.0, _POS, "seconds per flight"),
+        "draws": (int, 10000, _POS, "number of random draws N"),
+        "seed": (int, 0, _NONNEG, "draw i comes from fold_in(key(seed), i)"),
+        "controllers": (list, ["st"], _ANY, 'names ("st", "pd", "smc", "lee") or tables '
+                        '{name, gains = "gains.json", label}'),
+        "integrator": (str, "euler", _ANY, "euler | rk4 (physics integrator)"),
+        "dt": (float, 1e-3, _POS, "physics step, s"),
+        "control_dt": (float, 5e-3, _POS, "control period, s"),
+        "chunk": (int, 2048, _POS, "draws per jitted call (rounded up to a multiple of the "
+                  "device count)"),
+        "envelope_draws": (int, 1000, _NONNEG, "draws whose error series make the error "
+                           "envelope plot (the first ones)"),
+    },
+    "uncertainty": {k: ((int, float, dict), 0.0, _ANY,
+                        f"{k}: +- uniform fraction, or {{dist = \"normal\", std = ...}} "
+                        "(relative)") for k in UNCERTAIN},
+    "vehicle": {
+        "mass": (float, None, _POS, "nominal mass, kg (AR.Drone 2.0 preset otherwise)"),
+        "arm": (float, None, _POS, "nominal arm, m"),
+        "thrust_coeff": (float, None, _POS, "nominal k_T"),
+        "torque_coeff": (float, None, _POS, "nominal k_Q"),
+        "motor_tau": (float, None, _NONNEG, "nominal motor time constant, s (preset: 0)"),
+        "f_max": (float, None, _POS, "largest rotor thrust, N"),
+    },
+    "sensing": {
+        "position": (float, 0.0, _NONNEG, "position noise std, m (per axis)"),
+        "velocity": (float, 0.0, _NONNEG, "velocity noise std, m/s (per axis)"),
+        "attitude": (float, 0.0, _NONNEG, "attitude noise std, rad (R exp(hat(n)))"),
+        "rates": (float, 0.0, _NONNEG, "body-rate noise std, rad/s"),
+        "latency": (int, 0, _NONNEG, "control latency, whole control steps"),
+        "latency_max": (int, None, _NONNEG, "if set: latency uniform in [latency, "
+                        "latency_max] per draw"),
+    },
+    "initial": {
+        "position": (float, 0.0, _NONNEG, "initial position offset, uniform +- m per axis"),
+        "attitude": (float, 0.0, _NONNEG, "initial attitude offset, uniform +- rad per axis"),
+    },
+}
+
+_CHOICES = {("", "integrator"): ("euler", "rk4"), ("", "wind"): scn.WINDS}
+
+
+def _name(section: str, key: str) -> str:
+    return f"{section}.{key}" if section else key
+
+
+def _check_number(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise JaxquadError(f"config key {name} must be a number (got {value!r})")
+    value = float(value)
+    if not math.isfinite(value):
+        raise JaxquadError(f"config key {name} must be finite (got {value})")
+    return value
+
+
+def _check_value(section: str, key: str, value: Any) -> Any:
+    typ, _, (rule, ok), _ = SCHEMA[section][key]
+    name = _name(section, key)
+    if section == "uncertainty":
+        return _check_uncertainty(name, value)
+    if typ is float:
+        value = _check_number(name, value)
+    elif typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise JaxquadError(f"config key {name} must be an integer (got {value!r})")
+    elif not isinstance(value, typ):
+        raise JaxquadError(f"config key {name} must be a {typ.__name__} (got {value!r})")
+    if not ok(value):
+        raise JaxquadError(f"config key {name} must be {rule.strip()} (got {value!r})")
+    choices = _CHOICES.get((section, key))
+    if choices and value not in choices:
+        raise JaxquadError(f"config key {name} must be one of {', '.join(choices)} "
+                           f"(got {value!r})")
+    return value
+
+
+def _check_uncertainty(name: str, value: Any) -> dict[str, Any]:
+    """A number f -> uniform +- f; a table {dist = "uniform", fraction} or {dist = "normal",
+    std}.  Normal factors are clipped to >= 0.05 (a parameter stays positive)."""
+    if not isinstance(value, dict):
+        f = _check_number(name, value)
+        if not 0 <= f < 1:
+            raise JaxquadError(f"config key {name} must be a fraction in [0, 1) (got {f})")
+        return {"dist": "uniform", "fraction": f}
+    dist = value.get("dist", "uniform")
+    allowed = {"uniform": ("dist", "fraction"), "normal": ("dist", "std")}
+    if dist not in allowed:
+        raise JaxquadError(f"config key {name}.dist must be uniform or normal (got {dist!r})")
+    for k in value:
+        if k not in allowed[dist]:
+            raise JaxquadError(f"unknown config key {name}.{k} (known for {dist}: "
+                               f"{', '.join(allowed[dist])})")
+    if dist == "uniform":
+        f = _check_number(f"{name}.fraction", value.get("fraction", 0.0))
+        if not 0 <= f < 1:
+            raise JaxquadError(f"config key {name}.fraction must be in [0, 1) (got {f})")
+        return {"dist": "uniform", "fraction": f}
+    if "std" not in value:
+        raise JaxquadError(f"config key {name}.std is required for a normal distribution")
+    s = _check_number(f"{name}.std", value["std"])
+    if s < 0:
+        raise JaxquadError(f"config key {name}.std must be >= 0 (got {s})")
+    return {"dist": "normal", "std": s}
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerSpec:
+    name: str
+    label: str
+    gains_path: str | None = None
+    gains: Any = None  # the loaded gains.json object (dict) or None for the defaults
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """A validated study; `sections` maps section -> {key: value} with defaults filled."""
+
+    sections: dict[str, dict[str, Any]]
+    controllers: tuple[ControllerSpec, ...]
+
+    def __getitem__(self, section: str) -> dict[str, Any]:
+        return self.sections[section]
+
+    @property
+    def draws(self) -> int:
+        return self.sections[""]["draws"]
+
+    def as_dict(self) -> dict[str, Any]:
+        """The normalised configuration (JSON-able; gains as loaded)."""
+        out = {k: v for k, v in self.sections[""].items() if k != "controllers"}
+        out["controllers"] = [{"name": c.name, "label": c.label, "gains": c.gains_path}
+                              for c in self.controllers]
+        out.update({k: dict(v) for k, v in self.sections.items() if k})
+        return out
+
+    def fingerprint(self) -> str:
+        """A hash of everything that changes the per-draw results (for checkpoints)."""
+        d = self.as_dict()
+        d["controllers"] = [{"name": c.name, "label": c.label, "gains": c.gains}
+                            for c in self.controllers]
+        d["jax"] = jax.__version__
+        d["x64"] = bool(jax.config.jax_enable_x64)
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _read_gains(path: Path) -> dict:
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise JaxquadError(f"gains file not found: {path}")
+    except IsADirectoryError:
+        raise JaxquadError(f"gains path is a folder, not a file: {path}")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise JaxquadError(f"cannot read gains file {path}: {e}".splitlines()[0])
+    if not isinstance(data, dict):
+        raise JaxquadError(f"gains file {path} must hold a JSON object")
+    return data
+
+
+def _controllers(value: list, base_dir: Path | None) -> tuple[ControllerSpec, ...]:
+    if not value:
+        raise JaxquadError("config key controllers must list at least one controller")
+    specs = []
+    for i, c in enumerate(value):
+        where = f"controllers[{i}]"
+        if isinstance(c, str):
+            c = {"name": c}
+        if not isinstance(c, dict):
+            raise JaxquadError(f"config key {where} must be a name or a table {{name, gains, "
+                               f"label}} (got {c!r})")
+        for k in c:
+            if k not in ("name", "gains", "label"):
+                raise JaxquadError(f"unknown config key {where}.{k} (known: name, gains, label)")
+        name = c.get("name")
+        if not isinstance(name, str):
+            raise JaxquadError(f"config key {where}.name must be a string (got {name!r})")
+        if name not in ctl.CONTROLLERS:
+            raise JaxquadError(f"config key {where}.name: unknown controller {name!r}; choose "
+                               f"one of {', '.join(ctl.CONTROLLERS)}")
+        label = c.get("label", name)
+        if not isinstance(label, str) or not label:
+            raise JaxquadError(f"config key {where}.label must be a non-empty string")
+        gpath, gains = c.get("gains"), None
+        if gpath is not None:
+            if not isinstance(gpath, str):
+                raise JaxquadError(f"config key {where}.gains must be a file path (got "
+                                   f"{gpath!r})")
+            p = Path(gpath)
+            if not p.is_absolute() and not p.exists() and base_dir is not None:
+                p = base_dir / p  # relative to the config file's folder as a fallback
+            gains = _read_gains(p)
+            ctl.gains_from_dict(ctl.make(name), gains)  # validate names and values now
+            gpath = str(p)
+        specs.append(ControllerSpec(name, label, gpath, gains))
+    labels = [s.label for s in specs]
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        raise JaxquadError(f"config key controllers: label {dup[0]!r} appears twice (give "
+                           "each a distinct label)")
+    return tuple(specs)
+
+
+def from_dict(data: dict[str, Any], base_dir: str | os.PathLike | None = None) -> Study:
+    """Validate a parsed TOML document (or the same as a Python dict)."""
+    if isinstance(data, Study):
+        return data
+    if not isinstance(data, dict):
+        raise JaxquadError("the config must be a TOML table")
+    sections: dict[str, dict[str, Any]] = {s: {} for s in SCHEMA}
+    for key, value in data.items():
+        if key in SCHEMA and key:
+            if not isinstance(value, dict):
+                raise JaxquadError(f"config key {key} must be a table [{key}]")
+            for k, v in value.items():
+                if k not in SCHEMA[key]:
+                    raise JaxquadError(f"unknown config key {key}.{k} (known: "
+                                       f"{', '.join(SCHEMA[key])})")
+                sections[key][k] = _check_value(key, k, v)
+        elif key in SCHEMA[""]:
+            sections[""][key] = _check_value("", key, value)
+        else:
+            raise JaxquadError(f"unknown config key {key} (known: "
+                               f"{', '.join(list(SCHEMA['']) + [s for s in SCHEMA if s])})")
+    for s, keys in SCHEMA.items():
+        for k, (_, default, _, _) in keys.items():
+            if s == "uncertainty" and k not in sections[s]:
+                sections[s][k] = {"dist": "uniform", "fraction": 0.0}
+            sections[s].setdefault(k, default)
+    top = sections[""]
+    scn.get(top["scenario"])  # unknown scenario -> JaxquadError naming the choices
+    sen = sections["sensing"]
+    if sen["latency_max"] is not None and sen["latency_max"] < sen["latency"]:
+        raise JaxquadError(f"config key sensing.latency_max ({sen['latency_max']}) must be >= "
+                           f"sensing.latency ({sen['latency']})")
+    veh = {k: v for k, v in sections["vehicle"].items() if v is not None}
+    try:
+        ardrone2(**veh)
+    except JaxquadError as e:
+        raise JaxquadError(f"config section [vehicle]: {e}")
+    cfg_probe = _rollout_cfg_args(top)
+    ro.RolloutConfig(scn.get(top["scenario"], wind=top["wind"], duration=top["duration"]),
+                     ctl.make("st"), **cfg_probe)  # dt / control_dt / integrator checks
+    base = Path(base_dir) if base_dir is not None else None
+    specs = _controllers(top["controllers"], base)
+    return Study(sections, specs)
+
+
+def load(path: str | os.PathLike) -> Study:
+    """Read and validate a TOML file."""
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise JaxquadError(f"config file not found: {path}")
+    except IsADirectoryError:
+        raise JaxquadError(f"config path is a folder, not a file: {path}")
+    except tomllib.TOMLDecodeError as e:
+        raise JaxquadError(f"cannot parse {path}: {e}".splitlines()[0])
+    except (OSError, UnicodeDecodeError) as e:
+        raise JaxquadError(f"cannot read config {path}: {e}".splitlines()[0])
+    return from_dict(data, base_dir=Path(path).resolve().parent)
+
+
+def _rollout_cfg_args(top: dict) -> dict:
+    return dict(dt=top["dt"], control_dt=top["control_dt"], integrator=top["integrator"])
+
+
+# --- sensing: noise and latency as a controller wrapper -----------------------------------------
+
+
+class SensingGains(NamedTuple):
+    """The wrapped controller's "gains": the inner gains plus this draw's sensing and model.
+
+    inner: the controller's gains; key: PRNG key of the measurement noise; latency: () int32,
+    control steps; std: (4,) noise std of position (m), velocity (m/s), attitude (rad) and body
+    rates (rad/s); model: the `VehicleParams` the controller believes in (None: the true ones).
+    """
+
+    inner: Any
+    key: Any
+    latency: Any
+    std: Any
+    model: Any = None
+
+
+class _SensingState(NamedTuple):
+    inner: Any
+    key: Any
+    buffer: Any  # ControlOutput with a leading axis max_latency + 1 (None without latency)
+    k: Any       # control steps taken
+
+
+def with_sensing(con: ctl.Controller, noise: tuple[bool, bool, bool, bool] = (False,) * 4,
+                 max_latency: int = 0) -> ctl.Controller:
+    """`con` fed a noisy measurement, delayed by a per-draw latency, designed for a model.
+
+    Gains: `SensingGains`.  `noise` (static) says which of position, velocity, attitude, rates
+    get noise (the std comes with the draw); the attitude is measured as R exp(hat(n)).  The
+    output of step k is the one computed at step k - latency (the first output before that),
+    from a ring buffer of max_latency + 1 outputs.  With `gains.model` set the inner controller
+    sees those parameters instead of the true ones (a vehicle-parameter error is an error the
+    controller does not know about).  With no noise, max_latency 0 and no model the wrapper adds
+    no operation: the flight is the plain controller's, exactly.
+    """
+    noise = tuple(bool(x) for x in noise)
+    L = int(max_latency)
+    any_noise = any(noise)
+
+    def measure(key, std, state):
+        if not any_noise:
+            return key, state
+        key, sub = jax.random.split(key)
+        n = jax.random.normal(sub, (4, 3), state.p.dtype) * std[:, None].astype(state.p.dtype)
+        p, v, R, W = state.p, state.v, state.R, state.Omega
+        if noise[0]:
+            p = p + n[0]
+        if noise[1]:
+            v = v + n[1]
+        if noise[2]:
+            R = so3.matmul(R, so3.exp(n[2]))
+        if noise[3]:
+            W = W + n[3]
+        return key, state._replace(p=p, v=v, R=R, Omega=W)
+
+    def init(gains: SensingGains, params, state, ref):
+        params = params if gains.model is None else gains.model
+        inner = con.init(gains.inner, params, state, ref)
+        buf = None
+        if L > 0:
+            shapes = jax.eval_shape(lambda g, pa, c, s, r: con.update(g, pa, c, s, r, 5e-3)[1],
+                                    gains.inner, params, inner, state, ref)
+            buf = jax.tree_util.tree_map(lambda s: jnp.zeros((L + 1,) + s.shape, s.dtype),
+                                         shapes)
+        return _SensingState(inner, gains.key, buf, jnp.zeros((), jnp.int32))
+
+    def update(gains: SensingGains, params, cs: _SensingState, state, ref, dt):
+        params = params if gains.model is None else gains.model
+        key, meas = measure(cs.key, gains.std, state)
+        inner, out = con.update(gains.inner, params, cs.inner, meas, ref, dt)
+        buf = cs.buffer
+        if L > 0:
+            first = cs.k == 0
+            buf = jax.tree_util.tree_map(
+                lambda b, o: jnp.where(first, jnp.broadcast_to(o, b.shape), b), buf, out)
+            buf = jax.tree_util.tree_map(lambda b, o: b.at[cs.k % (L + 1)].set(o), buf, out)
+            lat = jnp.clip(gains.latency, 0, L)
+            j = (cs.k - lat) % (L + 1)
+            out = jax.tree_util.tree_map(lambda b: b[j], buf)
+        return _SensingState(inner, key, buf, cs.k + 1), out
+
+    return ctl.Controller(init, update, con.default_gains, con.name)
+
+
+# --- draws -------------------------------------------------------------------------------------
+
+
+class DrawInfo(NamedTuple):
+    """The random quantities of one draw (what draws.npz records besides the metrics)."""
+
+    factors: dict      # uncertain parameter -> factor ((3,) for inertia)
+    latency: Any       # () int32
+    p0_offset: Any     # (3,) m
+    att0_offset: Any   # (3,) rad
+
+
+def _factor(key, spec: dict, shape, dtype):
+    if spec["dist"] == "uniform":
+        f = spec["fraction"]
+        if f == 0:
+            return jnp.ones(shape, dtype)
+        return 1.0 + f * jax.random.uniform(key, shape, dtype, -1.0, 1.0)
+    s = spec["std"]
+    if s == 0:
+        return jnp.ones(shape, dtype)
+    return jnp.maximum(1.0 + s * jax.random.normal(key, shape, dtype), 0.05)
+
+
+def sample_study_draw(study: Study, index):
+    """(disturbance draw, DrawInfo, sensing key) of draw `index` (pure; vmap over indices)."""
+    top, unc = study[""], study["uncertainty"]
+    sen, ini = study["sensing"], study["initial"]
+    dtype = jnp.zeros(()).dtype
+    sc = _scenario(study)
+    key = jax.random.fold_in(jax.random.key(top["seed"]), index)
+    k_dist, k_par, k_sen, k_lat, k_ini = jax.random.split(key, 5)
+    pk = jax.random.split(k_par, len(UNCERTAIN))
+    factors = {name: _factor(pk[i], unc[name], (3,) if name == "inertia" else (), dtype)
+               for i, name in enumerate(UNCERTAIN)}
+    lo = sen["latency"]
+    hi = lo if sen["latency_max"] is None else sen["latency_max"]
+    latency = (jnp.asarray(lo, jnp.int32) if hi == lo
+               else jax.random.randint(k_lat, (), lo, hi + 1, jnp.int32))
+    ka, kb = jax.random.split(k_ini)
+    p0 = ini["position"] * jax.random.uniform(ka, (3,), dtype, -1.0, 1.0)
+    a0 = ini["attitude"] * jax.random.uniform(kb, (3,), dtype, -1.0, 1.0)
+    return sc.disturbance.sample(k_dist), DrawInfo(factors, latency, p0, a0), k_sen
+
+
+def _scenario(study: Study):
+    top = study[""]
+    return scn.get(top["scenario"], wind=top["wind"], duration=top["duration"])
+
+
+def _nominal_params(study: Study):
+    veh = {k: v for k, v in study["vehicle"].items() if v is not None}
+    return ardrone2(**veh).astype(jnp.zeros(()).dtype)
+
+
+def _perturb(base, factors: dict):
+    s = factors["inertia"]
+    J = base.inertia * jnp.sqrt(jnp.outer(s, s))  # per-axis scaling, stays SPD
+    return dataclasses.replace(
+        base, mass=base.mass * factors["mass"], inertia=J, arm=base.arm * factors["arm"],
+        thrust_coeff=base.thrust_coeff * factors["thrust_coeff"],
+        torque_coeff=base.torque_coeff * factors["torque_coeff"],
+        motor_tau=base.motor_tau * factors["motor_tau"])
+
+
+def _sensing_static(study: Study):
+    sen = study["sensing"]
+    noise = tuple(sen[k] > 0 for k in ("position", "velocity", "attitude", "rates"))
+    lmax = sen["latency"] if sen["latency_max"] is None else sen["latency_max"]
+    std = (sen["position"], sen["velocity"], sen["attitude"], sen["rates"])
+    return noise, int(lmax), std
+
+
+def _has_param_errors(study: Study) -> bool:
+    return any(spec.get("fraction", 0.0) > 0 or spec.get("std", 0.0) > 0
+               for spec in study["uncertainty"].values())
+
+
+def _stride(n_control: int) -> int:
+    return max(1, -(-n_control // 500))
+
+
+def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding):
+    """A jitted function: draw indices (chunk,) -> per-draw results (dict of arrays)."""
+    top = study[""]
+    sc = _scenario(study)
+    noise, lmax, std = _sensing_static(study)
+    inner = ctl.make(spec.name)
+    mismatch = _has_param_errors(study)
+    wrapped = any(noise) or lmax > 0 or mismatch
+    con = with_sensing(inner, noise, lmax) if wrapped else inner
+    envelope = top["envelope_draws"] > 0
+    cfg = ro.RolloutConfig(sc, con, None, log=envelope, **_rollout_cfg_args(top))
+    gains = inner.default_gains() if spec.gains is None else ctl.gains_from_dict(inner,
+                                                                                 spec.gains)
+    base = _nominal_params(study)
+    stride = _stride(cfg.n_control)
+    ini = study["initial"]
+    dtype = jnp.zeros(()).dtype
+
+    def one(index):
+        draw, info, k_sen = sample_study_draw(study, index)
+        # Static skips: a study without errors runs exactly the plain rollout's graph.
+        params = _perturb(base, info.factors) if mismatch else base
+        x0 = ro.initial_state(sc, params, dtype)
+        if ini["position"] > 0:
+            x0 = x0._replace(p=x0.p + info.p0_offset)
+        if ini["attitude"] > 0:
+            x0 = x0._replace(R=so3.matmul(x0.R, so3.exp(info.att0_offset)))
+        g = (SensingGains(gains, k_sen, info.latency, jnp.asarray(std, dtype),
+                          base if mismatch else None) if wrapped else gains)
+        res = ro.rollout(cfg, g, params, draw, x0)
+        m = res.metrics
+        out = {"rmse_m": m.rmse_m, "max_abs_error_m": m.max_abs_error_m,
+               "max_error_m": jnp.max(m.max_abs_error_m),
+               "attitude_error_mean": m.attitude_error_mean, "effort_N2": m.effort,
+               "chattering_index": m.chattering_index,
+               "saturation_fraction": m.saturation_fraction,
+               "failed": m.failed, "fail_time": m.fail_time}
+        if envelope:
+            e = jnp.linalg.norm(res.log.p - res.log.ref.p, axis=-1)
+            out["error_series"] = e[::stride]
+        out["param"] = {k: v for k, v in info.factors.items()}
+        out["latency"] = info.latency
+        out["p0_offset"] = info.p0_offset
+        out["att0_offset"] = info.att0_offset
+        return out
+
+    fn = jax.jit(jax.vmap(one), out_shardings=sharding)
+    t_series = np.arange(cfg.n_control)[::stride] * cfg.control_dt
+    return fn, t_series
+
+
+_FN_CACHE: dict = {}
+
+
+def _chunk_fn(study: Study, fp: str, j: int, sharding):
+    """`_make_chunk_fn`, cached per (study, controller, sharding): a rerun (a resume, a
+    notebook) reuses the compiled function."""
+    key = (fp, j, sharding)
+    if key not in _FN_CACHE:
+        if len(_FN_CACHE) >= 16:
+            _FN_CACHE.pop(next(iter(_FN_CACHE)))
+        _FN_CACHE[key] = _make_chunk_fn(study, study.controllers[j], sharding)
+    return _FN_CACHE[key]
+
+
+# --- execution ---------------------------------------------------------------------------------
+
+
+def _mesh_sharding():
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = np.array(jax.devices())
+    mesh = Mesh(devices, ("draws",))
+    return NamedSharding(mesh, PartitionSpec("draws")), len(devices)
+
+
+def _to_host(tree):
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return jax.tree_util.tree_map(np.asarray, multihost_utils.process_allgather(tree,
+                                                                                   tiled=True))
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def _indices(start: int, chunk: int, sharding):
+    idx = np.arange(start, start + chunk, dtype=np.int32)
+    return jax.make_array_from_callback(idx.shape, sharding, lambda s: idx[s])
+
+
+def _flatten(prefix: str, tree: dict, out: dict) -> None:
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            _flatten(f"{prefix}{k}.", v, out)
+        else:
+            out[prefix + k] = v
+
+
+def _write_npz_deterministic(path, arrays: dict) -> None:
+    """An .npz whose bytes depend only on the arrays (fixed zip timestamps), written atomically."""
+
+    def writer(f):
+        with zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
+            for k in sorted(arrays):
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.ascontiguousarray(arrays[k]),
+                                          allow_pickle=False)
+                info = zipfile.ZipInfo(k + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                z.writestr(info, buf.getvalue())
+
+    _io.atomic_write(path, writer)
+
+
+class StopForTest(Exception):
+    """Raised by the test hook after a number of chunks (simulates an interrupted run)."""
+
+
+def run_study(study: Study | dict, out: str | os.PathLike | None = None, progress: bool = False,
+              resume: bool = False, *, chunk: int | None = None,
+              _stop_after_chunks: int | None = None) -> dict:
+    """Run a study; returns the summary (as `DIR/summary.json`).
+
+    Args:
+      study: a `Study` or a dict of config keys (validated here).
+      out: output folder (None: nothing written; the summary only).
+      progress: show a tqdm progress bar over chunks.
+      resume: reuse the checkpointed chunks in `out` of an interrupted run of the same study.
+      chunk: override the study's chunk size.
+
+    With `out`, writes summary.json, draws.npz, ecdf_rmse.png, error_envelope.png and
+    rmse_vs_params.png, all atomically; completed chunks are checkpointed in out/.checkpoint/
+    (removed when the study completes).
+    """
+    study = from_dict(study) if not isinstance(study, Study) else study
+    top = study[""]
+    n = top["draws"]
+    sharding, ndev = _mesh_sharding()
+    c = int(chunk or top["chunk"])
+    c = min(c, -(-n // ndev) * ndev)  # no more padding than a device multiple needs
+    c = -(-c // ndev) * ndev
+    n_chunks = -(-n // c)
+    fp = study.fingerprint()
+    primary = jax.process_index() == 0
+    ck_dir = Path(out) / ".checkpoint" if out is not None else None
+    if out is not None:
+        if Path(out).exists() and not Path(out).is_dir():
+            raise JaxquadError(f"--out {out} exists and is not a folder")
+    done: dict[int, dict] = {}
+    if ck_dir is not None:
+        # Same chunk size and device count: the same compiled program, bit-identical results.
+        meta = {"fingerprint": fp, "chunk": c, "draws": n, "devices": ndev}
+        meta_path = ck_dir / "meta.json"
+        if resume and meta_path.exists():
+            try:
+                old = json.loads(meta_path.read_text())
+            except (OSError, json.JSONDecodeError):
+                old = None
+            if old == meta:
+                for i in range(n_chunks):
+                    p = ck_dir / f"chunk_{i:06d}.npz"
+                    if p.exists():
+                        try:
+                            with np.load(p) as z:
+                                done[i] = {k: z[k] for k in z.files}
+                        except Exception:  # a damaged file: recompute that chunk
+                            pass
+        if not done and ck_dir.exists() and primary:
+            shutil.rmtree(ck_dir)
+        if primary:
+            _io.write_json(meta_path, meta)
+
+    fns = [_chunk_fn(study, fp, j, sharding) for j in range(len(study.controllers))]
+    t_series = fns[0][1]
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=n_chunks, initial=len(done), unit="chunk", disable=not progress,
+               desc=f"montecarlo {n} draws")
+    computed = 0
+    results: dict[int, dict] = dict(done)
+    try:
+        for i in range(n_chunks):
+            if i in results:
+                continue
+            if _stop_after_chunks is not None and computed >= _stop_after_chunks:
+                raise StopForTest(f"stopped after {computed} chunks")
+            idx = _indices(i * c, c, sharding)
+            flat: dict[str, np.ndarray] = {}
+            for j, (spec, (fn, _)) in enumerate(zip(study.controllers, fns)):
+                r = _to_host(fn(idx))
+                draw_keys = ("param", "latency", "p0_offset", "att0_offset")
+                if j == 0:
+                    _flatten("draw.", {k: r[k] for k in draw_keys}, flat)
+                _flatten(f"c{j}.", {k: v for k, v in r.items() if k not in draw_keys}, flat)
+            keep = min(c, n - i * c)
+            flat = {k: v[:keep] for k, v in flat.items()}
+            env = top["envelope_draws"]
+            for k in [k for k in flat if k.endswith(".error_series")]:
+                flat[k] = flat[k][:max(0, min(keep, env - i * c))]
+            results[i] = flat
+            if ck_dir is not None and primary:
+                _write_npz_deterministic(ck_dir / f"chunk_{i:06d}.npz", flat)
+            computed += 1
+            bar.update(1)
+    finally:
+        bar.close()
+
+    merged = {k: np.concatenate([results[i][k] for i in range(n_chunks)])
+              for k in results[0]}
+    summary = _summarize(study, merged)
+    if out is not None and primary:
+        out = Path(out)
+        _write_outputs(study, merged, summary, t_series, out)
+        shutil.rmtree(ck_dir, ignore_errors=True)
+    return summary
+
+
+def _stats(x: np.ndarray) -> dict:
+    if x.size == 0:
+        return {"mean": None, "p50": None, "p95": None, "p99": None}
+    p = np.percentile(x.astype(np.float64), [50, 95, 99])
+    return {"mean": float(np.mean(x.astype(np.float64))), "p50": float(p[0]),
+            "p95": float(p[1]), "p99": float(p[2])}
+
+
+def _summarize(study: Study, merged: dict) -> dict:
+    top = study[""]
+    n = top["draws"]
+    out: dict[str, Any] = {
+        "draws": n, "scenario": top["scenario"], "wind": top["wind"],
+        "duration_s": top["duration"], "seed": top["seed"], "integrator": top["integrator"],
+        "controllers": {},
+    }
+    for j, spec in enumerate(study.controllers):
+        failed = merged[f"c{j}.failed"].astype(bool)
+        ok = ~failed & np.isfinite(merged[f"c{j}.rmse_m"])
+        fidx = np.flatnonzero(~ok)
+        out["controllers"][spec.label] = {
+            "controller": spec.name, "gains": spec.gains_path,
+            "rmse_m": _stats(merged[f"c{j}.rmse_m"][ok]),
+            "max_error_m": _stats(merged[f"c{j}.max_error_m"][ok]),
+            "success_rate": float(ok.sum() / n),
+            "failures": {"count": int(fidx.size), "indices": [int(i) for i in fidx]},
+        }
+    out["study"] = study.as_dict()
+    return out
+
+
+def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    labels = [s.label for s in study.controllers]
+    arrays = {}
+    for k, v in merged.items():
+        if k.startswith("draw."):
+            arrays[k[len("draw."):].replace("param.", "param_")] = v
+        else:
+            j, rest = k.split(".", 1)
+            arrays[f"{labels[int(j[1:])]}/{rest}"] = v
+    arrays["index"] = np.arange(study.draws)
+    arrays["envelope_t_s"] = t_series
+    _write_npz_deterministic(out / "draws.npz", arrays)
+
+    # ECDF of RMSE
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for j, lab in enumerate(labels):
+        ok = ~merged[f"c{j}.failed"].astype(bool)
+        x = np.sort(merged[f"c{j}.rmse_m"][ok]) * 100
+        if x.size:
+            ax.step(x, np.arange(1, x.size + 1) / study.draws, where="post",
+                    label=f"{lab} ({ok.sum()} ok)")
+    ax.set_xlabel("position RMSE, cm")
+    ax.set_ylabel("fraction of draws")
+    ax.set_title(f"ECDF of RMSE, {study.draws} draws (failures never reach 1)")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    _io.save_figure(fig, out / "ecdf_rmse.png", dpi=110)
+    plt.close(fig)
+
+    # error envelope
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for j, lab in enumerate(labels):
+        e = merged.get(f"c{j}.error_series")
+        if e is None or len(e) == 0:
+            continue
+        ok = ~merged[f"c{j}.failed"][:len(e)].astype(bool)
+        e = e[ok]
+        if len(e) == 0:
+            continue
+        lo, med, hi = np.percentile(e, [5, 50, 95], axis=0)
+        line, = ax.plot(t_series, med * 100, label=f"{lab} median ({len(e)} draws)")
+        ax.fill_between(t_series, lo * 100, hi * 100, alpha=0.25, color=line.get_color(),
+                        label=f"{lab} p5-p95")
+    ax.set_xlabel("t, s")
+    ax.set_ylabel("|p - p_d|, cm")
+    ax.set_title("tracking-error envelope")
+    ax.grid(True, alpha=0.3)
+    if ax.has_data():
+        ax.legend()
+    fig.tight_layout()
+    _io.save_figure(fig, out / "error_envelope.png", dpi=110)
+    plt.close(fig)
+
+    # RMSE against each uncertain parameter
+    cols = []
+    for name in UNCERTAIN:
+        a = merged[f"draw.param.{name}"]
+        if a.ndim == 2:
+            cols += [(f"{name} {ax_} factor", a[:, i]) for i, ax_ in enumerate("xyz")]
+        else:
+            cols.append((f"{name} factor", a))
+    cols.append(("latency, steps", merged["draw.latency"]))
+    cols.append(("|initial offset|, m", np.linalg.norm(merged["draw.p0_offset"], axis=1)))
+    cols = [(lab_, v) for lab_, v in cols if np.ptp(v) > 0] or cols[:1]
+    ncol = min(3, len(cols))
+    nrow = -(-len(cols) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4 * ncol, 3 * nrow), squeeze=False)
+    sub = slice(None) if study.draws <= 5000 else slice(None, None, study.draws // 5000)
+    for a_, (lab_, v) in zip(axes.flat, cols):
+        for j, lab in enumerate(labels):
+            ok = ~merged[f"c{j}.failed"].astype(bool)
+            a_.scatter(v[sub][ok[sub]], merged[f"c{j}.rmse_m"][sub][ok[sub]] * 100, s=3,
+                       alpha=0.4, label=lab)
+        a_.set_xlabel(lab_)
+        a_.set_ylabel("RMSE, cm")
+        a_.grid(True, alpha=0.3)
+    for a_ in list(axes.flat)[len(cols):]:
+        a_.axis("off")
+    axes.flat[0].legend(markerscale=3)
+    fig.tight_layout()
+    _io.save_figure(fig, out / "rmse_vs_params.png", dpi=100)
+    plt.close(fig)
+
+    _io.write_json(out / "summary.json", summary)

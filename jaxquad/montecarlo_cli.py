@@ -1,0 +1,47 @@
+"""`jaxquad montecarlo CONFIG.toml --out DIR [--resume] [--quiet]`."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+from .errors import JaxquadError
+
+
+def add_montecarlo_parser(sub) -> None:
+    s = sub.add_parser("montecarlo", help="robustness study over N random draws (disturbance, "
+                       "vehicle parameters, sensing, initial state); write summary.json, "
+                       "draws.npz and plots")
+    s.add_argument("config", help="TOML file (see README; examples in "
+                   "jaxquad/configs/montecarlo/)")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--resume", action="store_true", help="reuse the completed chunks of an "
+                   "interrupted run in DIR (bit-identical results)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_montecarlo)
+
+
+def cmd_montecarlo(args) -> int:
+    from .montecarlo import StopForTest, load, run_study
+
+    study = load(args.config)  # validated before anything is written
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise JaxquadError(f"--out {out} exists and is not a folder")
+    stop = os.environ.get("JAXQUAD_MC_STOP_AFTER_CHUNKS")  # test hook: simulate a crash
+    t0 = time.perf_counter()
+    try:
+        summary = run_study(study, out, progress=not args.quiet, resume=args.resume,
+                            _stop_after_chunks=int(stop) if stop else None)
+    except StopForTest:  # die as a SIGKILL would, checkpoints on disk
+        os.kill(os.getpid(), signal.SIGKILL)
+    wall = time.perf_counter() - t0
+    for label, c in summary["controllers"].items():
+        r = c["rmse_m"]
+        rm = "n/a" if r["mean"] is None else f"{r['mean'] * 100:.2f} cm (p95 {r['p95'] * 100:.2f})"
+        print(f"{label}: RMSE mean {rm}, success {c['success_rate'] * 100:.2f} %, "
+              f"{c['failures']['count']} failed")
+    print(f"{summary['draws']} draws in {wall:.1f} s -> {out / 'summary.json'}")
+    return 0

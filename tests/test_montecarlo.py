@@ -1,0 +1,242 @@
+"""Monte Carlo studies: statistics, failures, reproducibility, sharding, resume, bad configs.
+
+Small studies (2-3 s flights, ~10 draws) so the file runs in about a minute."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxquad import controllers as C
+from jaxquad import montecarlo as mc
+from jaxquad import rollout as ro
+from jaxquad import scenarios as scn
+from jaxquad.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# Heavy vehicles (mass up to +90 %) cannot hover on the controller's nominal model: some fail.
+BASE = {"scenario": "circle", "wind": "persistent", "duration": 3.0, "draws": 12, "seed": 0,
+        "chunk": 8, "controllers": ["st"], "uncertainty": {"mass": 0.9}, "envelope_draws": 5}
+# Well-behaved draws (none near failure, where float32 rounding is amplified by the flight).
+GOOD = dict(BASE, uncertainty={"mass": 0.1, "inertia": 0.2})
+NOISY = dict(GOOD, sensing={"position": 0.003, "rates": 0.02, "latency_max": 2})
+FILES = ("summary.json", "draws.npz", "ecdf_rmse.png", "error_envelope.png",
+         "rmse_vs_params.png")
+
+
+@pytest.fixture(scope="module")
+def base_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mc") / "base"
+    summary = mc.run_study(BASE, out)
+    return out, summary
+
+
+@pytest.fixture(scope="module")
+def good_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mc") / "good"
+    summary = mc.run_study(GOOD, out)
+    assert summary["controllers"]["st"]["success_rate"] == 1.0
+    return out, summary
+
+
+def _npz(path):
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_summary_statistics_and_failures(base_run):
+    out, s = base_run
+    for f in FILES:
+        assert (out / f).is_file(), f
+    assert not (out / ".checkpoint").exists()
+    assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(s))
+    assert s["draws"] == 12
+    c = s["controllers"]["st"]
+    assert set(c) >= {"rmse_m", "max_error_m", "success_rate", "failures"}
+    for k in ("rmse_m", "max_error_m"):
+        assert set(c[k]) == {"mean", "p50", "p95", "p99"}
+    d = _npz(out / "draws.npz")
+    failed = d["st/failed"]
+    assert d["st/rmse_m"].shape == (12,) and d["param_mass"].shape == (12,)
+    assert d["param_inertia"].shape == (12, 3) and np.all(d["param_inertia"] == 1)
+    # failures: counted with their indices, never averaged in
+    idx = np.flatnonzero(failed)
+    assert 0 < idx.size < 12
+    assert c["failures"] == {"count": int(idx.size), "indices": idx.tolist()}
+    assert c["success_rate"] == pytest.approx(1 - idx.size / 12)
+    assert failed[np.argmax(d["param_mass"])]  # the heaviest vehicle cannot hover
+    ok = d["st/rmse_m"][~failed].astype(float)
+    assert c["rmse_m"]["mean"] == pytest.approx(ok.mean(), rel=1e-12)
+    assert c["rmse_m"]["p95"] == pytest.approx(np.percentile(ok, 95), rel=1e-12)
+    mx = d["st/max_error_m"][~failed]
+    assert c["max_error_m"]["p99"] == pytest.approx(np.percentile(mx, 99), rel=1e-12)
+    assert np.all(mx == d["st/max_abs_error_m"][~failed].max(axis=1))
+    assert d["st/error_series"].shape[0] == 5  # envelope_draws
+    assert c["rmse_m"]["mean"] < 0.5 * float(np.mean(d["st/rmse_m"]))  # failures are large
+
+
+def test_reproducible_from_seed_and_index_independent_of_chunk(good_run, tmp_path):
+    out, s = good_run
+    s2 = mc.run_study(dict(GOOD, chunk=4, draws=7), tmp_path)
+    a, b = _npz(out / "draws.npz"), _npz(tmp_path / "draws.npz")
+    # the random inputs of draw i are bit-identical whatever the chunking ...
+    for k in ("param_mass", "param_inertia", "latency", "p0_offset"):
+        np.testing.assert_array_equal(a[k][:7], b[k], err_msg=k)
+    # ... the metrics agree to float32 rounding (XLA vectorises another batch size differently;
+    # the same chunk size and device count, as a resume uses, is bit-identical)
+    np.testing.assert_array_equal(a["st/failed"][:7], b["st/failed"])
+    for k in ("st/rmse_m", "st/max_abs_error_m"):
+        np.testing.assert_allclose(a[k][:7], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    assert s2["controllers"]["st"]["failures"]["indices"] == [
+        i for i in s["controllers"]["st"]["failures"]["indices"] if i < 7]
+
+
+def test_resume_after_interruption_is_bit_identical(base_run, tmp_path):
+    out, _ = base_run
+    with pytest.raises(mc.StopForTest):
+        mc.run_study(BASE, tmp_path, _stop_after_chunks=1)
+    ck = tmp_path / ".checkpoint"
+    assert (ck / "chunk_000000.npz").is_file() and not (ck / "chunk_000001.npz").exists()
+    assert not (tmp_path / "summary.json").exists()
+    mc.run_study(BASE, tmp_path, resume=True)
+    for f in FILES:
+        assert (tmp_path / f).read_bytes() == (out / f).read_bytes(), f
+    assert not ck.exists()
+
+
+def test_sensing_noise_and_latency_change_results(good_run):
+    _, s = good_run
+    n = mc.run_study(NOISY)
+    a, b = s["controllers"]["st"], n["controllers"]["st"]
+    assert a["rmse_m"]["p50"] != b["rmse_m"]["p50"]
+    assert b["rmse_m"]["p50"] > a["rmse_m"]["p50"]
+
+
+def test_zero_noise_zero_latency_is_the_plain_rollout():
+    """The wrapper with a latency buffer but latency 0 flies exactly the plain controller;
+    with noise switched on but std 0 (and the nominal model), the same to float rounding."""
+    sc = scn.get("circle", wind="persistent", duration=2.0)
+    st = C.super_twisting()
+    params = ro.default_params()
+    draw = sc.disturbance.sample(jax.random.key(4))
+    g = mc.SensingGains(st.default_gains(), jax.random.key(1), jnp.int32(0), jnp.zeros(4))
+
+    def run(con, gains):
+        return ro.rollout(ro.RolloutConfig(sc, con, integrator="euler", log=False), gains,
+                          params, draw).metrics
+
+    @jax.jit
+    def all_runs():
+        buffered = mc.with_sensing(st, (False,) * 4, 3)
+        noisy = mc.with_sensing(st, (True,) * 4, 0)
+        return (run(st, st.default_gains()), run(buffered, g),
+                run(noisy, g._replace(model=params)),
+                run(buffered, g._replace(latency=jnp.int32(3))))
+
+    plain, buffered, noisy, late = all_runs()
+    for x, y, z in zip(plain, buffered, noisy):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        np.testing.assert_allclose(np.asarray(x), np.asarray(z), rtol=1e-4, atol=1e-6)
+    assert float(late.rmse_m) > 1.05 * float(plain.rmse_m)
+
+
+def test_study_without_errors_matches_plain_rollout(tmp_path):
+    """No parameter errors, no sensing, no offsets: the study is the plain rollout, exactly."""
+    study = {"scenario": "circle", "wind": "persistent", "duration": 2.0, "draws": 3,
+             "seed": 5, "chunk": 4, "controllers": ["pd"], "envelope_draws": 0}
+    s = mc.run_study(study, tmp_path)
+    st = mc.from_dict(study)
+    sc = scn.get("circle", wind="persistent", duration=2.0)
+    con = C.make("pd")
+    cfg = ro.RolloutConfig(sc, con, integrator="euler", log=False)
+    params = ro.default_params()
+    draws = jax.vmap(lambda i: mc.sample_study_draw(st, i)[0])(jnp.arange(4))
+    m = jax.jit(jax.vmap(lambda d: ro.rollout(cfg, con.default_gains(), params, d).metrics))(
+        draws)
+    d = _npz(tmp_path / "draws.npz")
+    np.testing.assert_array_equal(d["pd/rmse_m"], np.asarray(m.rmse_m[:3]))
+    np.testing.assert_array_equal(d["pd/max_abs_error_m"], np.asarray(m.max_abs_error_m[:3]))
+    r = np.asarray(m.rmse_m[:3], dtype=float)
+    assert s["controllers"]["pd"]["rmse_m"]["mean"] == pytest.approx(r.mean(), rel=1e-12)
+
+
+_SHARD = """
+import json, sys, jax
+from jaxquad import montecarlo as mc
+assert len(jax.devices()) == {n}, jax.devices()
+s = mc.run_study(json.loads(sys.argv[1]))
+print("SUMMARY" + json.dumps(s))
+"""
+
+
+def test_sharded_over_two_devices_same_summary(good_run):
+    _, s = good_run
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", _SHARD.format(n=2), json.dumps(GOOD)],
+                       capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s2 = json.loads(r.stdout.split("SUMMARY", 1)[1])
+    a, b = s["controllers"]["st"], s2["controllers"]["st"]
+    assert a["failures"] == b["failures"] and a["success_rate"] == b["success_rate"]
+    for k in ("rmse_m", "max_error_m"):
+        for q in ("mean", "p50", "p95", "p99"):
+            assert b[k][q] == pytest.approx(a[k][q], rel=1e-5), (k, q)  # float32 rounding
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "study.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("draws = 10\nbogus = 1\n", "unknown config key bogus"),
+    ('draws = "ten"\n', "draws must be an integer"),
+    ("draws = -5\n", "draws must be > 0"),
+    ('scenario = "moon"\n', "unknown scenario"),
+    ('controllers = [{name = "st", gains = "no/such/gains.json"}]\n', "gains file not found"),
+    ('controllers = ["st", "xx"]\n', "unknown controller"),
+    ("[uncertainty]\nmass = 1.5\n", "uncertainty.mass"),
+    ('[uncertainty]\nmass = {dist = "normal"}\n', "uncertainty.mass.std"),
+    ("[sensing]\nlatency = 3\nlatency_max = 1\n", "latency_max"),
+    ("[sensing]\nlatency = 1.5\n", "sensing.latency must be an integer"),
+    ("[initial]\nspin = 1.0\n", "unknown config key initial.spin"),
+    ("draws = [\n", "cannot parse"),
+])
+def test_bad_config_one_line_exit_2_nothing_written(tmp_path, capsys, text, needle):
+    cfg = _write(tmp_path, text)
+    out = tmp_path / "out"
+    assert main(["montecarlo", str(cfg), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err, err
+    assert not out.exists()
+
+
+def test_missing_config_and_gains_file_relative_to_config(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["montecarlo", str(tmp_path / "nope.toml"), "--out", str(out)]) == 2
+    assert "config file not found" in capsys.readouterr().err
+    (tmp_path / "g.json").write_text(json.dumps({"tuned": {"k_n": 3.0}}))
+    st = mc.load(_write(tmp_path, 'controllers = [{name = "st", gains = "g.json", '
+                                  'label = "tuned"}, "st"]\n'))
+    assert [c.label for c in st.controllers] == ["tuned", "st"]
+    assert st.controllers[0].gains == {"tuned": {"k_n": 3.0}}
+    assert not out.exists()
+
+
+def test_example_configs_validate():
+    folder = ROOT / "jaxquad" / "configs" / "montecarlo"
+    files = sorted(folder.glob("*.toml"))
+    assert {f.name for f in files} >= {"benchmark.toml", "circle-robustness.toml"}
+    for f in files:
+        mc.load(f)
+    b = mc.load(folder / "benchmark.toml")
+    assert b.draws == 10000 and b[""]["duration"] == 30.0 and b[""]["wind"] == "persistent"
