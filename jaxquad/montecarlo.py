@@ -74,7 +74,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                  "fan, dryden, constant)"),
         "duration": (float, 30.0, _POS, "seconds per flight"),
         "draws": (int, 10000, _POS, "number of random draws N"),
-        "seed": (int, 0, _NONNEG, "draw i comes from fold_in(key(seed), i)"),
+        "seed": (int, 0, ("in [0, 2^32)", lambda v: 0 <= v < 2 ** 32),
+                 "draw i comes from fold_in(key(seed), i)"),
         "controllers": (list, ["st"], _ANY, 'names ("st", "pd", "smc", "lee") or tables '
                         '{name, gains = "gains.json", label}'),
         "integrator": (str, "euler", _ANY, "euler | rk4 (physics integrator)"),
@@ -438,36 +439,68 @@ class DrawInfo(NamedTuple):
     att0_offset: Any   # (3,) rad
 
 
-def _factor(key, spec: dict, shape, dtype):
+def _factor(key, spec: dict, value, shape, dtype):
+    """1 +- a uniform fraction, or 1 + std N(0, 1) clipped to >= 0.05; `value` (the fraction
+    or std) may be traced, whether it is zero is static."""
     if spec["dist"] == "uniform":
-        f = spec["fraction"]
-        if f == 0:
+        if spec["fraction"] == 0:
             return jnp.ones(shape, dtype)
-        return 1.0 + f * jax.random.uniform(key, shape, dtype, -1.0, 1.0)
-    s = spec["std"]
-    if s == 0:
+        return 1.0 + value * jax.random.uniform(key, shape, dtype, -1.0, 1.0)
+    if spec["std"] == 0:
         return jnp.ones(shape, dtype)
-    return jnp.maximum(1.0 + s * jax.random.normal(key, shape, dtype), 0.05)
+    return jnp.maximum(1.0 + value * jax.random.normal(key, shape, dtype), 0.05)
 
 
-def sample_study_draw(study: Study, index):
-    """(disturbance draw, DrawInfo, sensing key) of draw `index` (pure; vmap over indices)."""
-    top, unc = study[""], study["uncertainty"]
-    sen, ini = study["sensing"], study["initial"]
+def _numbers(study: Study) -> dict:
+    """The study's numbers that do not change the compiled program (traced arguments: a study
+    that differs only in these reuses the compilation)."""
+    unc, sen, ini = study["uncertainty"], study["sensing"], study["initial"]
     dtype = jnp.zeros(()).dtype
-    sc = _scenario(study)
-    key = jax.random.fold_in(jax.random.key(top["seed"]), index)
-    k_dist, k_par, k_sen, k_lat, k_ini = jax.random.split(key, 5)
-    pk = jax.random.split(k_par, len(UNCERTAIN))
-    factors = {name: _factor(pk[i], unc[name], (3,) if name == "inertia" else (), dtype)
-               for i, name in enumerate(UNCERTAIN)}
     lo = sen["latency"]
     hi = lo if sen["latency_max"] is None else sen["latency_max"]
-    latency = (jnp.asarray(lo, jnp.int32) if hi == lo
-               else jax.random.randint(k_lat, (), lo, hi + 1, jnp.int32))
+    return {
+        "seed": np.uint32(study[""]["seed"]),
+        "unc": {k: np.asarray(v.get("fraction", v.get("std")), dtype) for k, v in unc.items()},
+        "latency": np.asarray([lo, hi + 1], np.int32),
+        "initial": np.asarray([ini["position"], ini["attitude"]], dtype),
+        "std": np.asarray([sen[k] for k in ("position", "velocity", "attitude", "rates")],
+                          dtype),
+    }
+
+
+def _structure(study: Study) -> str:
+    """A hash of what the compiled chunk program depends on (not the `_numbers`)."""
+    d = study.as_dict()
+    for k in ("seed", "draws", "chunk"):
+        d.pop(k)
+    d["uncertainty"] = {k: (v["dist"], v.get("fraction", v.get("std")) > 0)
+                        for k, v in study["uncertainty"].items()}
+    noise, lmax, _ = _sensing_static(study)
+    d["sensing"] = (noise, lmax)
+    d["initial"] = {k: v > 0 for k, v in study["initial"].items()}
+    d["controllers"] = [{"name": c.name, "gains": c.gains} for c in study.controllers]
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def sample_study_draw(study: Study, index, numbers: dict | None = None):
+    """(disturbance draw, DrawInfo, sensing key) of draw `index` (pure; vmap over indices)."""
+    nums = _numbers(study) if numbers is None else numbers
+    unc = study["uncertainty"]
+    ini = study["initial"]
+    dtype = jnp.zeros(()).dtype
+    sc = _scenario(study)
+    key = jax.random.fold_in(jax.random.key(nums["seed"]), index)
+    k_dist, k_par, k_sen, k_lat, k_ini = jax.random.split(key, 5)
+    pk = jax.random.split(k_par, len(UNCERTAIN))
+    factors = {name: _factor(pk[i], unc[name], nums["unc"][name],
+                             (3,) if name == "inertia" else (), dtype)
+               for i, name in enumerate(UNCERTAIN)}
+    _, lmax, _ = _sensing_static(study)
+    latency = (jax.random.randint(k_lat, (), nums["latency"][0], nums["latency"][1], jnp.int32)
+               if lmax > 0 else jnp.zeros((), jnp.int32))
     ka, kb = jax.random.split(k_ini)
-    p0 = ini["position"] * jax.random.uniform(ka, (3,), dtype, -1.0, 1.0)
-    a0 = ini["attitude"] * jax.random.uniform(kb, (3,), dtype, -1.0, 1.0)
+    p0 = nums["initial"][0] * jax.random.uniform(ka, (3,), dtype, -1.0, 1.0)
+    a0 = nums["initial"][1] * jax.random.uniform(kb, (3,), dtype, -1.0, 1.0)
     return sc.disturbance.sample(k_dist), DrawInfo(factors, latency, p0, a0), k_sen
 
 
@@ -499,6 +532,17 @@ def _sensing_static(study: Study):
     return noise, int(lmax), std
 
 
+def _batched_rollout(cfg, gains, params, draws, axes, state0):
+    """The rollout's batched path (`rollout.rollout_batch` where it exists: its fastest
+    layout), else `jax.vmap(rollout)`."""
+    batch = getattr(ro, "rollout_batch", None)
+    if batch is not None:
+        return batch(cfg, gains, params, draws, axes, state0)
+    g_ax, p_ax = axes
+    return jax.vmap(ro.rollout, in_axes=(None, g_ax, p_ax, 0, None if state0 is None else 0))(
+        cfg, gains, params, draws, state0)
+
+
 def _has_param_errors(study: Study) -> bool:
     return any(spec.get("fraction", 0.0) > 0 or spec.get("std", 0.0) > 0
                for spec in study["uncertainty"].values())
@@ -526,35 +570,44 @@ def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding):
     ini = study["initial"]
     dtype = jnp.zeros(()).dtype
 
-    def one(index):
-        draw, info, k_sen = sample_study_draw(study, index)
+    offsets = ini["position"] > 0 or ini["attitude"] > 0
+
+    def prepare(nums, index):
+        draw, info, k_sen = sample_study_draw(study, index, nums)
         # Static skips: a study without errors runs exactly the plain rollout's graph.
         params = _perturb(base, info.factors) if mismatch else base
-        x0 = ro.initial_state(sc, params, dtype)
-        if ini["position"] > 0:
-            x0 = x0._replace(p=x0.p + info.p0_offset)
-        if ini["attitude"] > 0:
-            x0 = x0._replace(R=so3.matmul(x0.R, so3.exp(info.att0_offset)))
-        g = (SensingGains(gains, k_sen, info.latency, jnp.asarray(std, dtype),
-                          base if mismatch else None) if wrapped else gains)
-        res = ro.rollout(cfg, g, params, draw, x0)
+        x0 = None
+        if offsets:
+            x0 = ro.initial_state(sc, params, dtype)
+            if ini["position"] > 0:
+                x0 = x0._replace(p=x0.p + info.p0_offset)
+            if ini["attitude"] > 0:
+                x0 = x0._replace(R=so3.matmul(x0.R, so3.exp(info.att0_offset)))
+        g = (SensingGains(gains, k_sen, info.latency, nums["std"],
+                          base if mismatch else None) if wrapped else None)
+        return draw, (params if mismatch else None), x0, g, info
+
+    def fn(nums, indices):
+        draws, params, x0, g, info = jax.vmap(prepare, in_axes=(None, 0))(nums, indices)
+        res = _batched_rollout(cfg, g if wrapped else gains, params if mismatch else base,
+                               draws, (0 if wrapped else None, 0 if mismatch else None), x0)
         m = res.metrics
         out = {"rmse_m": m.rmse_m, "max_abs_error_m": m.max_abs_error_m,
-               "max_error_m": jnp.max(m.max_abs_error_m),
+               "max_error_m": jnp.max(m.max_abs_error_m, axis=-1),
                "attitude_error_mean": m.attitude_error_mean, "effort_N2": m.effort,
                "chattering_index": m.chattering_index,
                "saturation_fraction": m.saturation_fraction,
                "failed": m.failed, "fail_time": m.fail_time}
         if envelope:
-            e = jnp.linalg.norm(res.log.p - res.log.ref.p, axis=-1)
-            out["error_series"] = e[::stride]
-        out["param"] = {k: v for k, v in info.factors.items()}
+            e = jnp.linalg.norm(res.log.p - res.log.ref.p, axis=-1)  # (B, steps)
+            out["error_series"] = e[:, ::stride]
+        out["param"] = dict(info.factors)
         out["latency"] = info.latency
         out["p0_offset"] = info.p0_offset
         out["att0_offset"] = info.att0_offset
         return out
 
-    fn = jax.jit(jax.vmap(one), out_shardings=sharding)
+    fn = jax.jit(fn, out_shardings=sharding)
     t_series = np.arange(cfg.n_control)[::stride] * cfg.control_dt
     return fn, t_series
 
@@ -562,10 +615,10 @@ def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding):
 _FN_CACHE: dict = {}
 
 
-def _chunk_fn(study: Study, fp: str, j: int, sharding):
-    """`_make_chunk_fn`, cached per (study, controller, sharding): a rerun (a resume, a
-    notebook) reuses the compiled function."""
-    key = (fp, j, sharding)
+def _chunk_fn(study: Study, j: int, sharding):
+    """`_make_chunk_fn`, cached per (study structure, controller, sharding): a rerun (a resume,
+    a notebook changing a fraction or the seed) reuses the compiled function."""
+    key = (_structure(study), j, sharding)
     if key not in _FN_CACHE:
         if len(_FN_CACHE) >= 16:
             _FN_CACHE.pop(next(iter(_FN_CACHE)))
@@ -681,7 +734,8 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
         if primary:
             _io.write_json(meta_path, meta)
 
-    fns = [_chunk_fn(study, fp, j, sharding) for j in range(len(study.controllers))]
+    fns = [_chunk_fn(study, j, sharding) for j in range(len(study.controllers))]
+    nums = _numbers(study)
     t_series = fns[0][1]
     from tqdm.auto import tqdm
 
@@ -698,7 +752,7 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
             idx = _indices(i * c, c, sharding)
             flat: dict[str, np.ndarray] = {}
             for j, (spec, (fn, _)) in enumerate(zip(study.controllers, fns)):
-                r = _to_host(fn(idx))
+                r = _to_host(fn(nums, idx))
                 draw_keys = ("param", "latency", "p0_offset", "att0_offset")
                 if j == 0:
                     _flatten("draw.", {k: r[k] for k in draw_keys}, flat)

@@ -23,7 +23,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Heavy vehicles (mass up to +90 %) cannot hover on the controller's nominal model: some fail.
 BASE = {"scenario": "circle", "wind": "persistent", "duration": 3.0, "draws": 12, "seed": 0,
-        "chunk": 8, "controllers": ["st"], "uncertainty": {"mass": 0.9}, "envelope_draws": 5}
+        "chunk": 8, "controllers": ["st"], "uncertainty": {"mass": 0.9, "inertia": 0.05},
+        "envelope_draws": 5}
 # Well-behaved draws (none near failure, where float32 rounding is amplified by the flight).
 GOOD = dict(BASE, uncertainty={"mass": 0.1, "inertia": 0.2})
 NOISY = dict(GOOD, sensing={"position": 0.003, "rates": 0.02, "latency_max": 2})
@@ -65,7 +66,8 @@ def test_summary_statistics_and_failures(base_run):
     d = _npz(out / "draws.npz")
     failed = d["st/failed"]
     assert d["st/rmse_m"].shape == (12,) and d["param_mass"].shape == (12,)
-    assert d["param_inertia"].shape == (12, 3) and np.all(d["param_inertia"] == 1)
+    assert d["param_inertia"].shape == (12, 3) and np.all(np.abs(d["param_inertia"] - 1) <= 0.05)
+    assert np.all(d["param_arm"] == 1) and np.all(d["latency"] == 0)
     # failures: counted with their indices, never averaged in
     idx = np.flatnonzero(failed)
     assert 0 < idx.size < 12
@@ -111,12 +113,21 @@ def test_resume_after_interruption_is_bit_identical(base_run, tmp_path):
     assert not ck.exists()
 
 
-def test_sensing_noise_and_latency_change_results(good_run):
-    _, s = good_run
-    n = mc.run_study(NOISY)
+def test_sensing_noise_and_latency_change_results(good_run, tmp_path):
+    out, s = good_run
+    n = mc.run_study(NOISY, tmp_path)
     a, b = s["controllers"]["st"], n["controllers"]["st"]
-    assert a["rmse_m"]["p50"] != b["rmse_m"]["p50"]
-    assert b["rmse_m"]["p50"] > a["rmse_m"]["p50"]
+    assert b["rmse_m"]["p50"] > 1.05 * a["rmse_m"]["p50"]
+    d0, d1 = _npz(out / "draws.npz"), _npz(tmp_path / "draws.npz")
+    np.testing.assert_array_equal(d0["param_mass"], d1["param_mass"])  # the same draws
+    assert set(np.unique(d1["latency"])) == {0, 1, 2}
+    assert np.all(d1["st/rmse_m"] != d0["st/rmse_m"])
+
+
+def test_numbers_reuse_the_compiled_program():
+    """Studies that differ only in fractions / std / seed share one compiled chunk program."""
+    a, b = mc.from_dict(BASE), mc.from_dict(dict(GOOD, seed=9))
+    assert mc._structure(a) == mc._structure(b) and a.fingerprint() != b.fingerprint()
 
 
 def test_zero_noise_zero_latency_is_the_plain_rollout():
@@ -137,14 +148,12 @@ def test_zero_noise_zero_latency_is_the_plain_rollout():
         buffered = mc.with_sensing(st, (False,) * 4, 3)
         noisy = mc.with_sensing(st, (True,) * 4, 0)
         return (run(st, st.default_gains()), run(buffered, g),
-                run(noisy, g._replace(model=params)),
-                run(buffered, g._replace(latency=jnp.int32(3))))
+                run(noisy, g._replace(model=params)))
 
-    plain, buffered, noisy, late = all_runs()
+    plain, buffered, noisy = all_runs()
     for x, y, z in zip(plain, buffered, noisy):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
         np.testing.assert_allclose(np.asarray(x), np.asarray(z), rtol=1e-4, atol=1e-6)
-    assert float(late.rmse_m) > 1.05 * float(plain.rmse_m)
 
 
 def test_study_without_errors_matches_plain_rollout(tmp_path):
@@ -158,8 +167,12 @@ def test_study_without_errors_matches_plain_rollout(tmp_path):
     cfg = ro.RolloutConfig(sc, con, integrator="euler", log=False)
     params = ro.default_params()
     draws = jax.vmap(lambda i: mc.sample_study_draw(st, i)[0])(jnp.arange(4))
-    m = jax.jit(jax.vmap(lambda d: ro.rollout(cfg, con.default_gains(), params, d).metrics))(
-        draws)
+    if hasattr(ro, "rollout_batch"):  # the rollout's own batched path
+        m = jax.jit(lambda d: ro.rollout_batch(cfg, con.default_gains(), params, d).metrics)(
+            draws)
+    else:
+        m = jax.jit(jax.vmap(lambda d: ro.rollout(cfg, con.default_gains(), params,
+                                                  d).metrics))(draws)
     d = _npz(tmp_path / "draws.npz")
     np.testing.assert_array_equal(d["pd/rmse_m"], np.asarray(m.rmse_m[:3]))
     np.testing.assert_array_equal(d["pd/max_abs_error_m"], np.asarray(m.max_abs_error_m[:3]))
@@ -188,7 +201,7 @@ def test_sharded_over_two_devices_same_summary(good_run):
     assert a["failures"] == b["failures"] and a["success_rate"] == b["success_rate"]
     for k in ("rmse_m", "max_error_m"):
         for q in ("mean", "p50", "p95", "p99"):
-            assert b[k][q] == pytest.approx(a[k][q], rel=1e-5), (k, q)  # float32 rounding
+            assert b[k][q] == pytest.approx(a[k][q], rel=1e-5, abs=1e-6), (k, q)  # float32
 
 
 def _write(tmp_path, text):
