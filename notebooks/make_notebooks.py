@@ -372,9 +372,136 @@ ax.set_ylim(-190, 190); ax.set_yticks([-180, -90, 0, 90, 180]);
 '''),
 ]
 
+# --------------------------------------------------------------------------------------------
+MONTE_CARLO = [
+    md("""
+# 03 · Monte Carlo robustness studies
+
+A single flight says little about robustness. A *study* flies every controller through N random
+draws — disturbance (wind phases, gust times), vehicle-parameter errors, sensor noise, latency,
+initial offsets — with common random numbers (all controllers see the same draws) and
+reproducible draws (draw i comes from `fold_in(key(seed), i)`). It is one jitted, vmapped
+function per controller over chunks of draws, so thousands of 30 s flights take minutes.
+
+`jaxquad.montecarlo.run_study` is the library call; `jaxquad montecarlo CONFIG.toml --out DIR`
+the command line (configs in `jaxquad/configs/montecarlo/`). This notebook tunes the ST gains
+by gradient (as in notebook 02), then runs one study of the default ST gains, the tuned ones
+and the PD baseline, and looks at its outputs.
+"""),
+    code(SETUP + '''
+from pathlib import Path
+DURATION = 5.0 if SMALL else 30.0        # s per flight
+DRAWS = 16 if SMALL else 1000            # random draws per controller
+TUNE_ITERATIONS = 3 if SMALL else 30     # optimizer steps for the tuned gains
+TUNE_DRAWS = 2 if SMALL else 8           # training draws of the tuner
+BASELINES = [] if SMALL else ["pd"]     # the PD baseline too (skipped in the small run)
+OUT = Path(os.environ.get("JAXQUAD_NB_OUT", "out/notebook-03"))  # study outputs
+'''),
+    code("""
+import numpy as np
+import matplotlib.pyplot as plt
+from IPython.display import Image, display
+from jaxquad import montecarlo, plots
+from tuning import config as tuning_config
+from tuning.loop import run as tune
+plots.style()
+"""),
+    md("""
+## Tuned gains
+
+`tuning.loop.run` is what `jaxquad tune` runs: Adam on the mean position MSE over a few
+training draws of the persistent wind, keeping the gains with the best validation cost. It
+writes `gains.json`, which a study can name as it is.
+"""),
+    code("""
+cfg = tuning_config.from_dict({
+    "scenario": "circle", "wind": "persistent", "duration": min(DURATION, 20.0),
+    "iterations": TUNE_ITERATIONS,
+    "draws": {"train": TUNE_DRAWS, "validation": TUNE_DRAWS, "seed": 1},
+    "tune": {"validate_every": 1, "patience": 5},
+})
+result = tune(cfg, OUT / "tune", progress=False)
+print("initial:", {k: round(v, 3) for k, v in result["initial"].items()})
+print("tuned:  ", {k: round(v, 3) for k, v in result["tuned"].items()})
+print("tuner's validation RMSE (cm): {:.3f} -> {:.3f}".format(
+    result["validation"]["initial_rmse_m"] * 100, result["validation"]["tuned_rmse_m"] * 100))
+"""),
+    md("""
+## The study
+
+The tuned gains were fitted on a handful of draws of the nominal vehicle; the study flies them
+through draws they never saw, with parameter errors, sensor noise, latency and initial offsets
+they were not tuned for. Whether tuning on the nominal vehicle pays off under such errors is
+exactly what a study answers (in the test suite's small configuration — 3 iterations on 5 s
+flights — it need not).
+"""),
+    code("""
+study = {
+    "scenario": "circle", "wind": "persistent", "duration": DURATION,
+    "draws": DRAWS, "seed": 0, "integrator": "euler", "chunk": min(DRAWS, 256),
+    "controllers": [{"name": "st", "label": "st-default"},
+                    {"name": "st", "label": "st-tuned", "gains": str(OUT / "tune" / "gains.json")},
+                    *({"name": b, "label": b} for b in BASELINES)],
+    "uncertainty": {"mass": 0.1, "inertia": 0.2},         # +-10 % mass, +-20 % inertia, uniform
+    "sensing": {"position": 0.002, "latency": 0, "latency_max": 1},  # 2 mm noise, 0-5 ms lag
+    "initial": {"position": 0.1},                         # +-10 cm initial offset per axis
+}
+summary = montecarlo.run_study(study, out=OUT / "study")
+
+print(f"{summary['draws']} draws, {summary['scenario']} + {summary['wind']} wind, "
+      f"{summary['duration_s']} s; RMSE and max error after the transient, cm")
+print(f"{'controller':12s} {'RMSE mean':>10s} {'p50':>8s} {'p95':>8s} {'p99':>8s} "
+      f"{'max err p95':>12s} {'success':>8s}")
+cm = lambda v: f"{v * 100:8.3f}" if v is not None else "       -"
+for name, c in summary["controllers"].items():
+    r, x = c["rmse_m"], c["max_error_m"]
+    print(f"{name:12s} {cm(r['mean']):>10s} {cm(r['p50'])} {cm(r['p95'])} {cm(r['p99'])} "
+          f"{cm(x['p95']):>12s} {c['success_rate'] * 100:7.1f}%")
+"""),
+    md("""
+## The study's plots
+
+With `out`, a study writes `summary.json`, `draws.npz` (every draw's metrics and random
+quantities) and three figures: the ECDF of the RMSE, the tracking-error envelope (median and
+p5–p95 over draws), and the RMSE against each uncertain parameter.
+"""),
+    code("""
+print(sorted(p.name for p in (OUT / "study").iterdir()))
+for name in ("ecdf_rmse.png", "error_envelope.png", "rmse_vs_params.png"):
+    display(Image(filename=str(OUT / "study" / name)))
+"""),
+    code("""
+# draws.npz has one row per draw: make any plot of your own from it.
+with np.load(OUT / "study" / "draws.npz") as z:
+    print(sorted(z.files)[:12], "...")
+    others = ["st-tuned", *BASELINES]
+    rmse = {c: z[f"{c}/rmse_m"] * 100 for c in ["st-default", *others]}
+    ok = ~np.any([z[f"{c}/failed"].astype(bool) for c in rmse], axis=0)
+fig, axs = plt.subplots(1, len(others), figsize=(5 * len(others), 4), squeeze=False)
+for ax, other in zip(axs[0], others):
+    a, b = rmse["st-default"][ok], rmse[other][ok]
+    ax.scatter(a, b, s=8, alpha=0.6)
+    lim = [0, max(a.max(), b.max()) * 1.05]
+    ax.plot(lim, lim, "k--", lw=1, label="equal")
+    ax.set_xlabel("st-default RMSE (cm)"); ax.set_ylabel(f"{other} RMSE (cm)"); ax.legend()
+    ax.set_title(f"{other} worse on {np.mean(b > a) * 100:.0f} % of the same draws", loc="left")
+fig.suptitle("common random numbers: every controller flew the same draws")
+fig.tight_layout()
+"""),
+    md("""
+A full-size study from the command line (configs in `jaxquad/configs/montecarlo/`):
+
+```bash
+jaxquad montecarlo jaxquad/configs/montecarlo/circle-robustness.toml --out out/mc
+```
+"""),
+]
+
+
 NOTEBOOKS = {
     "01-quickstart.ipynb": QUICKSTART,
     "02-gain-tuning.ipynb": TUNING,
+    "03-monte-carlo.ipynb": MONTE_CARLO,
     "04-paper-errata.ipynb": ERRATA,
 }
 
