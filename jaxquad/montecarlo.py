@@ -701,8 +701,9 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
     n = top["draws"]
     sharding, ndev = _mesh_sharding()
     c = int(chunk or top["chunk"])
-    c = min(c, -(-n // ndev) * ndev)  # no more padding than a device multiple needs
-    c = -(-c // ndev) * ndev
+    n_chunks = -(-n // c)
+    c = -(-n // n_chunks)  # as many chunks as asked for, as little padding as possible
+    c = -(-c // ndev) * ndev  # a multiple of the device count (the draws axis is sharded)
     n_chunks = -(-n // c)
     fp = study.fingerprint()
     primary = jax.process_index() == 0
