@@ -28,7 +28,7 @@ import numpy as np
 
 from .errors import JaxquadError
 
-__all__ = ["FIGURES", "names", "resolve", "make_figures", "Flights", "tracking_figure",
+__all__ = ["FIGURES", "names", "resolve", "make_figures", "Flight", "Flights", "tracking_figure",
            "path3d_figure", "yaw_figure", "vectors_figure", "sliding_figure", "add_figures_parser"]
 
 ALT = np.array([1.0, 1.0, -1.0])  # NED -> (north, east, altitude)
@@ -112,14 +112,26 @@ def tracking_axes(axs, flight: Flight, label: str = "vehicle", ref: bool = True,
     axs[-1].set_xlabel("time (s)")
 
 
-def tracking_figure(flight: Flight, title: str = ""):
-    """Figs. 11, 16, 22, 27: x, y, altitude of the vehicle against the reference."""
-    plt = _plt()
-    fig, axs = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
-    tracking_axes(axs, flight)
+def error_axes(axs, flight: Flight, label: str = "vehicle", **kw):
+    """Per-axis tracking error (vehicle minus reference; north, east, altitude), cm."""
+    t, e = _dec(flight.log.t, (flight.log.p - flight.log.ref.p) * ALT * 100)
     for i, a in enumerate(axs):
+        a.plot(t, e[:, i], label=label, lw=1.0, **kw)
+        a.set_ylabel(f"error {AXES[i].split(' (')[0]} (cm)")
+    axs[-1].set_xlabel("time (s)")
+
+
+def tracking_figure(flight: Flight, title: str = ""):
+    """Figs. 11, 16, 22, 27: x, y, altitude of the vehicle against the reference (left) and
+    the per-axis error (right)."""
+    plt = _plt()
+    fig, axs = plt.subplots(3, 2, figsize=(11, 6), sharex=True)
+    tracking_axes(axs[:, 0], flight)
+    error_axes(axs[:, 1], flight, color="C3")
+    for i, a in enumerate(axs[:, 0]):
         a.set_title(f"({'abc'[i]})", loc="left")
-    axs[0].legend(loc="upper right")
+    axs[0, 0].legend(loc="upper right")
+    axs[0, 1].set_title("tracking error", loc="left")
     fig.suptitle(title or f"{flight.scenario}: per-axis tracking")
     fig.tight_layout()
     return fig
@@ -343,12 +355,17 @@ def _family(scenario: str, numbers: tuple[int, int, int, int, int], what: str, w
 
 def _fig20(F: Flights):
     plt = _plt()
-    fig, axs = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
-    tracking_axes(axs, F("circle"), label="no disturbance", color="C0")
-    tracking_axes(axs, F("circle-fan"), label="with the fan", ref=False, color="C3")
-    for i, a in enumerate(axs):
+    fig, axs = plt.subplots(3, 2, figsize=(11, 6.5), sharex=True)
+    # the fan first, so that the smaller undisturbed error is drawn on top of it
+    for f, lab, c in ((F("circle-fan"), "with the fan", "C3"), (F("circle"), "no disturbance",
+                                                                "C0")):
+        tracking_axes(axs[:, 0], f, label=lab, ref=(c == "C3"), color=c)
+        error_axes(axs[:, 1], f, label=lab, color=c)
+    for i, a in enumerate(axs[:, 0]):
         a.set_title(f"({'abc'[i]})", loc="left")
-    axs[0].legend(loc="upper right", ncol=3)
+    axs[0, 0].legend(loc="upper right", ncol=3)
+    axs[0, 1].set_title("tracking error", loc="left")
+    axs[0, 1].legend(loc="upper right", ncol=2)
     fig.suptitle("Fig. 20: circle with and without the fan's disturbance")
     fig.tight_layout()
     return fig
@@ -499,8 +516,12 @@ def _cmd_figures(args) -> int:
         raise JaxquadError(f"--dpi must be in 10..600 (got {args.dpi})")
     selected = resolve(args.only)  # validate before any simulation
     t0 = time.perf_counter()
+    formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
+    bad = [f for f in formats if f not in ("png", "pdf", "svg")]
+    if bad or not formats:
+        raise JaxquadError(f"--formats takes png, pdf, svg (comma-separated), got {args.formats!r}")
     paths = make_figures(args.out, selected, args.duration, args.integrator, args.dpi,
-                         progress=not args.quiet)
+                         progress=not args.quiet, formats=formats)
     print(f"{len(selected)} figures ({len(paths)} files) in {time.perf_counter() - t0:.1f} s "
           f"-> {args.out}")
     return 0
@@ -519,5 +540,7 @@ def add_figures_parser(sub) -> None:
                    help="shorten every flight to this many seconds (default: the presets')")
     s.add_argument("--integrator", default="rk4", choices=["rk4", "euler"])
     s.add_argument("--dpi", type=int, default=None, help="PNG resolution (default: the style's)")
+    s.add_argument("--formats", default="png,pdf", help="comma-separated: png, pdf, svg "
+                   "(default png,pdf)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_figures)
