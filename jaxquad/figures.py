@@ -514,6 +514,8 @@ def _cmd_figures(args) -> int:
         raise JaxquadError(f"--duration must be a positive number (got {args.duration})")
     if args.dpi is not None and not (10 <= args.dpi <= 600):
         raise JaxquadError(f"--dpi must be in 10..600 (got {args.dpi})")
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise JaxquadError(f"--out {args.out} exists and is not a folder")
     selected = resolve(args.only)  # validate before any simulation
     t0 = time.perf_counter()
     formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())

@@ -79,3 +79,10 @@ def test_figures_unknown_name_is_one_line_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("jaxquad: error: unknown figure 'fig99-nope'")
     assert not (tmp_path / "x").exists()
+
+
+def test_figures_out_must_be_a_folder(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["figures", "--only", "fig12", "--out", str(f)]) == 2
+    assert "is not a folder" in capsys.readouterr().err
