@@ -174,7 +174,7 @@ def yaw_figure(flight: Flight, wrapped: bool = True, title: str = ""):
     yaw_d = np.arctan2(log.R_d[:, 1, 0], log.R_d[:, 0, 0])
     fig, ax = plt.subplots(figsize=(7, 3.2))
     t = np.asarray(log.t)
-    for y, lab, style in ((yaw_d, "desired (R_d)", REF), (yaw, "vehicle (R)", {"lw": 1.2})):
+    for y, lab, style in ((yaw, "vehicle (R)", {"lw": 1.6}), (yaw_d, "desired (R_d)", REF)):
         y = np.degrees(np.angle(np.exp(1j * y)) if wrapped else np.unwrap(y))
         tt, yy = _dec(t, y)
         if wrapped:
@@ -185,7 +185,7 @@ def yaw_figure(flight: Flight, wrapped: bool = True, title: str = ""):
     if wrapped:
         ax.set_ylim(-190, 190)
         ax.set_yticks([-180, -90, 0, 90, 180])
-    ax.legend(loc="upper right")
+    ax.legend(loc="best")
     fig.suptitle(title or f"{flight.scenario}: yaw, turning with the path tangent")
     fig.tight_layout()
     return fig
