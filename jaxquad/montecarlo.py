@@ -345,38 +345,37 @@ def _rollout_cfg_args(top: dict) -> dict:
 
 
 class SensingGains(NamedTuple):
-    """The wrapped controller's "gains": the inner gains plus this draw's sensing and model.
+    """The wrapped controller's "gains": the inner gains plus this draw's sensing.
 
-    inner: the controller's gains; key: PRNG key of the measurement noise; latency: () int32,
-    control steps; std: (4,) noise std of position (m), velocity (m/s), attitude (rad) and body
-    rates (rad/s); model: the `VehicleParams` the controller believes in (None: the true ones).
+    inner: the controller's gains; key: PRNG key of the measurement noise (None without noise);
+    latency: () int32, control steps (None without latency); std: (4,) noise std of position
+    (m), velocity (m/s), attitude (rad) and body rates (rad/s) (None without noise).
     """
 
     inner: Any
-    key: Any
-    latency: Any
-    std: Any
-    model: Any = None
+    key: Any = None
+    latency: Any = None
+    std: Any = None
 
 
 class _SensingState(NamedTuple):
     inner: Any
-    key: Any
+    key: Any     # None without noise
     buffer: Any  # ControlOutput with a leading axis max_latency + 1 (None without latency)
-    k: Any       # control steps taken
+    k: Any       # control steps taken (None without latency)
 
 
 def with_sensing(con: ctl.Controller, noise: tuple[bool, bool, bool, bool] = (False,) * 4,
-                 max_latency: int = 0) -> ctl.Controller:
+                 max_latency: int = 0, model: Any = None) -> ctl.Controller:
     """`con` fed a noisy measurement, delayed by a per-draw latency, designed for a model.
 
     Gains: `SensingGains`.  `noise` (static) says which of position, velocity, attitude, rates
     get noise (the std comes with the draw); the attitude is measured as R exp(hat(n)).  The
     output of step k is the one computed at step k - latency (the first output before that),
-    from a ring buffer of max_latency + 1 outputs.  With `gains.model` set the inner controller
-    sees those parameters instead of the true ones (a vehicle-parameter error is an error the
-    controller does not know about).  With no noise, max_latency 0 and no model the wrapper adds
-    no operation: the flight is the plain controller's, exactly.
+    from a ring buffer of max_latency + 1 outputs.  With `model` (`VehicleParams`) the inner
+    controller sees those parameters instead of the true ones (a vehicle-parameter error is an
+    error the controller does not know about).  With no noise, max_latency 0 and no model the
+    wrapper adds no operation: the flight is the plain controller's, exactly.
     """
     noise = tuple(bool(x) for x in noise)
     L = int(max_latency)
@@ -399,7 +398,7 @@ def with_sensing(con: ctl.Controller, noise: tuple[bool, bool, bool, bool] = (Fa
         return key, state._replace(p=p, v=v, R=R, Omega=W)
 
     def init(gains: SensingGains, params, state, ref):
-        params = params if gains.model is None else gains.model
+        params = params if model is None else model
         inner = con.init(gains.inner, params, state, ref)
         buf = None
         if L > 0:
@@ -407,10 +406,11 @@ def with_sensing(con: ctl.Controller, noise: tuple[bool, bool, bool, bool] = (Fa
                                     gains.inner, params, inner, state, ref)
             buf = jax.tree_util.tree_map(lambda s: jnp.zeros((L + 1,) + s.shape, s.dtype),
                                          shapes)
-        return _SensingState(inner, gains.key, buf, jnp.zeros((), jnp.int32))
+        return _SensingState(inner, gains.key if any_noise else None, buf,
+                             jnp.zeros((), jnp.int32) if L > 0 else None)
 
     def update(gains: SensingGains, params, cs: _SensingState, state, ref, dt):
-        params = params if gains.model is None else gains.model
+        params = params if model is None else model
         key, meas = measure(cs.key, gains.std, state)
         inner, out = con.update(gains.inner, params, cs.inner, meas, ref, dt)
         buf = cs.buffer
@@ -422,7 +422,7 @@ def with_sensing(con: ctl.Controller, noise: tuple[bool, bool, bool, bool] = (Fa
             lat = jnp.clip(gains.latency, 0, L)
             j = (cs.k - lat) % (L + 1)
             out = jax.tree_util.tree_map(lambda b: b[j], buf)
-        return _SensingState(inner, key, buf, cs.k + 1), out
+        return _SensingState(inner, key, buf, cs.k + 1 if L > 0 else None), out
 
     return ctl.Controller(init, update, con.default_gains, con.name)
 
@@ -471,7 +471,7 @@ def _numbers(study: Study) -> dict:
 def _structure(study: Study) -> str:
     """A hash of what the compiled chunk program depends on (not the `_numbers`)."""
     d = study.as_dict()
-    for k in ("seed", "draws", "chunk"):
+    for k in ("seed", "draws", "chunk", "envelope_draws"):
         d.pop(k)
     d["uncertainty"] = {k: (v["dist"], v.get("fraction", v.get("std")) > 0)
                         for k, v in study["uncertainty"].items()}
@@ -552,20 +552,29 @@ def _stride(n_control: int) -> int:
     return max(1, -(-n_control // 500))
 
 
-def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding):
-    """A jitted function: draw indices (chunk,) -> per-draw results (dict of arrays)."""
+def _t_series(study: Study) -> np.ndarray:
+    """Times (s) of the decimated error series."""
+    top = study[""]
+    n = int(round(top["duration"] / top["control_dt"]))
+    return np.arange(n)[::_stride(n)] * top["control_dt"]
+
+
+def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding, envelope: bool):
+    """A jitted function: (numbers, draw indices (chunk,)) -> per-draw results (dict of
+    arrays); with `envelope` also each draw's decimated error series (a logged rollout, of
+    which XLA keeps only the position error)."""
     top = study[""]
     sc = _scenario(study)
     noise, lmax, std = _sensing_static(study)
     inner = ctl.make(spec.name)
     mismatch = _has_param_errors(study)
-    wrapped = any(noise) or lmax > 0 or mismatch
-    con = with_sensing(inner, noise, lmax) if wrapped else inner
-    envelope = top["envelope_draws"] > 0
+    per_draw = any(noise) or lmax > 0  # the wrapper's gains carry this draw's sensing
+    wrapped = per_draw or mismatch
+    base = _nominal_params(study)
+    con = with_sensing(inner, noise, lmax, base if mismatch else None) if wrapped else inner
     cfg = ro.RolloutConfig(sc, con, None, log=envelope, **_rollout_cfg_args(top))
     gains = inner.default_gains() if spec.gains is None else ctl.gains_from_dict(inner,
                                                                                  spec.gains)
-    base = _nominal_params(study)
     stride = _stride(cfg.n_control)
     ini = study["initial"]
     dtype = jnp.zeros(()).dtype
@@ -583,14 +592,20 @@ def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding):
                 x0 = x0._replace(p=x0.p + info.p0_offset)
             if ini["attitude"] > 0:
                 x0 = x0._replace(R=so3.matmul(x0.R, so3.exp(info.att0_offset)))
-        g = (SensingGains(gains, k_sen, info.latency, nums["std"],
-                          base if mismatch else None) if wrapped else None)
+        g = (SensingGains(gains, k_sen if any(noise) else None,
+                          info.latency if lmax > 0 else None,
+                          nums["std"] if any(noise) else None
+                          ) if per_draw else None)
         return draw, (params if mismatch else None), x0, g, info
 
     def fn(nums, indices):
         draws, params, x0, g, info = jax.vmap(prepare, in_axes=(None, 0))(nums, indices)
-        res = _batched_rollout(cfg, g if wrapped else gains, params if mismatch else base,
-                               draws, (0 if wrapped else None, 0 if mismatch else None), x0)
+        if per_draw:
+            g_all, g_ax = g, 0
+        else:
+            g_all, g_ax = (SensingGains(gains) if wrapped else gains), None
+        res = _batched_rollout(cfg, g_all, params if mismatch else base, draws,
+                               (g_ax, 0 if mismatch else None), x0)
         m = res.metrics
         out = {"rmse_m": m.rmse_m, "max_abs_error_m": m.max_abs_error_m,
                "max_error_m": jnp.max(m.max_abs_error_m, axis=-1),
@@ -608,21 +623,20 @@ def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding):
         return out
 
     fn = jax.jit(fn, out_shardings=sharding)
-    t_series = np.arange(cfg.n_control)[::stride] * cfg.control_dt
-    return fn, t_series
+    return fn, _t_series(study)
 
 
 _FN_CACHE: dict = {}
 
 
-def _chunk_fn(study: Study, j: int, sharding):
+def _chunk_fn(study: Study, j: int, sharding, envelope: bool):
     """`_make_chunk_fn`, cached per (study structure, controller, sharding): a rerun (a resume,
     a notebook changing a fraction or the seed) reuses the compiled function."""
-    key = (_structure(study), j, sharding)
+    key = (_structure(study), j, sharding, envelope)
     if key not in _FN_CACHE:
         if len(_FN_CACHE) >= 16:
             _FN_CACHE.pop(next(iter(_FN_CACHE)))
-        _FN_CACHE[key] = _make_chunk_fn(study, study.controllers[j], sharding)
+        _FN_CACHE[key] = _make_chunk_fn(study, study.controllers[j], sharding, envelope)
     return _FN_CACHE[key]
 
 
@@ -735,9 +749,15 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
         if primary:
             _io.write_json(meta_path, meta)
 
-    fns = [_chunk_fn(study, j, sharding) for j in range(len(study.controllers))]
+    env = top["envelope_draws"]
+    env_chunks = -(-min(env, n) // c)  # the first chunks also log the error series
+
+    def fns_for(i):  # compiled on first use: a study of one chunk compiles one program
+        return [_chunk_fn(study, j, sharding, i < env_chunks)
+                for j in range(len(study.controllers))]
+
     nums = _numbers(study)
-    t_series = fns[0][1]
+    t_series = _t_series(study)
     from tqdm.auto import tqdm
 
     bar = tqdm(total=n_chunks, initial=len(done), unit="chunk", disable=not progress,
@@ -752,7 +772,7 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
                 raise StopForTest(f"stopped after {computed} chunks")
             idx = _indices(i * c, c, sharding)
             flat: dict[str, np.ndarray] = {}
-            for j, (spec, (fn, _)) in enumerate(zip(study.controllers, fns)):
+            for j, (fn, _) in enumerate(fns_for(i)):
                 r = _to_host(fn(nums, idx))
                 draw_keys = ("param", "latency", "p0_offset", "att0_offset")
                 if j == 0:
@@ -760,7 +780,6 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
                 _flatten(f"c{j}.", {k: v for k, v in r.items() if k not in draw_keys}, flat)
             keep = min(c, n - i * c)
             flat = {k: v[:keep] for k, v in flat.items()}
-            env = top["envelope_draws"]
             for k in [k for k in flat if k.endswith(".error_series")]:
                 flat[k] = flat[k][:max(0, min(keep, env - i * c))]
             results[i] = flat
@@ -771,7 +790,7 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
     finally:
         bar.close()
 
-    merged = {k: np.concatenate([results[i][k] for i in range(n_chunks)])
+    merged = {k: np.concatenate([results[i][k] for i in range(n_chunks) if k in results[i]])
               for k in results[0]}
     summary = _summarize(study, merged)
     if out is not None and primary:
