@@ -28,7 +28,7 @@ from .params import VehicleParams, ardrone2
 from .trajectories import Reference
 
 __all__ = ["RolloutConfig", "Log", "Result", "rollout", "initial_state", "simulate",
-           "simulate_batch", "sample_draws", "default_params"]
+           "simulate_batch", "rollout_batch", "sample_draws", "default_params"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,6 +147,77 @@ def _finite(state: dynamics.State) -> Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in state]))
 
 
+def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
+                   state0: dynamics.State | None = None) -> tuple:
+    """(state, controller state, metrics accumulator) before the first control step."""
+    dtype = jnp.zeros(()).dtype
+    x0 = initial_state(cfg.scenario, params, dtype) if state0 is None else state0
+    c0 = cfg.controller.init(gains, params, x0, cfg.scenario.trajectory(jnp.zeros((), dtype)))
+    return x0, c0, metrics.init(x0.rotor)
+
+
+def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
+    """One control period: reference, control law, mixer, then `substeps` physics steps.
+
+    Args:
+      cfg: static `RolloutConfig`.
+      inputs: (gains, params, draw), constant over the flight.
+      carry: (State, controller state, metrics Accumulator).
+      k: the control-step index (int scalar).
+
+    Returns:
+      (next carry, `Log` entry or None).
+    """
+    gains, params, draw = inputs
+    sc, con = cfg.scenario, cfg.controller
+    fam, trj = sc.disturbance, sc.trajectory
+    dtype = jnp.zeros(()).dtype
+    dtc, dt, nsub = cfg.control_dt, cfg.dt, cfg.substeps
+    x, cs, acc = carry
+    t = k.astype(dtype) * dtc
+    ref = trj(t)
+    cs, out = con.update(gains, params, cs, x, ref, dtc)
+    f_cmd = dynamics.allocate(params, out.thrust, out.torque)
+    f_sat, sat_rotor = dynamics.saturate(params, f_cmd)
+
+    def physics(xs, i, renormalize):  # one physics step with the command held
+        ti = t + i * dt
+        exo = dynamics.Exogenous(fam.wind(draw, ti, xs.p), fam.force(draw, ti, xs.p),
+                                 fam.torque(draw, ti, xs.p))
+        return dynamics.step(params, xs, f_sat, exo, dt, cfg.integrator,
+                             renormalize=renormalize)
+
+    if cfg.unroll_substeps:
+        x_new = x
+        for i in range(nsub):
+            x_new = physics(x_new, i, i == nsub - 1)
+    else:
+        x_new = jax.lax.fori_loop(0, nsub, lambda i, xs: physics(xs, i, False), x)
+        x_new = x_new._replace(R=so3.reorthonormalize(x_new.R))
+    finite = _finite(x_new)
+    acc = metrics.accumulate(acc, t=t, counting=t >= sc.transient, p=x.p, p_d=ref.p,
+                             v_d=ref.v, R=x.R, R_d=out.R_d, f_cmd=f_cmd, f_sat=f_sat,
+                             saturated=sat_rotor | out.un_saturated, finite=finite)
+    # A failed run is frozen at its last finite state (no NaN/Inf reaches the gradient).
+    x_next = jax.tree_util.tree_map(lambda a, b: jnp.where(acc.failed, a, b), x, x_new)
+    ys = None
+    if cfg.log:
+        ys = Log(t=t, p=x.p, v=x.v, R=x.R, R_d=out.R_d, Omega=x.Omega, Omega_d=out.Omega_d,
+                 ref=ref, s_n=out.s_n, s_a=out.s_a, u_n=out.u_n, u_a=out.u_a,
+                 thrust=out.thrust, rotor=f_sat,
+                 yaw=jnp.arctan2(x.R[1, 0], x.R[0, 0]),
+                 wind=fam.wind(draw, t, x.p), sat_rotor=sat_rotor, sat_un=out.un_saturated)
+    return (x_next, cs, acc), ys
+
+
+def _chunk(cfg: RolloutConfig) -> int:
+    """Control steps per checkpointed chunk (0: no checkpointing)."""
+    n = cfg.n_control
+    if cfg.remat_chunk <= 0 or cfg.log:
+        return 0
+    return max(d for d in range(1, min(cfg.remat_chunk, n) + 1) if n % d == 0)
+
+
 def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
             state0: dynamics.State | None = None) -> Result:
     """Simulate one closed-loop flight.
@@ -161,66 +232,38 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
     Returns:
       `Result(log, metrics)`; `log` is None when cfg.log is False.
     """
-    sc, con = cfg.scenario, cfg.controller
-    fam, trj = sc.disturbance, sc.trajectory
-    dtype = jnp.zeros(()).dtype
-    dtc, dt, nsub = cfg.control_dt, cfg.dt, cfg.substeps
-    x0 = initial_state(sc, params, dtype) if state0 is None else state0
-    t0 = jnp.zeros((), dtype)
-    c0 = con.init(gains, params, x0, trj(t0))
-    acc0 = metrics.init(x0.rotor)
-    transient = sc.transient
-
-    def control_step(carry, k):
-        x, cs, acc = carry
-        t = k.astype(dtype) * dtc
-        ref = trj(t)
-        cs, out = con.update(gains, params, cs, x, ref, dtc)
-        f_cmd = dynamics.allocate(params, out.thrust, out.torque)
-        f_sat, sat_rotor = dynamics.saturate(params, f_cmd)
-
-        def physics(xs, i, renormalize):  # one physics step with the command held
-            ti = t + i * dt
-            exo = dynamics.Exogenous(fam.wind(draw, ti, xs.p), fam.force(draw, ti, xs.p),
-                                     fam.torque(draw, ti, xs.p))
-            return dynamics.step(params, xs, f_sat, exo, dt, cfg.integrator,
-                                 renormalize=renormalize)
-
-        if cfg.unroll_substeps:
-            x_new = x
-            for i in range(nsub):
-                x_new = physics(x_new, i, i == nsub - 1)
-        else:
-            x_new = jax.lax.fori_loop(0, nsub, lambda i, xs: physics(xs, i, False), x)
-            x_new = x_new._replace(R=so3.reorthonormalize(x_new.R))
-        finite = _finite(x_new)
-        acc = metrics.accumulate(acc, t=t, counting=t >= transient, p=x.p, p_d=ref.p,
-                                 v_d=ref.v, R=x.R, R_d=out.R_d, f_cmd=f_cmd, f_sat=f_sat,
-                                 saturated=sat_rotor | out.un_saturated, finite=finite)
-        # A failed run is frozen at its last finite state (no NaN/Inf reaches the gradient).
-        x_next = jax.tree_util.tree_map(lambda a, b: jnp.where(acc.failed, a, b), x, x_new)
-        ys = None
-        if cfg.log:
-            ys = Log(t=t, p=x.p, v=x.v, R=x.R, R_d=out.R_d, Omega=x.Omega, Omega_d=out.Omega_d,
-                     ref=ref, s_n=out.s_n, s_a=out.s_a, u_n=out.u_n, u_a=out.u_a,
-                     thrust=out.thrust, rotor=f_sat,
-                     yaw=jnp.arctan2(x.R[1, 0], x.R[0, 0]),
-                     wind=fam.wind(draw, t, x.p), sat_rotor=sat_rotor, sat_un=out.un_saturated)
-        return (x_next, cs, acc), ys
-
-    n = cfg.n_control
-    carry0 = (x0, c0, acc0)
-    if cfg.remat_chunk > 0 and not cfg.log:
-        c = max(d for d in range(1, min(cfg.remat_chunk, n) + 1) if n % d == 0)
-
+    carry0 = _initial_carry(cfg, gains, params, state0)
+    step = functools.partial(_control_step, cfg, (gains, params, draw))
+    n, c = cfg.n_control, _chunk(cfg)
+    if c:
         @jax.checkpoint
         def chunk(carry, ks):
-            return jax.lax.scan(control_step, carry, ks)[0], None
+            return jax.lax.scan(step, carry, ks)[0], None
 
         (_, _, acc), log = jax.lax.scan(chunk, carry0, jnp.arange(n).reshape(n // c, c))
     else:
-        (_, _, acc), log = jax.lax.scan(control_step, carry0, jnp.arange(n))
-    return Result(log, metrics.summarize(acc, dtc))
+        (_, _, acc), log = jax.lax.scan(step, carry0, jnp.arange(n))
+    return Result(log, metrics.summarize(acc, cfg.control_dt))
+
+
+def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: Any,
+                  axes: tuple = (None, None), state0: dynamics.State | None = None) -> Result:
+    """Simulate a batch of flights: `jax.vmap(rollout)` over draws (and gains / params).
+
+    Args:
+      cfg: static `RolloutConfig`.
+      gains, params: one set for all, or with a leading batch axis where `axes` says 0.
+      draws: disturbance draws with a leading batch axis B.
+      axes: (gains axis, params axis), each None or 0.
+      state0: initial states with a leading axis B (default: `initial_state` of each).
+
+    Returns:
+      `Result` whose leaves have a leading axis B (log: (B, steps, ...)).
+    """
+    g_ax, p_ax = axes
+    s_ax = None if state0 is None else 0
+    return jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0, s_ax))(cfg, gains, params, draws,
+                                                                  state0)
 
 
 def sample_draws(family, key: Array, n: int | None = None):
@@ -237,8 +280,7 @@ def _run(cfg, gains, params, draw):
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
 def _run_batch(cfg, gains, params, draws, axes):
-    g_ax, p_ax = axes
-    return jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0))(cfg, gains, params, draws)
+    return rollout_batch(cfg, gains, params, draws, axes)
 
 
 def _resolve(scenario, controller, gains, params, wind, duration):
