@@ -33,6 +33,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import tomllib
 import zipfile
 from pathlib import Path
@@ -690,6 +691,10 @@ def _write_npz_deterministic(path, arrays: dict) -> None:
     _io.atomic_write(path, writer)
 
 
+OUTPUTS = ("summary.json", "draws.npz", "ecdf_rmse.png", "error_envelope.png",
+           "rmse_vs_params.png")
+
+
 class StopForTest(Exception):
     """Raised by the test hook after a number of chunks (simulates an interrupted run)."""
 
@@ -735,7 +740,10 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
                 old = json.loads(meta_path.read_text())
             except (OSError, json.JSONDecodeError):
                 old = None
-            if old == meta:
+            if old != meta:
+                print("jaxquad: the checkpoint in --out is of another study (or chunk size or "
+                      "device count); starting afresh", file=sys.stderr)
+            else:
                 for i in range(n_chunks):
                     p = ck_dir / f"chunk_{i:06d}.npz"
                     if p.exists():
@@ -746,6 +754,10 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
                             pass
         if not done and ck_dir.exists() and primary:
             shutil.rmtree(ck_dir)
+        if primary and Path(out).is_dir():  # temporary files of a run killed mid-write
+            for f in OUTPUTS:
+                for tmp in Path(out).glob(f".{f}.*.tmp"):
+                    tmp.unlink(missing_ok=True)
         if primary:
             _io.write_json(meta_path, meta)
 
