@@ -432,8 +432,7 @@ print("tuner's validation RMSE (cm): {:.3f} -> {:.3f}".format(
 The tuned gains were fitted on a handful of draws of the nominal vehicle; the study flies them
 through draws they never saw, with parameter errors, sensor noise, latency and initial offsets
 they were not tuned for. Whether tuning on the nominal vehicle pays off under such errors is
-exactly what a study answers (in the test suite's small configuration — 3 iterations on 5 s
-flights — it need not).
+exactly what a study answers.
 """),
     code("""
 study = {
@@ -459,6 +458,13 @@ for name, c in summary["controllers"].items():
           f"{cm(x['p95']):>12s} {c['success_rate'] * 100:7.1f}%")
 """),
     md("""
+A measured outcome: in a full run of this notebook (1000 draws of 30 s; the study took 7.5 min
+on two busy CPU cores) the tuned gains came out *worse* than the defaults, mean RMSE 0.80 cm
+against 0.56 cm (p95 1.26 against 0.86 cm), while the tuner's own validation had improved
+(0.076 → 0.064 cm). They were tuned on exact measurements of the nominal vehicle; the study adds
+2 mm position noise, up to 5 ms of latency, ±10 % mass, ±20 % inertia and ±10 cm initial
+offsets. Gains meant for such conditions should be tuned over such draws — and checked here.
+
 ## The study's plots
 
 With `out`, a study writes `summary.json`, `draws.npz` (every draw's metrics and random
