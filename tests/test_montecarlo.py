@@ -201,8 +201,9 @@ def test_sharded_over_two_devices_same_summary(good_run):
     _, s = good_run
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, "-c", _SHARD.format(n=2), json.dumps(dict(GOOD, envelope_draws=12))],
-                       capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    study = json.dumps(dict(GOOD, envelope_draws=12))
+    r = subprocess.run([sys.executable, "-c", _SHARD.format(n=2), study], capture_output=True,
+                       text=True, env=env, cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     s2 = json.loads(r.stdout.split("SUMMARY", 1)[1])
     a, b = s["controllers"]["st"], s2["controllers"]["st"]
