@@ -8,6 +8,7 @@
 Each runs in a subprocess; the numbers are printed and written as JSON.
 
     python benchmarks/montecarlo_numbers.py [--out DIR] [--quick] [--skip-100k]
+        [--draws N] [--draws-big N] [--duration S]
 
 --quick: 1,000 / 5,000 draws of 5 s (a smoke test of the script, not the benchmark).
 """
@@ -79,20 +80,26 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="write montecarlo_numbers.json here")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--skip-100k", action="store_true")
+    ap.add_argument("--draws", type=int, default=None, help="instead of 10,000 (a partial run)")
+    ap.add_argument("--draws-big", type=int, default=None, help="instead of 100,000")
+    ap.add_argument("--duration", type=float, default=None, help="instead of 30 s")
     args = ap.parse_args()
     base = tomllib.loads(CONFIG.read_text())
     if args.quick:
         base["duration"] = 5.0
+    if args.duration:
+        base["duration"] = args.duration
     res = {"machine": {"cpus": os.cpu_count()}}
     with tempfile.TemporaryDirectory(prefix="jaxquad-mc-bench-") as tmp:
         tmp = Path(tmp)
-        r10 = run(dict(base, draws=1000 if args.quick else 10000), tmp, "draws10k")
+        r10 = run(dict(base, draws=args.draws or (1000 if args.quick else 10000)), tmp, "draws10k")
         res["10k"] = r10
         print(f"{r10['draws']} draws x {r10['duration_s']} s: {r10['wall_s_in_process']} s "
               f"wall (compilation included), {r10['physics_steps_per_s'] / 1e6:.1f} M steps/s, "
               f"peak RSS {r10['peak_rss_MB']} MB", flush=True)
         if not args.skip_100k:
-            r100 = run(dict(base, draws=5000 if args.quick else 100000, chunk=4096), tmp,
+            r100 = run(dict(base, draws=args.draws_big or (5000 if args.quick else 100000),
+                            chunk=4096), tmp,
                        "draws100k")
             res["100k"] = r100
             print(f"{r100['draws']} draws x {r100['duration_s']} s: "
