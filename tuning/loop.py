@@ -13,6 +13,7 @@ import dataclasses
 import io
 import json
 import math
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,7 @@ from jaxquad import scenarios as scn
 from jaxquad.errors import JaxquadError
 
 from .config import TuneConfig
-from .objective import CostWeights, GainSpace, make_objective
+from .objective import CostWeights, GainSpace, make_objective, value_and_grad_forward
 
 __all__ = ["PRIMARY_GAINS", "Tuner", "run"]
 
@@ -107,9 +108,7 @@ class Tuner:
         if t["gradient"] == "reverse":
             self._grad = jax.jit(jax.value_and_grad(lambda th, dr: obj(th, dr)[0]))
         else:  # forward mode: one tangent per tuned gain (cheaper memory, fine for few gains)
-            def vg(th, dr):
-                return obj(th, dr)[0], jax.jacfwd(lambda x: obj(x, dr)[0])(th)
-            self._grad = jax.jit(vg)
+            self._grad = jax.jit(value_and_grad_forward(lambda th, dr: obj(th, dr)[0]))
         self._eval = jax.jit(obj)
 
         @jax.jit
@@ -136,19 +135,25 @@ def _checkpoint_paths(out: Path) -> tuple[Path, Path]:
 def _save_checkpoint(out: Path, it: int, theta, opt_state, state: dict) -> None:
     leaves = jax.tree_util.tree_leaves(opt_state)
     npz, js = _checkpoint_paths(out)
-    _io.write_npz(npz, theta=np.asarray(theta), **{f"opt_{i}": np.asarray(x)
-                                                   for i, x in enumerate(leaves)})
-    # the JSON names the npz's iteration: a crash between the two writes is detected on resume
-    _io.write_json(js, dict(state, iteration=it, n_opt_leaves=len(leaves)))
+    state = dict(state, iteration=it, n_opt_leaves=len(leaves))
+    text = json.dumps(_io.to_jsonable(state), allow_nan=False)
+    # One atomic file holds the whole checkpoint (arrays and the JSON state together): with two
+    # files, a kill between the two renames left the npz one iteration ahead of the JSON, and a
+    # resume then repeated an optimizer step (issue 8; tests/test_reliability.py injects that crash).
+    # checkpoint.json is a readable copy, written after; resume reads the npz only.
+    _io.write_npz(npz, theta=np.asarray(theta), state_json=np.asarray(text),
+                  **{f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)})
+    _io.write_json(js, state)
 
 
 def _load_checkpoint(out: Path, tuner: Tuner):
     npz, js = _checkpoint_paths(out)
-    if not js.exists() or not npz.exists():
+    if not npz.exists():
         return None
     try:
-        state = json.loads(js.read_text())
         data = np.load(npz)
+        state = json.loads(str(data["state_json"]) if "state_json" in data.files
+                           else js.read_text())
         template = tuner.tx.init(tuner.theta0)
         treedef = jax.tree_util.tree_structure(template)
         tleaves = jax.tree_util.tree_leaves(template)
@@ -157,8 +162,8 @@ def _load_checkpoint(out: Path, tuner: Tuner):
         leaves = [jnp.asarray(data[f"opt_{i}"], dtype=jnp.asarray(x).dtype)
                   for i, x in enumerate(tleaves)]
         return (state, jnp.asarray(data["theta"]), jax.tree_util.tree_unflatten(treedef, leaves))
-    except (OSError, ValueError, KeyError, json.JSONDecodeError) as e:
-        raise JaxquadError(f"cannot resume from {js}: {e}")
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        raise JaxquadError(f"cannot resume from {npz}: {e}".splitlines()[0])
 
 
 def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
@@ -175,6 +180,8 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
     history: list[dict[str, Any]] = []
     best = {"val_cost": math.inf, "theta": [float(x) for x in tuner.theta0], "stale": 0}
     start = 0
+    if out is not None:  # temporaries of a killed run's unfinished writes
+        _io.remove_stale_temporaries(out)
     if resume and out is not None:
         ck = _load_checkpoint(out, tuner)
         if ck is not None:

@@ -109,7 +109,21 @@ def make_objective(cfg: ro.RolloutConfig, space: GainSpace, params, weights: Cos
 
     def objective(theta, draws):
         gains = space.to_gains(theta)
-        m = jax.vmap(lambda d: ro.rollout(cfg, gains, params, d).metrics)(draws)
+        m = ro.rollout_batch(cfg, gains, params, draws).metrics
         return aggregate(per_draw_cost(m, weights), kind, alpha), m
 
     return objective
+
+
+def value_and_grad_forward(f):
+    """(theta -> scalar) -> (theta -> (value, gradient)) by forward mode: one tangent per
+    component of theta, all pushed through the rollout together (`vmap` of `jvp`) with the
+    primal computed once -- `jax.jacfwd` plus a separate evaluation for the value costs one more
+    rollout.  theta is a 1-D array (the tuner's unconstrained gains)."""
+
+    def vg(theta, *args):
+        basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
+        values, derivs = jax.vmap(lambda t: jax.jvp(lambda x: f(x, *args), (theta,), (t,)))(basis)
+        return values[0], derivs
+
+    return vg

@@ -1,0 +1,309 @@
+"""`jaxquad bench`: closed-loop throughput, compile time, gradient cost and memory, baselines.
+
+Every figure is measured after a warm-up call, as the median of `--repeats` runs, on whatever
+JAX devices the process sees (the JSON records them).  The closed loop is the benchmark's
+standard: the super-twisting controller ("st", default gains) flying the circle in the
+persistent wind, 1 kHz physics, 200 Hz control, metrics only (no log), float32.
+
+Baselines measured in the same run: `numpy_loop` (the same closed loop written in plain NumPy
+for one vehicle, as a user would by hand) and, when the optional extra `compare` is installed,
+crazyflow's batched `Sim` with its state controller and Euler integrator at the same batch size
+and step rate.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import importlib.util
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from ..errors import JaxquadError
+
+__all__ = ["add_bench_parser", "run", "closed_loop", "gradient_cost", "gradient_memory"]
+
+DEFAULT_BATCHES = (1, 64, 1024, 4096, 16384)
+
+
+def _timed(fn: Callable[[], Any], repeats: int) -> float:
+    """Median wall time of fn() (blocking on its result) over `repeats` calls after a warm-up."""
+    import jax
+
+    jax.block_until_ready(fn())
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def _setup(duration: float, integrator: str, batch: int, *, remat_chunk: int = 0,
+           unroll: bool = False, seed: int = 0):
+    import jax
+
+    from .. import controllers as ctl
+    from .. import rollout as ro
+    from .. import scenarios as scn
+
+    sc = scn.get("circle", wind="persistent", duration=duration)
+    con = ctl.make("st")
+    cfg = ro.RolloutConfig(sc, con, None, 1e-3, 5e-3, integrator, log=False,
+                           unroll_substeps=unroll, remat_chunk=remat_chunk)
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(seed), batch)
+    return cfg, con.default_gains(), ro.default_params(), draws
+
+
+def _forward_fn(cfg):
+    import jax
+
+    from .. import rollout as ro
+
+    return jax.jit(lambda g, p, d: ro.rollout_batch(cfg, g, p, d).metrics.rmse_m)
+
+
+def _flops_per_step(integrator: str) -> float:
+    """XLA's FLOP count of one control step of one vehicle, per physics step.
+
+    Cost analysis counts a loop body once, so it is asked about one control step with its
+    substeps written out, not about the scanned rollout."""
+    import jax
+    import jax.numpy as jnp
+
+    from .. import rollout as ro
+
+    cfg, gains, params, draws = _setup(0.005, integrator, 1, unroll=True)
+    draw = jax.tree_util.tree_map(lambda a: a[0], draws)
+    carry = ro._initial_carry(cfg, gains, params)
+    fn = jax.jit(lambda c, k: ro._control_step(cfg, (gains, params, draw), c, k)[0])
+    cost = fn.lower(carry, jnp.zeros((), jnp.int32)).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost.get("flops", float("nan"))) / cfg.substeps
+
+
+def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
+                repeats: int = 5, progress=None) -> list[dict]:
+    """Closed-loop physics steps per second at each batch size and integrator."""
+    rows = []
+    for integ in integrators:
+        fps = _flops_per_step(integ)
+        for b in batches:
+            cfg, gains, params, draws = _setup(duration, integ, b)
+            fn = _forward_fn(cfg)
+            t = time.perf_counter()
+            compiled = fn.lower(gains, params, draws).compile()
+            t_compile = time.perf_counter() - t
+            t_run = _timed(lambda: compiled(gains, params, draws), repeats)
+            steps = b * round(duration / cfg.dt)
+            sps = steps / t_run
+            rows.append({"batch": b, "integrator": integ, "steps_per_s": sps,
+                         "seconds": t_run, "simulated_s": duration, "compile_s": t_compile,
+                         "flops_per_step": fps, "gflops_per_s": fps * sps / 1e9})
+            if progress:
+                progress(f"closed loop {integ:5s} batch {b:6d}: {sps / 1e6:8.3f} M steps/s "
+                         f"(compile {t_compile:.1f} s)")
+    return rows
+
+
+def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "euler",
+                  modes=("forward", "reverse"), remat_chunk: int = 100, repeats: int = 3,
+                  progress=None) -> dict:
+    """One gradient of the tuner's objective (4 ST gains) against one forward rollout."""
+    import jax
+
+    from tuning.objective import (CostWeights, GainSpace, make_objective,
+                                  value_and_grad_forward)
+
+    cfg, gains, params, draws = _setup(duration, integrator, batch, remat_chunk=remat_chunk)
+    space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
+    obj = make_objective(cfg, space, params, CostWeights())
+    theta = space.to_theta(gains)
+    fwd = jax.jit(lambda th, d: obj(th, d)[0])
+    t = time.perf_counter()
+    fwd_c = fwd.lower(theta, draws).compile()
+    out = {"batch": batch, "duration_s": duration, "integrator": integrator,
+           "rollout_compile_s": time.perf_counter() - t}
+    out["rollout_s"] = _timed(lambda: fwd_c(theta, draws), repeats)
+    if progress:
+        progress(f"rollout batch {batch} x {duration:g} s: {out['rollout_s']:.2f} s")
+    for mode in modes:
+        f = (value_and_grad_forward(lambda th, d: obj(th, d)[0]) if mode == "forward"
+             else jax.value_and_grad(lambda th, d: obj(th, d)[0]))
+        t = time.perf_counter()
+        g_c = jax.jit(f).lower(theta, draws).compile()
+        out[f"{mode}_compile_s"] = time.perf_counter() - t
+        out[f"{mode}_s"] = _timed(lambda: g_c(theta, draws), repeats)
+        out[f"{mode}_ratio"] = out[f"{mode}_s"] / out["rollout_s"]
+        if progress:
+            progress(f"{mode} gradient: {out[f'{mode}_s']:.2f} s = {out[f'{mode}_ratio']:.1f}x "
+                     f"a rollout (compile {out[f'{mode}_compile_s']:.1f} s)")
+    return out
+
+
+def gradient_memory(horizons=(10.0, 30.0, 60.0), batch: int = 64, remat_chunk: int = 100,
+                    integrator: str = "euler", progress=None) -> list[dict]:
+    """Peak memory of one reverse-mode gradient, with and without checkpointed chunks.
+
+    Read from XLA's memory analysis of the compiled gradient (arguments + outputs + temporaries;
+    nothing is run), in MB."""
+    import jax
+
+    from tuning.objective import CostWeights, GainSpace, make_objective
+
+    rows = []
+    for h in horizons:
+        for chunk in (0, remat_chunk):
+            cfg, gains, params, draws = _setup(h, integrator, batch, remat_chunk=chunk)
+            space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
+            obj = make_objective(cfg, space, params, CostWeights())
+            theta = space.to_theta(gains)
+            t = time.perf_counter()
+            comp = jax.jit(jax.grad(lambda th, d: obj(th, d)[0])).lower(theta, draws).compile()
+            ma = comp.memory_analysis()
+            peak = (ma.temp_size_in_bytes + ma.argument_size_in_bytes
+                    + ma.output_size_in_bytes) / 2 ** 20
+            rows.append({"horizon_s": h, "batch": batch, "checkpoint_chunk": chunk,
+                         "peak_mb": peak, "temp_mb": ma.temp_size_in_bytes / 2 ** 20,
+                         "compile_s": time.perf_counter() - t})
+            if progress:
+                progress(f"gradient memory {h:g} s x {batch}, chunk {chunk}: {peak:.0f} MB")
+    return rows
+
+
+def crazyflow_steps(batch: int, duration: float = 2.0, repeats: int = 5) -> dict | None:
+    """crazyflow's Sim (state controller, Euler, 1 kHz) at `batch` worlds; None if absent."""
+    if importlib.util.find_spec("crazyflow") is None:
+        return None
+    import jax
+    import numpy as np
+    from crazyflow.sim import Sim
+
+    sim = Sim(n_worlds=batch, n_drones=1, control="state", integrator="euler", freq=1000)
+    sim.reset()
+    cmd = np.zeros((batch, 1, 16), np.float32)
+    cmd[..., 2] = 0.5  # hover half a metre up
+    cmd[..., 12] = 1.0  # identity quaternion (x, y, z, w)
+    sim.state_control(cmd)
+    n = round(duration * 1000)
+
+    def go():
+        sim.step(n)
+        return sim.data
+
+    t = _timed(go, repeats)
+    return {"batch": batch, "steps_per_s": batch * n / t, "seconds": t,
+            "version": importlib.metadata.version("crazyflow"),
+            "jax": jax.__version__}
+
+
+def _machine() -> dict:
+    import jax
+
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "python": platform.python_version(),
+            "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
+            "backend": jax.default_backend()}
+
+
+def run(batches=DEFAULT_BATCHES, integrators=("euler", "rk4"), duration: float = 2.0,
+        repeats: int = 5, grad_batch: int = 256, grad_duration: float = 30.0,
+        memory_horizons=(10.0, 30.0, 60.0), memory_batch: int = 64,
+        skip=(), progress=None) -> dict:
+    """All benchmarks; the dict `--json` writes."""
+    res: dict[str, Any] = {"machine": _machine(), "settings": {
+        "scenario": "circle", "wind": "persistent", "controller": "st", "dt_s": 1e-3,
+        "control_dt_s": 5e-3, "dtype": "float32", "simulated_s": duration,
+        "repeats": repeats}}
+    if "closed_loop" not in skip:
+        res["closed_loop"] = closed_loop(batches, integrators, duration, repeats, progress)
+    if "numpy" not in skip:
+        from . import numpy_loop
+
+        sps = numpy_loop.steps_per_second(duration=min(duration, 2.0))
+        res["numpy"] = {"batch": 1, "steps_per_s": sps}
+        if progress:
+            progress(f"numpy baseline (1 vehicle): {sps / 1e3:.1f} k steps/s")
+    if "crazyflow" not in skip:
+        cf = []
+        for b in batches:
+            r = crazyflow_steps(b, duration, repeats)
+            if r is None:
+                break
+            cf.append(r)
+            if progress:
+                progress(f"crazyflow batch {b:6d}: {r['steps_per_s'] / 1e6:8.3f} M steps/s")
+        res["crazyflow"] = cf or None
+    if res.get("closed_loop"):
+        ours = {(r["batch"], r["integrator"]): r["steps_per_s"] for r in res["closed_loop"]}
+        res["ratios"] = {}
+        if res.get("numpy"):
+            res["ratios"]["euler_batch1_over_numpy"] = (
+                ours.get((1, "euler"), float("nan")) / res["numpy"]["steps_per_s"])
+        for r in res.get("crazyflow") or []:
+            if (r["batch"], "euler") in ours:
+                res["ratios"][f"euler_batch{r['batch']}_over_crazyflow"] = (
+                    ours[(r["batch"], "euler")] / r["steps_per_s"])
+    if "gradient" not in skip:
+        res["gradient"] = gradient_cost(grad_batch, grad_duration, progress=progress,
+                                        repeats=max(1, min(repeats, 3)))
+    if "memory" not in skip:
+        res["gradient_memory"] = gradient_memory(memory_horizons, memory_batch,
+                                                 progress=progress)
+    return res
+
+
+# --- command line -------------------------------------------------------------------------------
+
+_PARTS = ("closed_loop", "numpy", "crazyflow", "gradient", "memory")
+
+
+def add_bench_parser(sub) -> None:
+    s = sub.add_parser("bench", help="measure closed-loop steps/s, compile time, gradient cost "
+                       "and memory, against NumPy and crazyflow baselines")
+    s.add_argument("--batch", type=int, nargs="+", default=list(DEFAULT_BATCHES),
+                   help="batch sizes (default: 1 64 1024 4096 16384)")
+    s.add_argument("--integrator", nargs="+", default=["euler", "rk4"],
+                   choices=["euler", "rk4"])
+    s.add_argument("--duration", type=float, default=2.0,
+                   help="simulated seconds per closed-loop measurement")
+    s.add_argument("--repeats", type=int, default=5)
+    s.add_argument("--grad-batch", type=int, default=256)
+    s.add_argument("--grad-duration", type=float, default=30.0)
+    s.add_argument("--memory-horizons", type=float, nargs="+", default=[10.0, 30.0, 60.0])
+    s.add_argument("--memory-batch", type=int, default=64)
+    s.add_argument("--skip", nargs="+", default=[], choices=_PARTS,
+                   help="parts not to run")
+    s.add_argument("--json", default=None, help="write the results here (atomically)")
+    s.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args) -> int:
+    from .. import _io
+
+    for name in ("batch", "memory_horizons"):
+        vals = getattr(args, name)
+        if any(not (v > 0) for v in vals):
+            raise JaxquadError(f"--{name.replace('_', '-')} values must be > 0 (got {vals})")
+    for name in ("duration", "grad_duration", "repeats", "grad_batch", "memory_batch"):
+        v = getattr(args, name)
+        if not (v > 0) or v != v:
+            raise JaxquadError(f"--{name.replace('_', '-')} must be > 0 (got {v})")
+    res = run(args.batch, tuple(args.integrator), args.duration, args.repeats, args.grad_batch,
+              args.grad_duration, tuple(args.memory_horizons), args.memory_batch,
+              tuple(args.skip), progress=lambda msg: print(msg, flush=True))
+    if args.json:
+        _io.write_json(Path(args.json), res)
+        print(f"-> {args.json}")
+    return 0
