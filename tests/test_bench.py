@@ -1,0 +1,44 @@
+"""`jaxquad bench`: the JSON it writes and its errors (small sizes; the real numbers live in
+BENCHMARKS.md, measured by the command, never by timed tests)."""
+import json
+
+import pytest
+
+from jaxquad.bench import closed_loop
+from jaxquad.cli import main
+
+
+def test_bench_json_closed_loop_and_numpy(tmp_path, capsys):
+    out = tmp_path / "b.json"
+    assert main(["bench", "--batch", "1", "300", "--integrator", "euler", "--duration", "0.05",
+                 "--repeats", "1", "--skip", "crazyflow", "gradient", "memory",
+                 "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    rows = res["closed_loop"]
+    assert [(r["batch"], r["integrator"]) for r in rows] == [(1, "euler"), (300, "euler")]
+    for r in rows:
+        assert r["steps_per_s"] > 0 and r["compile_s"] > 0
+        assert r["flops_per_step"] > 100  # a closed-loop step is hundreds of FLOPs, not zero
+    assert res["numpy"]["steps_per_s"] > 0
+    assert res["ratios"]["euler_batch1_over_numpy"] > 0
+    assert res["machine"]["cores"] >= 1 and res["machine"]["jax"]
+    assert "closed loop euler batch    300" in capsys.readouterr().out  # progress lines
+
+
+def test_closed_loop_counts_physics_steps():
+    (row,) = closed_loop([2], ("euler",), duration=0.05, repeats=1)
+    assert row["simulated_s"] == 0.05 and row["seconds"] > 0
+    assert row["steps_per_s"] == pytest.approx(2 * 50 / row["seconds"])
+
+
+@pytest.mark.parametrize("argv, word", [
+    (["bench", "--batch", "0"], "--batch"),
+    (["bench", "--duration", "-1"], "--duration"),
+    (["bench", "--skip", "everything"], "invalid choice"),
+    (["bench", "--integrator", "leapfrog"], "invalid choice"),
+])
+def test_bench_bad_arguments(tmp_path, capsys, argv, word):
+    assert main(argv + ["--json", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and word in err
+    assert not (tmp_path / "x.json").exists()
