@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+
+from .errors import JaxquadError
 
 
 def atomic_write(path: str | os.PathLike, writer: Callable[[Any], None], mode: str = "wb") -> None:
@@ -59,10 +63,62 @@ def write_text(path, text: str) -> None:
 
 
 def write_npz(path, **arrays: Any) -> None:
-    atomic_write(path, lambda f: np.savez_compressed(f, **{k: np.asarray(v)
-                                                          for k, v in arrays.items()}))
+    """A compressed .npz (np.load reads it) whose bytes depend only on the arrays: the zip
+    entries get a fixed timestamp (np.savez_compressed stamps the current time, so two equal
+    runs wrote different bytes)."""
+
+    def writer(f):
+        with zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
+            for k, v in arrays.items():
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.asanyarray(v), allow_pickle=False)
+                info = zipfile.ZipInfo(k + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                z.writestr(info, buf.getvalue())
+
+    atomic_write(path, writer)
+
+
+def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files `atomic_write` leaves behind when a process is killed (SIGKILL,
+    power loss) between creating and renaming them: `.<name>.<random>.tmp`.  Returns them."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    stale = [p for p in folder.iterdir()
+             if p.is_file() and p.name.startswith(".") and p.name.endswith(".tmp")
+             and p.name.count(".") >= 3]
+    for p in stale:
+        try:
+            p.unlink()
+        except OSError:
+            pass
+    return stale
 
 
 def save_figure(fig, path, **kwargs: Any) -> None:
     fmt = Path(path).suffix.lstrip(".") or "png"
     atomic_write(path, lambda f: fig.savefig(f, format=fmt, **kwargs))
+
+
+def check_out_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """Refuse an output folder that cannot be written *before* a long run starts (nothing is
+    created here): an existing non-folder, an empty name, or a folder without write access."""
+    if str(path).strip() == "":
+        raise JaxquadError(f"{flag} must name a folder (got an empty string)")
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise JaxquadError(f"{flag} {out} exists and is not a folder")
+    probe = out
+    while not probe.exists():  # the nearest existing ancestor must be a writable folder
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    try:  # os.access says yes to root even on /proc: try a file (removed at once) instead
+        fd, tmp = tempfile.mkstemp(prefix=".jaxquad-probe.", dir=probe)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise JaxquadError(f"{flag} {out} cannot be written ({probe}: {e.strerror or e})")
+    return out

@@ -18,6 +18,9 @@ import numpy as np
 from .errors import JaxquadError
 
 EXIT_USAGE = 2
+SEED_MAX = 2 ** 63 - 1       # jax.random.key takes a 64-bit integer
+MIN_DURATION_S = 5e-3        # one control step (200 Hz)
+MAX_SIM_DURATION_S = 36000.0  # 10 h: the 200 Hz log alone then needs ~2.5 GB
 
 
 class _Parser(argparse.ArgumentParser):
@@ -60,6 +63,18 @@ def _positive(name: str, value: float | None) -> None:
         raise JaxquadError(f"--{name} must be a positive number (got {value})")
 
 
+def _duration(value: float | None, most: float = MAX_SIM_DURATION_S) -> None:
+    _positive("duration", value)
+    if value is not None and not (MIN_DURATION_S <= value <= most):
+        raise JaxquadError(f"--duration must be between {MIN_DURATION_S} s (one control step) "
+                           f"and {most:g} s (got {value})")
+
+
+def _seed(value: int | None) -> None:
+    if value is not None and not (0 <= value <= SEED_MAX):
+        raise JaxquadError(f"--seed must be an integer in [0, 2**63 - 1] (got {value})")
+
+
 def cmd_scenarios(args) -> int:
     from . import scenarios as scn
 
@@ -92,17 +107,19 @@ def cmd_simulate(args) -> int:
     from . import _io
     from .rollout import simulate
 
-    _positive("duration", args.duration)
+    _duration(args.duration)
+    _seed(args.seed)
     sc = scn.get(args.scenario, wind=args.wind, duration=args.duration)
     con = ctl.make(args.controller)
-    gains = ctl.gains_from_dict(con, _read_gains(args.gains)) if args.gains else None
+    gains = (ctl.gains_from_dict(con, _read_gains(args.gains)) if args.gains is not None
+             else None)
+    out = _io.check_out_dir(args.out)  # before the run: a bad --out must not waste it
     key = None if args.seed is None else jax.random.key(args.seed)
     res = simulate(sc, con, gains, key=key, integrator=args.integrator)
     m = metrics_dict(res.metrics)
     m.update(scenario=sc.name, controller=args.controller,
              wind=args.wind or type(sc.disturbance).__name__, duration_s=sc.duration,
              transient_s=sc.transient, seed=args.seed, integrator=args.integrator)
-    out = Path(args.out)
     log = jax.tree_util.tree_map(np.asarray, res.log)
     arrays = {k: v for k, v in log._asdict().items() if k != "ref"}
     arrays.update({f"ref_{k}": v for k, v in log.ref._asdict().items()})
@@ -122,7 +139,9 @@ def cmd_compare(args) -> int:
     from . import _io
     from .compare import comparison_table, run_comparison
 
-    _positive("duration", args.duration)
+    _duration(args.duration)
+    if args.out is not None:
+        _io.check_out_dir(args.out)
     rows = run_comparison(duration=args.duration, integrator=args.integrator)
     table = comparison_table(rows)
     print(table)
@@ -186,7 +205,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         enable_compilation_cache()
         return int(args.func(args) or 0)
     except JaxquadError as e:
-        print(f"jaxquad: error: {e}", file=sys.stderr)
+        # one line even when the message quotes a user's value with a line break in it
+        msg = str(e).replace("\r", "\\r").replace("\n", "\\n")
+        print(f"jaxquad: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("jaxquad: interrupted", file=sys.stderr)

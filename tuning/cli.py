@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from jaxquad.errors import JaxquadError
-
 
 def add_tune_parser(sub) -> None:
     s = sub.add_parser("tune", help="tune controller gains by gradient over disturbance draws; "
@@ -18,13 +14,13 @@ def add_tune_parser(sub) -> None:
 
 
 def cmd_tune(args) -> int:
+    from jaxquad._io import check_out_dir
+
     from .config import load
     from .loop import run
 
     cfg = load(args.config)  # validated before anything is written
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise JaxquadError(f"--out {out} exists and is not a folder")
+    out = check_out_dir(args.out)
     res = run(cfg, out, resume=args.resume, progress=not args.quiet)
     v = res["validation"]
     print(f"tuned {res['controller']} on {res['scenario']}: validation RMSE "

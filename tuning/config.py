@@ -19,20 +19,25 @@ __all__ = ["TuneConfig", "load", "from_dict", "SCHEMA"]
 _POS = ("> 0", lambda v: v > 0)
 _NONNEG = (">= 0", lambda v: v >= 0)
 _ANY = ("", lambda v: True)
+# Upper bounds keep a typo from becoming an overflow or an out-of-memory crash: a draw count
+# of 2**40 or a seed beyond 64 bits would otherwise fail deep inside JAX with a traceback.
+_DRAWS = ("in [1, 65536]", lambda v: 1 <= v <= 65536)
+_SEED = ("in [0, 2**63 - 1]", lambda v: 0 <= v <= 2 ** 63 - 1)
+_DURATION = ("in [0.005, 1e5] s (at least one 5 ms control step)", lambda v: 5e-3 <= v <= 1e5)
 
 SCHEMA: dict[str, dict[str, tuple]] = {
     "": {
         "scenario": (str, "circle", _ANY, "a preset name (jaxquad scenarios)"),
         "wind": (str, None, _ANY, "override the preset's disturbance"),
         "controller": (str, "st", _ANY, "st | pd | smc | lee"),
-        "duration": (float, 30.0, _POS, "seconds per rollout"),
+        "duration": (float, 30.0, _DURATION, "seconds per rollout"),
         "iterations": (int, 50, _POS, "optimizer steps"),
         "integrator": (str, "euler", _ANY, "euler | rk4 (physics integrator while tuning)"),
     },
     "draws": {
-        "train": (int, 32, _POS, "training disturbance draws"),
-        "validation": (int, 64, _POS, "held-out draws (another key)"),
-        "seed": (int, 0, _NONNEG, "PRNG seed of both draw sets"),
+        "train": (int, 32, _DRAWS, "training disturbance draws"),
+        "validation": (int, 64, _DRAWS, "held-out draws (another key)"),
+        "seed": (int, 0, _SEED, "PRNG seed of both draw sets"),
     },
     "optimizer": {
         "name": (str, "adam", _ANY, "any optax optimizer by name"),

@@ -1,0 +1,677 @@
+"""Fuzzing of the config loaders and of every CLI command (issue 8, item 1).
+
+Generated inputs, valid and invalid (wrong types, unknown keys, out-of-range and non-finite
+numbers, truncated TOML, garbage bytes, odd paths).  For each: no traceback, exit status 0 or 2,
+on 2 one line `jaxquad: error: ...` naming the offending key or value, and nothing left behind
+in --out.
+
+The CLI fuzzing runs `jaxquad.cli.main` in-process.  A valid input must not start a long
+computation, so the expensive step of each command (the rollout of `simulate`, the comparison,
+the tuning loop, the Monte Carlo study) is replaced by a stub that raises `_Accepted` *after* the
+command's own validation: an accepted input is one that would run.  The real commands run end to
+end in a few subprocesses at the bottom, and for real in tests/test_reliability.py.
+
+Example counts (hypothesis max_examples; `FUZZ_SCALE` multiplies them with JAXQUAD_FULL=1):
+see `N_*` below; together well over 1000 generated inputs per run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import io
+import json
+import math
+import os
+import string
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import jax
+import optax
+import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+
+from jaxquad import scenarios as scn
+from jaxquad.cli import main
+from jaxquad.errors import JaxquadError
+from tuning import config as tc
+from tuning.loop import PRIMARY_GAINS
+
+FULL = os.environ.get("JAXQUAD_FULL", "") == "1"
+FUZZ_SCALE = 5 if FULL else 1
+N_TUNE_DICT = 600 * FUZZ_SCALE      # tuning.config.from_dict
+N_TUNE_TOML = 100 * FUZZ_SCALE      # jaxquad tune CONFIG (TOML text through the CLI)
+N_TUNE_BYTES = 100 * FUZZ_SCALE     # jaxquad tune on truncated / corrupted / garbage files
+N_ARGV = 250 * FUZZ_SCALE           # jaxquad simulate / compare / scenarios argv
+N_MC = 150 * FUZZ_SCALE             # the Monte Carlo loader and `jaxquad montecarlo`
+
+_FUZZ = settings(deadline=None, derandomize=True, database=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                       HealthCheck.function_scoped_fixture])
+
+
+def fuzz(n: int) -> settings:
+    return settings(_FUZZ, max_examples=n)
+
+HAS_MC = importlib.util.find_spec("jaxquad.montecarlo") is not None
+# the session's compilation cache (tests/conftest.py), for main() and the subprocesses
+_SESSION_CACHE = jax.config.jax_compilation_cache_dir
+
+# --- generators --------------------------------------------------------------------------------
+
+CONTROLLERS = ("st", "pd", "smc", "lee")
+OPTIMIZERS = ("adam", "sgd", "adamw", "lion", "rmsprop", "adagrad", "nadam", "radam",
+              "adabelief", "adamax", "amsgrad")
+
+# Printable text including the troublemakers of a one-line message and of a path.
+_odd = st.sampled_from(["\n", "\r", "\t", " ", "'", '"', "\\", "/", "..", "\x00", "é", "→"])
+text = st.lists(st.one_of(st.sampled_from(string.ascii_letters + string.digits + "-_."), _odd),
+                max_size=12).map("".join)
+ident = st.text(string.ascii_lowercase + "_", min_size=1, max_size=12)
+nonfinite = st.sampled_from([math.nan, math.inf, -math.inf])
+wrong_scalar = st.one_of(text, st.booleans(), st.lists(st.integers(0, 3), max_size=3),
+                         st.dictionaries(ident, st.integers(0, 3), max_size=2))
+
+
+def _num(lo, hi):
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
+
+
+# Valid values of every tune key (written independently of tuning/config.py's rules).
+VALID_TUNE = {
+    ("", "scenario"): st.sampled_from(scn.names()),
+    ("", "wind"): st.sampled_from(scn.WINDS),
+    ("", "duration"): _num(0.005, 1e5),
+    ("", "iterations"): st.integers(1, 10 ** 6),
+    ("", "integrator"): st.sampled_from(["euler", "rk4"]),
+    ("draws", "train"): st.integers(1, 65536),
+    ("draws", "validation"): st.integers(1, 65536),
+    ("draws", "seed"): st.integers(0, 2 ** 63 - 1),
+    ("optimizer", "name"): st.sampled_from(OPTIMIZERS),
+    ("optimizer", "learning_rate"): _num(1e-8, 10.0),
+    ("optimizer", "schedule"): st.sampled_from(["constant", "cosine", "exponential"]),
+    ("optimizer", "clip_norm"): _num(1e-6, 1e3),
+    ("tune", "checkpoint_every"): st.integers(1, 1000),
+    ("tune", "validate_every"): st.integers(1, 1000),
+    ("tune", "patience"): st.integers(1, 1000),
+    ("tune", "gradient"): st.sampled_from(["forward", "reverse"]),
+    ("tune", "remat_chunk"): st.integers(0, 10 ** 4),
+    ("tune", "start_scale"): _num(1e-6, 1e6),
+    **{("cost", k): _num(0.0, 1e6) for k in ("position", "attitude", "effort", "chattering",
+                                            "saturation", "failure")},
+    ("cost", "aggregate"): st.sampled_from(["mean", "cvar", "smoothmax"]),
+    ("cost", "alpha"): _num(1e-9, 1.0).filter(lambda a: a > 0),
+}
+
+# Invalid numbers of each numeric key: (below, above) the valid range.
+OUT_OF_RANGE = {
+    ("", "duration"): st.one_of(_num(-1e9, 0.0049), _num(1.0001e5, 1e300)),
+    ("", "iterations"): st.integers(-10 ** 6, 0),
+    ("draws", "train"): st.one_of(st.integers(-10 ** 6, 0), st.integers(65537, 2 ** 70)),
+    ("draws", "validation"): st.one_of(st.integers(-10 ** 6, 0), st.integers(65537, 2 ** 70)),
+    ("draws", "seed"): st.one_of(st.integers(-2 ** 70, -1), st.integers(2 ** 63, 2 ** 80)),
+    ("optimizer", "learning_rate"): _num(-1e9, 0.0),
+    ("optimizer", "clip_norm"): _num(-1e9, 0.0),
+    ("tune", "checkpoint_every"): st.integers(-100, 0),
+    ("tune", "validate_every"): st.integers(-100, 0),
+    ("tune", "patience"): st.integers(-100, 0),
+    ("tune", "remat_chunk"): st.integers(-100, -1),
+    ("tune", "start_scale"): _num(-1e9, 0.0),
+    **{("cost", k): _num(-1e9, -1e-300) for k in ("position", "attitude", "effort",
+                                                  "chattering", "saturation", "failure")},
+    ("cost", "alpha"): st.one_of(_num(-1e9, 0.0), _num(1.0000001, 1e9)),
+}
+
+CHOICE_KEYS = {("", "controller"), ("", "integrator"), ("optimizer", "schedule"),
+               ("tune", "gradient"), ("cost", "aggregate")}
+
+
+def _key_name(section, key):
+    return f"{section}.{key}" if section else key
+
+
+def _set(doc: dict, section: str, key: str, value) -> None:
+    if section:
+        doc.setdefault(section, {})[key] = value
+    else:
+        doc[key] = value
+
+
+@st.composite
+def valid_tune_dict(draw, small_draws=False):
+    """A valid tune config (a random subset of keys), gains and bounds consistent."""
+    doc: dict = {}
+    controller = draw(st.sampled_from(CONTROLLERS))
+    if controller != "st" or draw(st.booleans()):
+        doc["controller"] = controller
+    for (section, key), strat in VALID_TUNE.items():
+        if draw(st.integers(0, 3)) == 0:
+            if small_draws and section == "draws" and key != "seed":
+                strat = st.integers(1, 3)
+            _set(doc, section, key, draw(strat))
+    primary = list(PRIMARY_GAINS[controller])
+    tuned = primary
+    if draw(st.booleans()):
+        tuned = draw(st.lists(st.sampled_from(primary), min_size=1, max_size=4, unique=True))
+        _set(doc, "tune", "gains", tuned)
+    if draw(st.booleans()):
+        bounds = {}
+        for g in draw(st.lists(st.sampled_from(tuned), max_size=len(tuned), unique=True)):
+            lo = draw(_num(1e-6, 1e3))
+            bounds[g] = [lo, lo * draw(_num(1.001, 1e4))]
+        _set(doc, "tune", "bounds", bounds)
+    return doc
+
+
+@st.composite
+def invalid_value(draw, section: str, key: str):
+    """(a value the loader must refuse for this key, substrings one of which the message has)."""
+    typ = tc.SCHEMA[section][key][0]
+    name = _key_name(section, key)
+    if typ is float:
+        options = [st.one_of(text, st.booleans(), st.lists(st.integers(), max_size=2)),
+                   nonfinite]
+    elif typ is int:
+        options = [st.one_of(text, st.booleans(), _num(-1e6, 1e6))]
+    elif typ is str:
+        options = [st.one_of(st.integers(), _num(-1, 1), st.booleans(),
+                             st.lists(ident, max_size=2))]
+    elif typ is list:  # tune.gains
+        options = [st.one_of(text, st.integers(), st.booleans()), st.just([]),
+                   st.lists(st.integers(), min_size=1, max_size=3),
+                   st.sampled_from(PRIMARY_GAINS["st"]).map(lambda g: [g, g])]
+    else:  # tune.bounds
+        options = [st.one_of(text, st.integers(), st.lists(st.integers(), max_size=2)),
+                   st.tuples(st.sampled_from(PRIMARY_GAINS["st"]),
+                             st.one_of(text, st.lists(_num(-10, 10), max_size=4)
+                                       .filter(lambda b: len(b) != 2 or not 0 < b[0] < b[1]),
+                                       st.just([1.0, math.inf]), st.just([math.nan, 1.0])))
+                   .map(lambda kv: {kv[0]: kv[1]})]
+    if (section, key) in OUT_OF_RANGE:
+        options.append(OUT_OF_RANGE[(section, key)])
+    if (section, key) in CHOICE_KEYS:
+        options.append(ident.filter(lambda s: s not in ("st", "pd", "smc", "lee", "euler", "rk4",
+                                                        "constant", "cosine", "exponential",
+                                                        "reverse", "forward", "mean", "cvar",
+                                                        "smoothmax")))
+    value = draw(st.one_of(*options))
+    return value, [name]
+
+
+@st.composite
+def invalid_late_value(draw):
+    """Values from_dict passes on and the Tuner refuses (scenario, wind, optimizer, gain names):
+    (section, key, value, message substrings)."""
+    kind = draw(st.sampled_from(["scenario", "wind", "optimizer", "gain", "bound"]))
+    bad = draw(ident.filter(lambda s: s not in scn.SCENARIOS and s not in scn.WINDS
+                            and not hasattr(optax, s)))
+    if kind == "scenario":
+        return "", "scenario", bad, [repr(bad)]
+    if kind == "wind":
+        return "", "wind", bad, [repr(bad)]
+    if kind == "optimizer":
+        return "optimizer", "name", bad, [repr(bad)]
+    if kind == "gain":
+        return "tune", "gains", [bad], ["tune.gains", repr(bad)]
+    return "tune", "bounds", {bad: [1.0, 2.0]}, [f"tune.bounds.{bad}"]
+
+
+@st.composite
+def tune_case(draw, small_draws=False, late=False):
+    """(config dict, None if valid else the substrings one of which the message must have)."""
+    doc = draw(valid_tune_dict(small_draws))
+    kinds = ["valid", "value", "unknown", "section"] + (["late"] if late else [])
+    kind = draw(st.sampled_from(kinds))
+    if kind == "valid":
+        return doc, None
+    if kind == "value":
+        section, key = draw(st.sampled_from([(s, k) for s in tc.SCHEMA for k in tc.SCHEMA[s]]))
+        value, expect = draw(invalid_value(section, key))
+        _set(doc, section, key, value)
+        return doc, expect
+    if kind == "unknown":
+        section = draw(st.sampled_from(list(tc.SCHEMA)))
+        known = set(tc.SCHEMA[section]) | (set(tc.SCHEMA) if not section else set())
+        key = draw(ident.filter(lambda k: k not in known))
+        _set(doc, section, key, draw(st.one_of(st.integers(), text)))
+        return doc, [_key_name(section, key)]
+    if kind == "section":
+        section = draw(st.sampled_from([s for s in tc.SCHEMA if s]))
+        doc[section] = draw(st.one_of(st.integers(), text, st.lists(st.integers(), max_size=2)))
+        return doc, [section]
+    section, key, value, expect = draw(invalid_late_value())
+    if key == "bounds":
+        doc.setdefault("tune", {}).pop("gains", None)
+    if key in ("gains", "bounds"):
+        doc.get("tune", {}).pop("bounds", None)
+    _set(doc, section, key, value)
+    return doc, expect
+
+
+# --- a small TOML writer (tomllib reads only) ----------------------------------------------------
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # JSON string escapes are TOML basic-string escapes
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{json.dumps(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(v)
+
+
+def to_toml(doc: dict) -> str:
+    top = [f"{json.dumps(k)} = {_toml_value(v)}" for k, v in doc.items()
+           if not isinstance(v, dict) or k not in tc.SCHEMA or not k]
+    tables = [f"[{k}]\n" + "\n".join(f"{json.dumps(kk)} = {_toml_value(vv)}" for kk, vv in v.items())
+              for k, v in doc.items() if isinstance(v, dict) and k in tc.SCHEMA and k]
+    return "\n".join(top + [""] + tables) + "\n"
+
+
+def test_toml_writer_round_trips():
+    import tomllib
+
+    doc = {"scenario": "circle", "duration": 1.5, "draws": {"train": 3},
+           "tune": {"gains": ["k_n"], "bounds": {"k_n": [0.5, 5.0]}}, "cost": {"alpha": 0.5}}
+    assert tomllib.loads(to_toml(doc)) == doc
+
+
+# --- the loader: tuning.config.from_dict ---------------------------------------------------------
+
+def _one_line(msg: str) -> bool:
+    return len(msg.strip().splitlines()) == 1
+
+
+@fuzz(N_TUNE_DICT)
+@given(tune_case())
+def test_fuzz_tune_from_dict(case):
+    doc, expect = case
+    event("valid" if expect is None else "invalid")
+    if expect is None:
+        cfg = tc.from_dict(doc)
+        assert cfg.as_dict()["draws"]["train"] == doc.get("draws", {}).get("train", 32)
+        return
+    with pytest.raises(JaxquadError) as e:
+        tc.from_dict(doc)
+    msg = str(e.value)
+    assert _one_line(msg), msg
+    assert any(x in msg for x in expect), (msg, expect)
+
+
+# --- in-process CLI runs with the expensive step stubbed ------------------------------------------
+
+class _Accepted(Exception):
+    """Raised by a stub in place of the long computation: the input passed validation."""
+
+
+def _stub(*args, **kwargs):
+    raise _Accepted
+
+
+def _fake_tune_run(cfg, out=None, resume=False, progress=True, **kwargs):
+    from tuning.loop import Tuner
+
+    Tuner(cfg)  # everything run() validates before its first write
+    raise _Accepted
+
+
+@pytest.fixture
+def stubs(monkeypatch):
+    import jaxquad.compare
+    import jaxquad.rollout
+    import tuning.loop
+
+    if _SESSION_CACHE:
+        monkeypatch.setenv("JAXQUAD_CACHE", _SESSION_CACHE)
+    monkeypatch.setattr(jaxquad.rollout, "simulate", _stub)
+    monkeypatch.setattr(jaxquad.compare, "run_comparison", _stub)
+    monkeypatch.setattr(tuning.loop, "run", _fake_tune_run)
+    if HAS_MC:
+        import jaxquad.montecarlo
+
+        monkeypatch.setattr(jaxquad.montecarlo, "run_study", _stub)
+
+
+def run_cli(argv) -> tuple[int, str, str]:
+    """main(argv) in-process -> (status, stdout, stderr); status 0 for an accepted input."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(argv)
+        except _Accepted:
+            rc = 0
+    return rc, out.getvalue(), err.getvalue()
+
+
+def check_result(rc, err, expect, out_dir: Path | None):
+    """The contract: 0 (valid) or 2 with one line naming the key/value; nothing in --out."""
+    assert rc in (0, 2), (rc, err)
+    event(f"exit {rc}")
+    if rc == 2:
+        assert err.startswith("jaxquad: error: ") and _one_line(err), repr(err)
+        if expect:
+            assert any(x in err for x in expect), (err, expect)
+    else:
+        assert expect is None, f"invalid input accepted: {expect}"
+        assert err == "", err
+    if out_dir is not None:
+        assert not out_dir.exists() or not any(out_dir.iterdir()), list(out_dir.iterdir())
+
+
+@fuzz(N_TUNE_TOML)
+@given(tune_case(small_draws=True, late=True), st.booleans())
+def test_fuzz_tune_cli_toml(stubs, case, resume):
+    doc, expect = case
+    with tempfile.TemporaryDirectory() as d:
+        path, out = Path(d) / "c.toml", Path(d) / "out"
+        path.write_text(to_toml(doc))
+        rc, _, err = run_cli(["tune", str(path), "--out", str(out), "--quiet"]
+                             + (["--resume"] if resume else []))
+        check_result(rc, err, expect, out)
+
+
+@st.composite
+def broken_file(draw):
+    """Bytes of a tune config: truncated, with bytes flipped, or garbage."""
+    good = to_toml(draw(valid_tune_dict(small_draws=True))).encode()
+    kind = draw(st.sampled_from(["truncate", "flip", "garbage", "empty-ish"]))
+    if kind == "truncate":
+        return good[:draw(st.integers(0, max(len(good) - 1, 0)))]
+    if kind == "flip":
+        b = bytearray(good)
+        for _ in range(draw(st.integers(1, 4))):
+            if b:
+                b[draw(st.integers(0, len(b) - 1))] = draw(st.integers(0, 255))
+        return bytes(b)
+    if kind == "garbage":
+        return draw(st.binary(max_size=200))
+    return draw(st.sampled_from([b"", b"\n", b"[", b"=", b"\xef\xbb\xbf", b"[draws]\n",
+                                 b"\x00" * 8, b"scenario =", b'scenario = "circle']))
+
+
+@fuzz(N_TUNE_BYTES)
+@given(broken_file())
+def test_fuzz_tune_cli_broken_files(stubs, data):
+    with tempfile.TemporaryDirectory() as d:
+        path, out = Path(d) / "c.toml", Path(d) / "out"
+        path.write_bytes(data)
+        rc, _, err = run_cli(["tune", str(path), "--out", str(out), "--quiet"])
+        # the file may still parse as a valid config (a cut at a line end): 0 is allowed
+        check_result(rc, err, None if rc == 0 else [], out)
+
+
+# --- simulate / compare / scenarios argv -------------------------------------------------------
+
+def _gain_values(controller):
+    return st.fixed_dictionaries({}, optional={g: _num(0.01, 100.0)
+                                               for g in PRIMARY_GAINS[controller]})
+
+
+@st.composite
+def bad_gains_content(draw, controller):
+    kind = draw(st.sampled_from(["notjson", "list", "unknown", "negative", "nonfinite", "shape",
+                                 "string"]))
+    g = PRIMARY_GAINS[controller][0]
+    if kind == "notjson":
+        return draw(st.sampled_from(["{", "", "{'k': 1}", "nul", "[1,", "\x00"])), ["gains"]
+    if kind == "list":
+        return json.dumps(draw(st.lists(st.integers(), max_size=3))), ["gains"]
+    if kind == "unknown":
+        bad = draw(ident.filter(lambda s: s not in ("tuned",) and len(s) > 1
+                                and s not in {"k_n", "H_n", "k_a", "H_a", "sharp_n", "sharp_a",
+                                              "c_n", "b_n", "c_a", "b_a", "kp_n", "kd_n", "kp_a",
+                                              "kd_a", "K_n", "K_a", "k_x", "k_v", "k_R",
+                                              "k_Omega"}))
+        return json.dumps({bad: 1.0}), [bad]
+    if kind == "negative":
+        return json.dumps({g: draw(_num(-1e6, 0.0))}), [g]
+    if kind == "nonfinite":
+        return json.dumps({g: draw(nonfinite)}), [g]  # json.dumps writes NaN / Infinity
+    if kind == "shape":
+        return json.dumps({g: draw(st.lists(_num(0.1, 1), min_size=1, max_size=5)
+                                   .filter(lambda v: len(v) not in (1, 3)))}), [g]
+    return json.dumps({g: draw(text)}), [g]
+
+
+@st.composite
+def argv_case(draw, base: Path):
+    """(argv, files to write {path: text}, expected message substrings or None, out dir)."""
+    cmd = draw(st.sampled_from(["simulate", "simulate", "compare", "scenarios"]))
+    out = base / "out"
+    files: dict[Path, str] = {}
+    if cmd == "scenarios":
+        if draw(st.booleans()):
+            return ["scenarios"], files, None, None
+        extra = draw(text.filter(lambda s: s.strip() and not s.startswith("-")))
+        return ["scenarios", extra], files, ["unrecognized"], None
+    opts: dict[str, str] = {}
+    controller = "st"
+    if cmd == "simulate":
+        positional = [draw(st.sampled_from(scn.names()))]
+        if draw(st.booleans()):
+            controller = draw(st.sampled_from(CONTROLLERS))
+            opts["--controller"] = controller
+        if draw(st.booleans()):
+            opts["--wind"] = draw(st.sampled_from(scn.WINDS))
+        if draw(st.booleans()):
+            opts["--seed"] = str(draw(st.integers(0, 2 ** 63 - 1)))
+        if draw(st.booleans()):
+            gf = base / "gains.json"
+            vals = draw(_gain_values(controller))
+            files[gf] = json.dumps({"tuned": vals} if draw(st.booleans()) else vals)
+            opts["--gains"] = str(gf)
+        opts["--out"] = str(out)
+    else:
+        positional = []
+        if draw(st.booleans()):
+            opts["--out"] = str(out)
+    if draw(st.booleans()):
+        opts["--duration"] = repr(draw(_num(0.005, 3.6e4)))
+    if draw(st.booleans()):
+        opts["--integrator"] = draw(st.sampled_from(["rk4", "euler"]))
+
+    kinds = ["valid", "option", "unknown-option", "extra"]
+    if cmd == "simulate":
+        kinds += ["scenario", "gains", "no-out", "out-is-file"]
+    kind = draw(st.sampled_from(kinds))
+    expect = None
+    if kind == "option":
+        choices = {"--duration": st.one_of(text, nonfinite.map(repr),
+                                           _num(-1e9, 0.0049).map(repr),
+                                           _num(3.61e4, 1e300).map(repr)),
+                   "--integrator": ident.filter(lambda s: s not in ("rk4", "euler"))}
+        if cmd == "simulate":
+            choices.update({
+                "--controller": ident.filter(lambda s: s not in CONTROLLERS),
+                "--wind": ident.filter(lambda s: s not in scn.WINDS),
+                "--seed": st.one_of(text.filter(lambda s: s.strip() and not _is_int(s)),
+                                    st.integers(-2 ** 80, -1).map(str),
+                                    st.integers(2 ** 63, 2 ** 80).map(str))})
+        opt = draw(st.sampled_from(sorted(choices)))
+        value = draw(choices[opt])
+        opts[opt] = value
+        expect = [opt, repr(value), value if value.strip() else opt]
+    elif kind == "unknown-option":
+        opt = "--" + draw(ident.filter(lambda s: not any(
+            o.startswith("--" + s) for o in ("--controller", "--wind", "--seed", "--gains",
+                                             "--out", "--duration", "--integrator"))))
+        opts[opt] = "1"
+        expect = [opt]
+    elif kind == "extra":
+        extra = draw(ident)
+        positional.append(extra)
+        expect = [extra]
+    elif kind == "scenario":
+        bad = draw(text.filter(lambda s: s not in scn.SCENARIOS and not s.startswith("-")))
+        positional = [bad]
+        expect = [repr(bad), "scenario"]
+    elif kind == "gains":
+        gf = base / "gains.json"
+        if draw(st.booleans()):
+            content, expect = draw(bad_gains_content(controller))
+            files[gf] = content
+        else:
+            gf = base / draw(text.filter(lambda s: s.strip(" .") != "" and "/" not in s
+                                         and s != "out"))
+            expect = ["gains"]
+        opts["--gains"] = str(gf)
+    elif kind == "no-out":
+        del opts["--out"]
+        expect = ["--out"]
+    elif kind == "out-is-file":
+        files[out] = "x"
+        expect = ["--out"]
+    argv = [cmd] + positional + [t for kv in opts.items() for t in kv]
+    if draw(st.booleans()):  # the order of options does not matter
+        argv = [cmd] + [t for kv in opts.items() for t in kv] + positional
+    return argv, files, expect, out if kind != "out-is-file" else None
+
+
+def _is_int(s: str) -> bool:
+    try:
+        int(s)
+        return True
+    except ValueError:
+        return False
+
+
+@fuzz(N_ARGV)
+@given(st.data())
+def test_fuzz_cli_argv(stubs, data):
+    with tempfile.TemporaryDirectory() as d:
+        base = Path(d)
+        argv, files, expect, out = data.draw(argv_case(base))
+        for p, content in files.items():
+            try:
+                p.write_text(content)
+            except (ValueError, OSError):  # a name the file system refuses: expect "gains"
+                pass
+        rc, stdout, err = run_cli(argv)
+        check_result(rc, err, expect, out)
+        if argv == ["scenarios"]:
+            assert rc == 0 and "circle" in stdout
+
+
+# --- the Monte Carlo loader and `jaxquad montecarlo` ---------------------------------------------
+# Generated from the loader's own SCHEMA (types and choices), so it follows the other agent's
+# keys as they land.
+
+def _mc_invalid_value(section, key):
+    import jaxquad.montecarlo as mc
+
+    typ = mc.SCHEMA[section][key][0]
+    typs = typ if isinstance(typ, tuple) else (typ,)
+    opts = []
+    if float in typs or int in typs:
+        opts += [text, st.booleans(), nonfinite, st.just(-1), st.just(-1e9)]
+    if str in typs:
+        opts += [st.integers(), st.lists(ident, max_size=2)]
+    if list in typs:
+        opts += [st.integers(), st.lists(st.integers(), min_size=1, max_size=2), st.just([])]
+    if dict in typs:
+        opts += [st.dictionaries(ident, st.integers(), min_size=1, max_size=2)]
+    return st.one_of(*opts)
+
+
+@st.composite
+def mc_case(draw):
+    import jaxquad.montecarlo as mc
+
+    doc: dict = {"duration": draw(st.sampled_from([0.05, 0.5, 2.0])),
+                 "draws": draw(st.integers(1, 8))}
+    kind = draw(st.sampled_from(["valid", "value", "unknown", "section"]))
+    if kind == "valid":
+        if draw(st.booleans()):
+            doc["scenario"] = draw(st.sampled_from(scn.names()))
+        if draw(st.booleans()):
+            doc["controllers"] = draw(st.lists(st.sampled_from(CONTROLLERS), min_size=1,
+                                               max_size=4, unique=True))
+        if draw(st.booleans()):
+            doc["seed"] = draw(st.integers(0, 2 ** 31))
+        return doc, None
+    if kind == "value":
+        section, key = draw(st.sampled_from([(s, k) for s in mc.SCHEMA for k in mc.SCHEMA[s]]))
+        value = draw(_mc_invalid_value(section, key))
+        if value == []:
+            value = [[]]
+        _set(doc, section, key, value)
+        return doc, "maybe"  # some of these may be accepted (e.g. -1 where >= -1 is fine)
+    if kind == "unknown":
+        section = draw(st.sampled_from(list(mc.SCHEMA)))
+        known = set(mc.SCHEMA[section]) | (set(mc.SCHEMA) if not section else set())
+        key = draw(ident.filter(lambda k: k not in known))
+        _set(doc, section, key, 1)
+        return doc, [_key_name(section, key)]
+    section = draw(st.sampled_from([s for s in mc.SCHEMA if s]))
+    doc[section] = draw(st.one_of(st.integers(), text))
+    return doc, [section]
+
+
+@pytest.mark.skipif(not HAS_MC, reason="jaxquad/montecarlo.py not there yet")
+@fuzz(N_MC)
+@given(mc_case(), st.booleans())
+def test_fuzz_montecarlo_loader_and_cli(stubs, case, through_cli):
+    import jaxquad.montecarlo as mc
+
+    doc, expect = case
+    if not through_cli:
+        try:
+            mc.from_dict(doc)
+        except JaxquadError as e:
+            assert expect is not None, f"valid config refused: {e}"
+            assert _one_line(str(e)), str(e)
+            if isinstance(expect, list):
+                assert any(x in str(e) for x in expect), (str(e), expect)
+        else:
+            assert expect in (None, "maybe"), f"invalid config accepted: {expect}"
+        return
+    with tempfile.TemporaryDirectory() as d:
+        path, out = Path(d) / "mc.toml", Path(d) / "out"
+        path.write_text(to_toml(doc))
+        rc, _, err = run_cli(["montecarlo", str(path), "--out", str(out), "--quiet"])
+        check_result(rc, err, None if expect == "maybe" and rc == 0 else
+                     ([] if expect == "maybe" else expect), out)
+
+
+# --- end to end, in subprocesses: no traceback ---------------------------------------------------
+
+def _subprocess(args, cwd, timeout=300):
+    env = dict(os.environ, JAXQUAD_CACHE=_SESSION_CACHE or str(Path(cwd) / "xla"),
+               MPLBACKEND="Agg")
+    return subprocess.run([sys.executable, "-m", "jaxquad.cli", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=cwd, env=env)
+
+
+@pytest.mark.parametrize("args, files, status", [
+    (["simulate", "circle", "--duration", "0.05", "--integrator", "euler", "--out", "o"], {}, 0),
+    (["simulate", "circle", "--seed", str(2 ** 64), "--out", "o"], {}, 2),
+    (["tune", "c.toml", "--out", "o"], {"c.toml": "\x00\xff garbage ["}, 2),
+    (["simulate", "circle", "--gains", "g.json", "--out", "o"], {"g.json": '{"k_n": NaN}'}, 2),
+])
+def test_subprocess_no_traceback(tmp_path, args, files, status):
+    for name, content in files.items():
+        (tmp_path / name).write_text(content, errors="surrogateescape")
+    r = _subprocess(args, tmp_path)
+    assert "Traceback" not in r.stderr, r.stderr
+    assert r.returncode == status, r.stderr
+    if status == 2:
+        assert r.stderr.startswith("jaxquad: error: ") and _one_line(r.stderr), r.stderr
+        assert not (tmp_path / "o").exists()
+    else:
+        m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+        assert m["duration_s"] == 0.05 and not m["failed"]
+        assert not [p for p in (tmp_path / "o").iterdir() if p.name.startswith(".")]
