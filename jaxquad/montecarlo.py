@@ -641,6 +641,34 @@ def _chunk_fn(study: Study, j: int, sharding, envelope: bool):
     return _FN_CACHE[key]
 
 
+_EXE_CACHE: dict = {}
+
+
+def _compile(study: Study, sharding, kinds, nums, idx) -> dict:
+    """{(controller index, envelope): compiled chunk program} for the programs a run needs,
+    lowered one after the other and compiled in parallel threads (XLA compiles on one core;
+    two programs of two controllers take the time of about one on two cores)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    out, jobs = {}, {}
+    for j in range(len(study.controllers)):
+        for env in kinds:
+            key = (_structure(study), j, sharding, env, idx.shape)
+            if key in _EXE_CACHE:
+                out[(j, env)] = _EXE_CACHE[key]
+            else:
+                jobs[(j, env), key] = _chunk_fn(study, j, sharding, env)[0].lower(nums, idx)
+    if jobs:
+        workers = max(1, min(len(jobs), os.cpu_count() or 1))
+        with ThreadPoolExecutor(workers) as pool:
+            futures = {k: pool.submit(low.compile) for k, low in jobs.items()}
+            for (jk, key), fut in futures.items():
+                out[jk] = _EXE_CACHE[key] = fut.result()
+        while len(_EXE_CACHE) > 16:
+            _EXE_CACHE.pop(next(iter(_EXE_CACHE)))
+    return out
+
+
 # --- execution ---------------------------------------------------------------------------------
 
 
@@ -764,11 +792,14 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
     env = top["envelope_draws"]
     env_chunks = -(-min(env, n) // c)  # the first chunks also log the error series
 
-    def fns_for(i):  # compiled on first use: a study of one chunk compiles one program
-        return [_chunk_fn(study, j, sharding, i < env_chunks)
-                for j in range(len(study.controllers))]
-
     nums = _numbers(study)
+    todo = [i for i in range(n_chunks) if i not in done]
+    programs = _compile(study, sharding, sorted({i < env_chunks for i in todo}), nums,
+                        _indices(0, c, sharding))
+
+    def fns_for(i):
+        return [programs[(j, i < env_chunks)] for j in range(len(study.controllers))]
+
     t_series = _t_series(study)
     from tqdm.auto import tqdm
 
@@ -784,7 +815,7 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
                 raise StopForTest(f"stopped after {computed} chunks")
             idx = _indices(i * c, c, sharding)
             flat: dict[str, np.ndarray] = {}
-            for j, (fn, _) in enumerate(fns_for(i)):
+            for j, fn in enumerate(fns_for(i)):
                 r = _to_host(fn(nums, idx))
                 draw_keys = ("param", "latency", "p0_offset", "att0_offset")
                 if j == 0:
