@@ -675,3 +675,33 @@ def test_subprocess_no_traceback(tmp_path, args, files, status):
         m = json.loads((tmp_path / "o" / "metrics.json").read_text())
         assert m["duration_s"] == 0.05 and not m["failed"]
         assert not [p for p in (tmp_path / "o").iterdir() if p.name.startswith(".")]
+
+
+# --- found by fuzzing jaxquad/montecarlo.py (owned by the Monte Carlo work; reported) ------------
+
+@pytest.mark.skipif(not HAS_MC, reason="jaxquad/montecarlo.py not there yet")
+@pytest.mark.xfail(strict=False, reason=(
+    "BUG in jaxquad/montecarlo.py from_dict: values that cannot run are accepted -- draws = 2**40 "
+    "(hangs / out of memory), duration = 1e-30 (zero control steps: a 'successful' study with "
+    "RMSE 0), dt = 1e-300 (a traceback from JAX, exit 1). Fix: upper bounds on draws/chunk, "
+    "duration >= control_dt, dt in a sane range (e.g. [1e-5, 0.1])"))
+@pytest.mark.parametrize("key, value", [("draws", 2 ** 40), ("duration", 1e-30), ("dt", 1e-300)])
+def test_montecarlo_loader_refuses_values_that_cannot_run(key, value):
+    import jaxquad.montecarlo as mc
+
+    with pytest.raises(JaxquadError, match=key):
+        mc.from_dict({"duration": 0.5, "draws": 4, key: value})
+
+
+@pytest.mark.skipif(not HAS_MC, reason="jaxquad/montecarlo.py not there yet")
+@pytest.mark.xfail(strict=False, reason=(
+    "BUG in jaxquad/montecarlo_cli.py: --out is checked only for 'exists and is not a folder'; "
+    "an unwritable --out (e.g. /proc/x) runs the whole study and then dies with a "
+    "FileNotFoundError traceback. Fix: jaxquad._io.check_out_dir(args.out) before run_study, "
+    "as simulate and tune do"))
+def test_montecarlo_refuses_an_unwritable_out_before_running(stubs, tmp_path):
+    cfg = tmp_path / "mc.toml"
+    cfg.write_text("duration = 0.5\ndraws = 4\n")
+    rc, _, err = run_cli(["montecarlo", str(cfg), "--out", "/proc/jaxquad-cannot-write",
+                          "--quiet"])
+    assert rc == 2 and "--out" in err, (rc, err)
