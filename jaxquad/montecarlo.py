@@ -60,6 +60,7 @@ _POS = ("> 0", lambda v: v > 0)
 _NONNEG = (">= 0", lambda v: v >= 0)
 _FRAC = ("in [0, 1)", lambda v: 0 <= v < 1)
 _ANY = ("", lambda v: True)
+_LAT = ("in [0, 1000]", lambda v: 0 <= v <= 1000)
 _NUM_OR_TABLE = "number or table"
 
 # Uncertain vehicle parameters: config key -> VehicleParams field.
@@ -73,17 +74,21 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "scenario": (str, "circle", _ANY, "a preset name (jaxquad scenarios)"),
         "wind": (str, None, _ANY, "override the preset's disturbance (none, persistent, gust, "
                  "fan, dryden, constant)"),
-        "duration": (float, 30.0, _POS, "seconds per flight"),
-        "draws": (int, 10000, _POS, "number of random draws N"),
+        "duration": (float, 30.0, ("in (0, 1e5] s", lambda v: 0 < v <= 1e5),
+                     "seconds per flight (at least one control period)"),
+        "draws": (int, 10000, ("in [1, 1e7]", lambda v: 1 <= v <= 10 ** 7),
+                  "number of random draws N"),
         "seed": (int, 0, ("in [0, 2^32)", lambda v: 0 <= v < 2 ** 32),
                  "draw i comes from fold_in(key(seed), i)"),
         "controllers": (list, ["st"], _ANY, 'names ("st", "pd", "smc", "lee") or tables '
                         '{name, gains = "gains.json", label}'),
         "integrator": (str, "euler", _ANY, "euler | rk4 (physics integrator)"),
-        "dt": (float, 1e-3, _POS, "physics step, s"),
-        "control_dt": (float, 5e-3, _POS, "control period, s"),
-        "chunk": (int, 2048, _POS, "draws per jitted call (rounded up to a multiple of the "
-                  "device count)"),
+        "dt": (float, 1e-3, ("in [1e-5, 0.1] s", lambda v: 1e-5 <= v <= 0.1),
+               "physics step, s"),
+        "control_dt": (float, 5e-3, ("in [1e-5, 1] s", lambda v: 1e-5 <= v <= 1.0),
+                       "control period, s (a whole multiple of dt)"),
+        "chunk": (int, 2048, ("in [1, 65536]", lambda v: 1 <= v <= 65536),
+                  "draws per jitted call (rounded up to a multiple of the device count)"),
         "envelope_draws": (int, 1000, _NONNEG, "draws whose error series make the error "
                            "envelope plot (the first ones)"),
     },
@@ -103,8 +108,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "velocity": (float, 0.0, _NONNEG, "velocity noise std, m/s (per axis)"),
         "attitude": (float, 0.0, _NONNEG, "attitude noise std, rad (R exp(hat(n)))"),
         "rates": (float, 0.0, _NONNEG, "body-rate noise std, rad/s"),
-        "latency": (int, 0, _NONNEG, "control latency, whole control steps"),
-        "latency_max": (int, None, _NONNEG, "if set: latency uniform in [latency, "
+        "latency": (int, 0, _LAT, "control latency, whole control steps"),
+        "latency_max": (int, None, _LAT, "if set: latency uniform in [latency, "
                         "latency_max] per draw"),
     },
     "initial": {
@@ -314,6 +319,9 @@ def from_dict(data: dict[str, Any], base_dir: str | os.PathLike | None = None) -
         ardrone2(**veh)
     except JaxquadError as e:
         raise JaxquadError(f"config section [vehicle]: {e}")
+    if top["duration"] < top["control_dt"]:
+        raise JaxquadError(f"config key duration ({top['duration']} s) must be at least one "
+                           f"control period (control_dt = {top['control_dt']} s)")
     cfg_probe = _rollout_cfg_args(top)
     ro.RolloutConfig(scn.get(top["scenario"], wind=top["wind"], duration=top["duration"]),
                      ctl.make("st"), **cfg_probe)  # dt / control_dt / integrator checks

@@ -5,9 +5,6 @@ from __future__ import annotations
 import os
 import signal
 import time
-from pathlib import Path
-
-from .errors import JaxquadError
 
 
 def add_montecarlo_parser(sub) -> None:
@@ -24,12 +21,11 @@ def add_montecarlo_parser(sub) -> None:
 
 
 def cmd_montecarlo(args) -> int:
+    from ._io import check_out_dir
     from .montecarlo import StopForTest, load, run_study
 
     study = load(args.config)  # validated before anything is written
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise JaxquadError(f"--out {out} exists and is not a folder")
+    out = check_out_dir(args.out)  # before the run: a bad --out must not waste it
     stop = os.environ.get("JAXQUAD_MC_STOP_AFTER_CHUNKS")  # test hook: simulate a crash
     t0 = time.perf_counter()
     try:

@@ -222,7 +222,7 @@ def _write(tmp_path, text):
 @pytest.mark.parametrize("text,needle", [
     ("draws = 10\nbogus = 1\n", "unknown config key bogus"),
     ('draws = "ten"\n', "draws must be an integer"),
-    ("draws = -5\n", "draws must be > 0"),
+    ("draws = -5\n", "draws must be in [1, 1e7] (got -5)"),
     ('scenario = "moon"\n', "unknown scenario"),
     ('controllers = [{name = "st", gains = "no/such/gains.json"}]\n', "gains file not found"),
     ('controllers = ["st", "xx"]\n', "unknown controller"),
@@ -232,6 +232,10 @@ def _write(tmp_path, text):
     ("[sensing]\nlatency = 1.5\n", "sensing.latency must be an integer"),
     ("[initial]\nspin = 1.0\n", "unknown config key initial.spin"),
     ("draws = [\n", "cannot parse"),
+    ("draws = 1099511627776\n", "draws must be in [1, 1e7]"),
+    ("duration = 1e-30\n", "at least one control period"),
+    ("dt = 1e-300\n", "dt must be in"),
+    ("[sensing]\nlatency_max = 1000000\n", "sensing.latency_max must be in [0, 1000]"),
 ])
 def test_bad_config_one_line_exit_2_nothing_written(tmp_path, capsys, text, needle):
     cfg = _write(tmp_path, text)
@@ -244,6 +248,9 @@ def test_bad_config_one_line_exit_2_nothing_written(tmp_path, capsys, text, need
 
 def test_missing_config_and_gains_file_relative_to_config(tmp_path, capsys):
     out = tmp_path / "out"
+    cfg = _write(tmp_path, "draws = 2\nduration = 0.5\n")
+    assert main(["montecarlo", str(cfg), "--out", "/proc/jaxquad-cannot-write"]) == 2
+    assert "--out" in capsys.readouterr().err
     assert main(["montecarlo", str(tmp_path / "nope.toml"), "--out", str(out)]) == 2
     assert "config file not found" in capsys.readouterr().err
     (tmp_path / "g.json").write_text(json.dumps({"tuned": {"k_n": 3.0}}))
