@@ -136,16 +136,18 @@ class PDGains:
     """PD gains: position u_n = a_d - kp_n e_p - kd_n e_v; attitude on ZYX Euler angles.
 
     Attributes: kp_n (1/s^2), kd_n (1/s), kp_a (1/s^2), kd_a (1/s); scalars or per-axis.
-    The defaults are hand-set (stable, well damped).  `jaxquad.ziegler_nichols.tune()` runs the
-    ZN procedure; on this vehicle with ideal motors its gains sit at the stability limit of the
-    sampled 200 Hz loop (Ku = 2 / control_dt) and the resulting PD fails in closed loop, so they
-    are not the defaults (see that module).
+    kp_a, kd_a are the Ziegler-Nichols gains of `jaxquad.ziegler_nichols.tune()` (cascade ZN,
+    P rule 0.5 Ku per loop, with the 200 Hz hold and one-period transport delay): rate loop
+    Ku = 200, Tu = 0.030 s -> K_rate = 100 = kd_a; angle loop Ku = 94.6, Tu = 0.050 s ->
+    K_att = 47.3, kp_a = K_rate K_att = 4730.6 (a test checks tune() reproduces them).  kp_n,
+    kd_n are hand-set: the ZN navigation loops (kp_n = 134.9, kd_n = 21.5) fail in closed loop
+    (see that module).
     """
 
-    kp_n: Any = 2.0
-    kd_n: Any = 2.5
-    kp_a: Any = 120.0
-    kd_a: Any = 20.0
+    kp_n: Any = 2.0     # hand-set
+    kd_n: Any = 2.5     # hand-set
+    kp_a: Any = 4730.6  # ZN: K_rate * K_att = 100.0 * 47.31
+    kd_a: Any = 100.0   # ZN: K_rate = 0.5 * Ku_rate (Ku_rate = 200.0)
 
     def __post_init__(self) -> None:
         _check_gains(self, ("kp_n", "kd_n", "kp_a", "kd_a"))

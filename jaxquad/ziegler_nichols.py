@@ -1,20 +1,57 @@
 """Ziegler-Nichols tuning of the PD baseline, by closed-loop simulation (paper §3.4).
 
-The ultimate-gain experiment needs a loop that a P controller can bring to sustained
-oscillation.  A P controller on an angle or a position of a quadrotor cannot: those plants are
-double integrators (plus lag), unstable for every gain, so no ultimate gain exists.  The rate
-loops (body rate, translational velocity) are integrators plus lag and do have one.  We therefore
-run the ZN experiment on each rate loop and use the ZN *PI* rule there, K = 0.45 Ku, Ti = Tu/1.2,
-which is exactly a PD on the angle / position (the integral of the rate error is the angle /
-position error): kd = 0.45 Ku, kp = kd * 1.2 / Tu.  The attitude loop is tuned first (roll
-axis, the same gains on all three), then the velocity loop with that attitude PD closed.
+Why a cascade.  The ultimate-gain experiment needs a loop that a P controller brings to a
+sustained oscillation.  A P controller on an angle or a position of a quadrotor cannot: those
+plants are double integrators (plus lag), unstable for every P gain, so no ultimate gain exists.
+The procedure used in practice for multirotors is the classic one applied loop by loop, inner
+loop first, each loop an integrator (plus the lags of the loops inside it) under P control:
 
-`tune()` returns the gains and the numbers it found (Ku, Tu per loop).  Measured for the
-AR.Drone 2.0 preset at 1 kHz / 200 Hz with ideal motors: Ku_rate = 400 1/s (= 2 / control_dt,
-the sampled loop's own limit), Tu_rate = 0.01 s, Ku_vel = 124 1/s, Tu_vel = 1.38 s, giving
-kp_a = 21600, kd_a = 180, kp_n = 48.7, kd_n = 56 -- a PD that fails in closed loop.  With a
-20 ms motor lag the numbers change (Ku_rate 417, Tu_rate 0.045 s) but the PD still fails.  So
-`controllers.PDGains` keeps hand-set defaults; this is an open problem, not a solved one.
+1. body-rate loop, u_a = K (Omega_ref - Omega) (rad/s^2 per rad/s): raise K until a sustained
+   oscillation -> Ku_rate, Tu_rate; set K_rate by the ZN rule;
+2. with that rate loop closed, the angle loop, Omega_ref = K (eta_ref - eta) (the same ZYX Euler
+   errors as `controllers.pd`) -> Ku_att, Tu_att; K_att by the rule.  The cascade
+   P(angle) -> P(rate) is exactly the PD on the angle of `controllers.pd`:
+   u_a = K_rate K_att e_eta - K_rate Omega, i.e. kp_a = K_rate K_att, kd_a = K_rate;
+3. with the attitude PD closed, the velocity loop u_n = K (v_ref - v) (through the guidance
+   frame, tilt and thrust saturation, exactly the `controllers.pd` position path with kp_n = 0)
+   -> Ku_vel, Tu_vel; K_vel by the rule;
+4. with that velocity loop closed, the position loop v_ref = K (p_ref - p) -> Ku_pos, Tu_pos;
+   K_pos by the rule; kp_n = K_vel K_pos, kd_n = K_vel.
+
+The rule is the classic ZN *P* rule, K = 0.5 Ku, for every loop: each loop of the cascade is a
+P loop, and the product of the P gains is the PD that the paper compares against; the ZN PD rule
+(Kp = 0.8 Ku, Td = Tu/8) per loop would put a derivative on the rate loop (an angular
+acceleration feedback) and on the velocity loop, which the PD baseline does not have.  The roll
+axis is tuned and its gains used on all three attitude axes (u_a is an angular acceleration, so
+the inertia is normalised out); the north axis is tuned for the position loops.
+
+Loop delays.  The experiment runs on the simulated vehicle with the delays a real ZN experiment
+on a 200 Hz digital loop sees: the zero-order hold, and the one-period transport delay (sample,
+compute, actuate: the rotor command computed at step k acts from step k+1).  The AR.Drone 2.0
+preset has ideal motors (motor_tau = 0), so there is no motor lag.  Without the transport delay
+the rate loop's ultimate gain is the hold's own limit 2 / control_dt = 400 (Tu = 2 control_dt),
+the angle loop's 400 again (Tu = 0.02 s), and the P-rule PD (kp_a ~ 40000, kd_a = 200) is
+dead-beat on paper and fails in flight within 15 s (rotor saturation); the flight loop of
+`jaxquad.simulate` has no transport delay, so tuning with it leaves the gain margin that the
+idealised loop needs.
+
+Numbers (AR.Drone 2.0 preset, 1 kHz rk4 / 200 Hz, P rule, `tune()`):
+  rate     Ku = 200.0 rad/s^2 per rad/s, Tu = 0.030 s  -> K_rate = 100.0
+  angle    Ku = 94.6 rad/s per rad,      Tu = 0.050 s  -> K_att  = 47.3
+           => kp_a = 4730.6 1/s^2, kd_a = 100.0 1/s   (the `PDGains` defaults; they fly)
+  velocity Ku = 42.9 m/s^2 per m/s,      Tu = 0.077 s  -> K_vel  = 21.5
+  position Ku ~ 12.6 m/s per m (the growth is not monotone in K here: the bisection's result is
+           not a clean ultimate gain, and no period is detected)
+           => kp_n = 134.9 1/s^2, kd_n = 21.5 1/s.
+The navigation half fails in closed loop (sim-nominal/gust/wind fail within 0.6 s; kd_n = 21.5
+with kp_n = 10 or 21.5 fails too: the velocity loop was tuned at a 5 mm/s step, and at the
+scenarios' initial offsets u_n saturates and the loop is far from its linear ZN behaviour).  So
+`PDGains` takes kp_a, kd_a from this procedure and keeps hand-set kp_n = 2, kd_n = 2.5: an open
+problem for the navigation loops, not a solved one.
+
+Ultimate gains are found by bisection in log K on `oscillation_growth` of a small step
+response (small enough that rotors and tilt do not saturate).  `tune()` returns every Ku, Tu
+and the gains (`ZNResult`); `tune_attitude()` runs the first two loops only.
 """
 
 from __future__ import annotations
@@ -26,69 +63,111 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dynamics, so3
-from .guidance import guidance_frame, limits, saturate_un
 from .params import VehicleParams, ardrone2
+from .trajectories import Reference
 
-__all__ = ["ZNResult", "tune", "oscillation_growth"]
+__all__ = ["ZNResult", "tune", "tune_attitude", "oscillation_growth", "ZN_P_RULE", "loop_sims"]
+
+ZN_P_RULE = 0.5  # classic Ziegler-Nichols P rule: K = 0.5 Ku
+
+
+STEPS = (0.002, 0.002, 0.005, 0.005)
 
 
 class ZNResult(NamedTuple):
-    """Ultimate gains and periods found, and the PD gains they give."""
+    """Ultimate gains and periods found per loop, and the PD gains they give."""
 
-    Ku_rate: float    # 1/s (body-rate loop, angular acceleration per rad/s of rate error)
+    Ku_rate: float    # rad/s^2 per rad/s (body-rate loop)
     Tu_rate: float    # s
-    Ku_vel: float     # 1/s (velocity loop, m/s^2 per m/s)
+    Ku_att: float     # rad/s per rad (angle loop, rate loop closed)
+    Tu_att: float     # s
+    Ku_vel: float     # m/s^2 per m/s (velocity loop, attitude loop closed)
     Tu_vel: float     # s
+    Ku_pos: float     # m/s per m (position loop, velocity loop closed)
+    Tu_pos: float     # s
     kp_a: float
     kd_a: float
     kp_n: float
     kd_n: float
 
 
-def _rate_loop(params, K, dt, control_dt, n_control):
-    """Roll-rate P loop from a 0.2 rad/s step: returns the roll-rate error series."""
-    nsub = int(round(control_dt / dt))
-    x0 = dynamics.hover_state(params)
-    ref = 0.002  # small: rotor clipping must not bound a growing oscillation
+def _apply(params, carry, thrust, u_a, dt, nsub):
+    """Torque law of the baselines, mixer, rotor saturation, then `nsub` physics steps with the
+    rotor command of the *previous* control step held (ZOH plus the one-period transport delay
+    of a digital loop: sample, compute, actuate).  carry = (state, previous rotor command)."""
+    x, f_prev = carry
+    tau = so3.cross(x.Omega, so3.matvec(params.inertia, x.Omega)) + so3.matvec(
+        params.inertia, u_a)
+    f, _ = dynamics.saturate(params, dynamics.allocate(params, thrust, tau))
+    return _physics(params, x, f_prev, dt, nsub), f
 
-    def body(x, _):
+
+def _physics(params, x, f, dt, nsub):
+    for i in range(nsub):
+        x = dynamics.step(params, x, f, None, dt, "rk4", renormalize=(i == nsub - 1))
+    return x
+
+
+def _x0(params):
+    x = dynamics.hover_state(params)
+    return x, x.rotor
+
+
+def _rate_loop(params, K, dt, control_dt, n_control, ref=0.002):
+    """Roll-rate P loop from a rate step `ref` (rad/s): returns the roll-rate error series."""
+    nsub = int(round(control_dt / dt))
+
+    def body(c, _):
+        x = c[0]
         e = ref - x.Omega[0]
         u_a = jnp.stack([K * e, -K * x.Omega[1], -K * x.Omega[2]])
-        tau = so3.cross(x.Omega, so3.matvec(params.inertia, x.Omega)) + so3.matvec(
-            params.inertia, u_a)
-        f, _ = dynamics.saturate(params, dynamics.allocate(params, params.weight, tau))
-        for i in range(nsub):
-            x = dynamics.step(params, x, f, None, dt, "rk4", renormalize=(i == nsub - 1))
-        return x, e
+        return _apply(params, c, params.weight, u_a, dt, nsub), e
 
-    return jax.lax.scan(body, x0, None, length=n_control)[1]
+    return jax.lax.scan(body, _x0(params), None, length=n_control)[1]
 
 
-def _vel_loop(params, K, kp_a, kd_a, dt, control_dt, n_control):
-    """North-velocity P loop (attitude PD closed) from a 0.3 m/s step: velocity error series."""
+def _att_loop(params, K_rate, K, dt, control_dt, n_control, ref=0.002):
+    """Roll-angle P loop (Omega_ref = K e_eta) around the closed rate loop, from a roll step
+    `ref` (rad): roll error series."""
+    nsub = int(round(control_dt / dt))
+
+    def body(c, _):
+        x = c[0]
+        eta = so3.euler_zyx(x.R)  # (yaw, pitch, roll)
+        e = jnp.stack([ref - eta[2], -eta[1], -eta[0]])
+        u_a = K_rate * (K * e - x.Omega)
+        return _apply(params, c, params.weight, u_a, dt, nsub), e[0]
+
+    return jax.lax.scan(body, _x0(params), None, length=n_control)[1]
+
+
+class _Gains(NamedTuple):  # PD gains without PDGains' kp_n > 0 check (the velocity experiment)
+    kp_n: float
+    kd_n: float
+    kp_a: float
+    kd_a: float
+
+
+def _nav_loop(params, gains, ref_p, ref_v, dt, control_dt, n_control, pos):
+    """`controllers.pd` itself in closed loop on a small north step of position (pos) or
+    velocity: the north position or velocity error series."""
+    from .controllers import pd
+
+    con = pd()
     nsub = int(round(control_dt / dt))
     x0 = dynamics.hover_state(params)
-    g = params.gravity
-    lim = limits(params)
-    ref = jnp.array([0.005, 0.0, 0.0])  # small: no saturation
-    e1 = jnp.array([1.0, 0.0, 0.0])
+    z = jnp.zeros(3)
+    ref = Reference(x0.p + jnp.asarray(ref_p), jnp.asarray(ref_v), z, z, jnp.zeros(()))
+    c0 = con.init(gains, params, x0, ref)
 
-    def body(x, _):
-        ev = ref - x.v
-        u_n, _ = saturate_un(K * ev, g, lim)
-        R_d = guidance_frame(u_n, g, e1)
-        e_R = -so3.skew_vee(so3.matTmul(x.R, R_d))
-        u_a = -kp_a * e_R - kd_a * x.Omega
-        tau = so3.cross(x.Omega, so3.matvec(params.inertia, x.Omega)) + so3.matvec(
-            params.inertia, u_a)
-        Re3 = x.R[:, 2]
-        T = params.mass * jnp.maximum(so3.dot(g * jnp.array([0.0, 0.0, 1.0]) - u_n, Re3), 0.0)
-        f, _ = dynamics.saturate(params, dynamics.allocate(params, T, tau))
-        for i in range(nsub):
-            x = dynamics.step(params, x, f, None, dt, "rk4", renormalize=(i == nsub - 1))
-        return x, ev[0]
+    def body(carry, _):
+        x, f_prev, cs = carry
+        cs, out = con.update(gains, params, cs, x, ref, control_dt)
+        err = (ref.p[0] - x.p[0]) if pos else (ref.v[0] - x.v[0])
+        f, _ = dynamics.saturate(params, dynamics.allocate(params, out.thrust, out.torque))
+        return (_physics(params, x, f_prev, dt, nsub), f, cs), err
 
-    return jax.lax.scan(body, x0, None, length=n_control)[1]
+    return jax.lax.scan(body, (x0, x0.rotor, c0), None, length=n_control)[1]
 
 
 def oscillation_growth(err: np.ndarray) -> float:
@@ -121,18 +200,47 @@ def _ultimate(sim, k_lo: float, k_hi: float, dt: float, iters: int = 40) -> tupl
     return Ku, _period(np.asarray(sim(Ku)), dt)
 
 
-def tune(params: VehicleParams | None = None, dt: float = 1e-3, control_dt: float = 5e-3,
-         duration: float = 2.0) -> ZNResult:
-    """Run the Ziegler-Nichols procedure on the simulated vehicle (see the module docstring)."""
+def loop_sims(params: VehicleParams | None = None, dt: float = 1e-3, control_dt: float = 5e-3,
+              K_rate=None, K_att=None, K_vel=None, amp=STEPS):
+    """The four ZN experiments as functions K -> error series (jitted), inner loops closed with
+    the given gains (for tests and for `tune`)."""
     params = ardrone2() if params is None else params
-    n = int(round(duration / control_dt))
-    rate = jax.jit(lambda K: _rate_loop(params, K, dt, control_dt, n))
-    Ku_r, Tu_r = _ultimate(rate, 1.0, 4.0 / control_dt, control_dt)
-    kd_a = 0.45 * Ku_r
-    kp_a = kd_a * 1.2 / Tu_r
-    n_v = int(round(4 * duration / control_dt))
-    vel = jax.jit(lambda K: _vel_loop(params, K, kp_a, kd_a, dt, control_dt, n_v))
-    Ku_v, Tu_v = _ultimate(vel, 0.1, 200.0, control_dt)
-    kd_n = 0.45 * Ku_v
-    kp_n = kd_n * 1.2 / Tu_v
-    return ZNResult(Ku_r, Tu_r, Ku_v, Tu_v, kp_a, kd_a, kp_n, kd_n)
+    n = int(round(2.0 / control_dt))
+    sims = {"rate": jax.jit(lambda K: _rate_loop(params, K, dt, control_dt, n, amp[0]))}
+    if K_rate is not None:
+        sims["att"] = jax.jit(lambda K: _att_loop(params, K_rate, K, dt, control_dt, n, amp[1]))
+    if K_att is not None:
+        kp_a, kd_a = K_rate * K_att, K_rate
+        sims["vel"] = jax.jit(lambda K: _nav_loop(
+            params, _Gains(0.0, K, kp_a, kd_a), (0.0, 0.0, 0.0), (amp[2], 0.0, 0.0), dt,
+            control_dt, 4 * n, False))
+    if K_vel is not None:
+        sims["pos"] = jax.jit(lambda K: _nav_loop(
+            params, _Gains(K_vel * K, K_vel, kp_a, kd_a), (amp[3], 0.0, 0.0), (0.0, 0.0, 0.0),
+            dt, control_dt, 8 * n, True))
+    return sims
+
+
+def tune_attitude(params: VehicleParams | None = None, dt: float = 1e-3,
+                  control_dt: float = 5e-3, rule: float = ZN_P_RULE, iters: int = 30):
+    """Loops 1-2 of the cascade: (Ku_rate, Tu_rate, Ku_att, Tu_att, K_rate, K_att)."""
+    s = loop_sims(params, dt, control_dt)
+    Ku_r, Tu_r = _ultimate(s["rate"], 1.0, 4.0 / control_dt, control_dt, iters)
+    K_r = rule * Ku_r
+    s = loop_sims(params, dt, control_dt, K_rate=K_r)
+    Ku_t, Tu_t = _ultimate(s["att"], 0.1, 4.0 / control_dt, control_dt, iters)
+    return Ku_r, Tu_r, Ku_t, Tu_t, K_r, rule * Ku_t
+
+
+def tune(params: VehicleParams | None = None, dt: float = 1e-3, control_dt: float = 5e-3,
+         rule: float = ZN_P_RULE, iters: int = 30) -> ZNResult:
+    """Run the cascade Ziegler-Nichols procedure on the simulated vehicle (module docstring)."""
+    Ku_r, Tu_r, Ku_t, Tu_t, K_r, K_t = tune_attitude(params, dt, control_dt, rule, iters)
+    s = loop_sims(params, dt, control_dt, K_rate=K_r, K_att=K_t)
+    Ku_v, Tu_v = _ultimate(s["vel"], 0.01, 4.0 / control_dt, control_dt, iters)
+    K_v = rule * Ku_v
+    s = loop_sims(params, dt, control_dt, K_rate=K_r, K_att=K_t, K_vel=K_v)
+    Ku_p, Tu_p = _ultimate(s["pos"], 0.01, 4.0 / control_dt, control_dt, iters)
+    K_p = rule * Ku_p
+    return ZNResult(Ku_r, Tu_r, Ku_t, Tu_t, Ku_v, Tu_v, Ku_p, Tu_p,
+                    kp_a=K_r * K_t, kd_a=K_r, kp_n=K_v * K_p, kd_n=K_v)

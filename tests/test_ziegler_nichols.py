@@ -1,6 +1,9 @@
 import numpy as np
+import pytest
 
 from jaxquad import ziegler_nichols as Z
+from jaxquad.controllers import PDGains
+from jaxquad.rollout import simulate
 
 
 def test_growth_and_period_detection_on_known_signals():
@@ -24,3 +27,30 @@ def test_bisection_finds_the_stability_limit_of_a_sampled_integrator_loop():
     Ku, Tu = Z._ultimate(sim, 1.0, 4.0 / dt, dt)
     assert abs(Ku - 2.0 / dt) / (2.0 / dt) < 1e-3
     assert abs(Tu - 2 * dt) < 1e-6
+
+
+@pytest.fixture(scope="module")
+def attitude():
+    return Z.tune_attitude(iters=20)
+
+
+def test_cascade_zn_attitude_loops_and_pd_defaults(attitude):
+    Ku_r, Tu_r, Ku_t, Tu_t, K_r, K_t = attitude
+    assert all(np.isfinite([Ku_r, Tu_r, Ku_t, Tu_t]))
+    # rate loop with the hold and a one-period delay: z^2 - z + K dt = 0, Ku = 1/dt, Tu = 6 dt
+    assert abs(Ku_r - 200.0) / 200.0 < 0.01 and abs(Tu_r - 0.03) < 0.002
+    # the defaults are tune()'s numbers
+    d = PDGains()
+    assert abs(d.kd_a - K_r) / K_r < 0.03
+    assert abs(d.kp_a - K_r * K_t) / (K_r * K_t) < 0.03
+    # at 0.9 Ku the loop decays, at 1.1 Ku it grows
+    s = Z.loop_sims(K_rate=K_r)
+    for sim, Ku in ((s["rate"], Ku_r), (s["att"], Ku_t)):
+        assert Z.oscillation_growth(np.asarray(sim(0.9 * Ku))) < 1.0
+        assert Z.oscillation_growth(np.asarray(sim(1.1 * Ku))) > 1.0
+
+
+def test_zn_pd_flies_sim_wind():
+    m = simulate("sim-wind", "pd", duration=5.0, integrator="euler", log=False).metrics
+    assert not bool(m.failed)
+    assert float(m.rmse_m) < 0.2
