@@ -677,14 +677,11 @@ def test_subprocess_no_traceback(tmp_path, args, files, status):
         assert not [p for p in (tmp_path / "o").iterdir() if p.name.startswith(".")]
 
 
-# --- found by fuzzing jaxquad/montecarlo.py (owned by the Monte Carlo work; reported) ------------
+# --- found by fuzzing jaxquad/montecarlo.py (fixed there in 8996ddd; regression tests) ----------
+# draws = 2**40 hung / ran out of memory, duration = 1e-30 gave a zero-step "successful" study,
+# dt = 1e-300 died in a JAX traceback, and an unwritable --out failed only after the study.
 
 @pytest.mark.skipif(not HAS_MC, reason="jaxquad/montecarlo.py not there yet")
-@pytest.mark.xfail(strict=False, reason=(
-    "BUG in jaxquad/montecarlo.py from_dict: values that cannot run are accepted -- draws = 2**40 "
-    "(hangs / out of memory), duration = 1e-30 (zero control steps: a 'successful' study with "
-    "RMSE 0), dt = 1e-300 (a traceback from JAX, exit 1). Fix: upper bounds on draws/chunk, "
-    "duration >= control_dt, dt in a sane range (e.g. [1e-5, 0.1])"))
 @pytest.mark.parametrize("key, value", [("draws", 2 ** 40), ("duration", 1e-30), ("dt", 1e-300)])
 def test_montecarlo_loader_refuses_values_that_cannot_run(key, value):
     import jaxquad.montecarlo as mc
@@ -694,11 +691,6 @@ def test_montecarlo_loader_refuses_values_that_cannot_run(key, value):
 
 
 @pytest.mark.skipif(not HAS_MC, reason="jaxquad/montecarlo.py not there yet")
-@pytest.mark.xfail(strict=False, reason=(
-    "BUG in jaxquad/montecarlo_cli.py: --out is checked only for 'exists and is not a folder'; "
-    "an unwritable --out (e.g. /proc/x) runs the whole study and then dies with a "
-    "FileNotFoundError traceback. Fix: jaxquad._io.check_out_dir(args.out) before run_study, "
-    "as simulate and tune do"))
 def test_montecarlo_refuses_an_unwritable_out_before_running(stubs, tmp_path):
     cfg = tmp_path / "mc.toml"
     cfg.write_text("duration = 0.5\ndraws = 4\n")
