@@ -45,7 +45,10 @@ Numbers (AR.Drone 2.0 preset, 1 kHz rk4 / 200 Hz, P rule, `tune()`):
            => kp_n = 134.9 1/s^2, kd_n = 21.5 1/s.
 The navigation half fails in closed loop (sim-nominal/gust/wind fail within 0.6 s; kd_n = 21.5
 with kp_n = 10 or 21.5 fails too: the velocity loop was tuned at a 5 mm/s step, and at the
-scenarios' initial offsets u_n saturates and the loop is far from its linear ZN behaviour).  So
+scenarios' initial offsets (0.3, -0.3, 0.2) m, kp_n = 134.9 saturates u_n, R_d jumps by the
+tilt limit, and the attitude PD with saturated rotors overshoots and flips; with kd_n = 21.5,
+kp_n = 2 the finite-difference Omega_d of `pd(rates="fd")` chatters (280 N/s, RMSE 3 m), while
+`pd(rates="jvp")` flies it, RMSE 25 cm: large-signal effects the small-step ZN cannot see).  So
 `PDGains` takes kp_a, kd_a from this procedure and keeps hand-set kp_n = 2, kd_n = 2.5: an open
 problem for the navigation loops, not a solved one.
 
