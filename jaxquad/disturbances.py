@@ -303,7 +303,12 @@ class PersistentWind(Disturbance):
         """(3,) wind velocity, m/s NED, at time t s (independent of p)."""
         omega = jnp.asarray(_PERSISTENT_OMEGA)
         offset = jnp.asarray(_PERSISTENT_OFFSET)
-        v = _sines(omega, offset + draw.phase, jnp.asarray(t))  # (3,)
+        # sin(w t + o + phi) = sin(w t + o) cos(phi) + cos(w t + o) sin(phi): the sines of
+        # time are shared by a whole batch (t is) and cos/sin(phi) are constant over a flight
+        # (XLA hoists them out of the time loop), so no sine is evaluated per vehicle and step.
+        arg = omega * jnp.asarray(t) + offset  # (4,)
+        v = jnp.sum(jnp.sin(arg) * jnp.cos(draw.phase) + jnp.cos(arg) * jnp.sin(draw.phase),
+                    axis=-1)  # (3,)
         return (self.scale * jnp.asarray(self.axes) * v).astype(_dtype(t, p, v))
 
 

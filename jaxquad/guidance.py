@@ -125,6 +125,12 @@ def guidance_frame(u_n: Array, g: Array, h: Array) -> Array:
     # for which |n_g x e1| >= n_g . e3 > 0, and last to e2.
     z, o = jnp.zeros_like(g), jnp.ones_like(g)
     b_alt, _ = so3.normalize(so3.cross(n_g, jnp.stack([o, z, z])), fallback=jnp.stack([z, o, z]))
-    b_g, _ = so3.normalize(so3.cross(n_g, h), fallback=b_alt)
+    # "Parallel" is relative: below ~1e-3 rad between h and n_g the cross product is mostly
+    # rounding (in float32 its normalized value was off SO(3) by up to 1 for 47 % of 20,000 random
+    # near-parallel headings), so the fallback takes over there.
+    b_raw = so3.cross(n_g, h)
+    ok = so3.dot(b_raw, b_raw) > 1e-6 * so3.dot(h, h)
+    b_n, _ = so3.normalize(jnp.where(ok, b_raw, b_alt), fallback=b_alt)
+    b_g = jnp.where(ok, b_n, b_alt)
     f_g = so3.cross(b_g, n_g)  # unit: b_g is orthogonal to n_g
     return so3.from_columns(f_g, b_g, n_g)

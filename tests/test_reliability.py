@@ -220,13 +220,6 @@ def test_guidance_frame_at_zero_specific_thrust(dirn, eps, yaw):
     _check_frame(_frame(u, h))
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "BUG in jaxquad/guidance.py guidance_frame (issue 8): a heading parallel to n_g is tested "
-    "against an absolute tolerance (|n_g x h| > 1e-9, so3.normalize); in float32 the cross "
-    "product of parallel vectors is rounding noise of size ~1e-8 |h| in an arbitrary direction, "
-    "which normalize() accepts: b_g is then not orthogonal to n_g and R_d is not a rotation "
-    "(|R^T R - I| up to 1.0 in 47% of 20000 random parallel headings). Fix: a relative test, "
-    "ok = |n_g x h|^2 > 1e-6 |h|^2, else the e1 fallback (max error then 4.8e-7)."))
 @settings(HYP, max_examples=200 if FULL else 60)
 @given(vec3, st.floats(-30.0, 1e-3), st.sampled_from([0.0, 1e-7, 1e-4, 1e-2, 1.0, 30.0]),
        st.floats(1e-6, 1e3), st.booleans(), st.sampled_from([0.0, 1e-7, 1e-5]), vec3)
