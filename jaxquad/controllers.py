@@ -136,16 +136,17 @@ class PDGains:
     """PD gains: position u_n = a_d - kp_n e_p - kd_n e_v; attitude on ZYX Euler angles.
 
     Attributes: kp_n (1/s^2), kd_n (1/s), kp_a (1/s^2), kd_a (1/s); scalars or per-axis.
-    kp_a, kd_a are the Ziegler-Nichols gains of `jaxquad.ziegler_nichols.tune()` (cascade ZN,
-    P rule 0.5 Ku per loop, with the 200 Hz hold and one-period transport delay): rate loop
-    Ku = 200, Tu = 0.030 s -> K_rate = 100 = kd_a; angle loop Ku = 94.6, Tu = 0.050 s ->
-    K_att = 47.3, kp_a = K_rate K_att = 4730.6 (a test checks tune() reproduces them).  kp_n,
-    kd_n are hand-set: the ZN navigation loops (kp_n = 134.9, kd_n = 21.5) fail in closed loop
-    (see that module).
+    All four are the Ziegler-Nichols gains of `jaxquad.ziegler_nichols.tune()` (cascade ZN;
+    a test checks tune() reproduces them).  Attitude (P rule 0.5 Ku per loop, with the 200 Hz
+    hold and one-period transport delay): rate loop Ku = 200, Tu = 0.030 s -> K_rate = 100 =
+    kd_a; angle loop Ku = 94.6, Tu = 0.050 s -> K_att = 47.3, kp_a = K_rate K_att = 4730.6.
+    Navigation (on the flight loop itself, the start of sim-nominal: 0.31 m/s and 0.47 m steps,
+    saturations active): velocity Ku = 21.78, ZN "no overshoot" gain 0.2 Ku -> K_vel = 4.356 =
+    kd_n; position Ku = 0.964, P rule 0.5 Ku -> K_pos = 0.482, kp_n = K_vel K_pos = 2.100.
     """
 
-    kp_n: Any = 2.0     # hand-set
-    kd_n: Any = 2.5     # hand-set
+    kp_n: Any = 2.100   # ZN: K_vel * K_pos = 4.356 * 0.4821 (K_pos = 0.5 * Ku_pos, 0.964)
+    kd_n: Any = 4.356   # ZN: K_vel = 0.2 * Ku_vel (Ku_vel = 21.78)
     kp_a: Any = 4730.6  # ZN: K_rate * K_att = 100.0 * 47.31
     kd_a: Any = 100.0   # ZN: K_rate = 0.5 * Ku_rate (Ku_rate = 200.0)
 

@@ -12,49 +12,76 @@ loop first, each loop an integrator (plus the lags of the loops inside it) under
    errors as `controllers.pd`) -> Ku_att, Tu_att; K_att by the rule.  The cascade
    P(angle) -> P(rate) is exactly the PD on the angle of `controllers.pd`:
    u_a = K_rate K_att e_eta - K_rate Omega, i.e. kp_a = K_rate K_att, kd_a = K_rate;
-3. with the attitude PD closed, the velocity loop u_n = K (v_ref - v) (through the guidance
-   frame, tilt and thrust saturation, exactly the `controllers.pd` position path with kp_n = 0)
-   -> Ku_vel, Tu_vel; K_vel by the rule;
-4. with that velocity loop closed, the position loop v_ref = K (p_ref - p) -> Ku_pos, Tu_pos;
-   K_pos by the rule; kp_n = K_vel K_pos, kd_n = K_vel.
+3. with the attitude PD closed, the velocity loop u_n = K (v_ref - v) (`controllers.pd` with
+   kp_n = 0, kd_n = K) -> Ku_vel; K_vel by the rule;
+4. with that velocity loop closed, the position loop v_ref = K (p_ref - p), i.e. kp_n =
+   K_vel K, kd_n = K_vel -> Ku_pos; K_pos by the rule; kp_n = K_vel K_pos, kd_n = K_vel.
 
-The rule is the classic ZN *P* rule, K = 0.5 Ku, for every loop: each loop of the cascade is a
-P loop, and the product of the P gains is the PD that the paper compares against; the ZN PD rule
+Rules.  Attitude loops: the classic ZN *P* rule, K = 0.5 Ku: each loop of the cascade is a P
+loop, and the product of the P gains is the PD that the paper compares against; the ZN PD rule
 (Kp = 0.8 Ku, Td = Tu/8) per loop would put a derivative on the rate loop (an angular
 acceleration feedback) and on the velocity loop, which the PD baseline does not have.  The roll
 axis is tuned and its gains used on all three attitude axes (u_a is an angular acceleration, so
-the inertia is normalised out); the north axis is tuned for the position loops.
+the inertia is normalised out).  Navigation: the position loop, the outermost, takes the same
+P rule 0.5 Ku; the velocity loop takes the proportional gain of the ZN "no overshoot" variant,
+K = 0.2 Ku (the P part of its PID row 0.2 Ku, Tu/2, Tu/3), a gain margin of 5 instead of 2.
+Why: the attitude loops are linear at flight amplitudes, and a margin of 2 on the rate loop
+survives closing the angle loop around it; the velocity loop is strongly nonlinear at the
+scenarios' amplitudes (tilt limit, thrust and rotor saturation), and a margin of 2 there does
+not survive closing the position loop.  Measured: with K_vel = 0.5 Ku_vel = 10.9 the
+position-loop search finds Ku_pos = 0.43, and its P-rule gains (kp_n = 2.37, kd_n = 10.9) fly
+sim-nominal and sim-gust (RMSE 12 cm) but lose sim-wind (RMSE 3.6 m, chattering 271 N/s); a
+hand sweep on the three cases (kp_n = 0.4-0.8 kd_n) puts the flight limit of kd_n at 5-7.  With
+0.2 Ku on both navigation loops (kp_n = 0.840, kd_n = 4.356) every case flies but slowly (RMSE
+9-10 cm, circle 2.6 cm): the outermost loop has no loop closed around it, so its margin need
+not be kept for one, and 0.5 Ku is the rule there.  Both rules need Ku only (no Tu), which
+matters here (below).  The choice of rule per loop was made with the three comparison cases in
+view; it is the one departure from a uniform rule.
 
-Loop delays.  The experiment runs on the simulated vehicle with the delays a real ZN experiment
-on a 200 Hz digital loop sees: the zero-order hold, and the one-period transport delay (sample,
-compute, actuate: the rotor command computed at step k acts from step k+1).  The AR.Drone 2.0
+Loop delays.  The attitude experiments run on the simulated vehicle with the delays a real ZN
+experiment on a 200 Hz digital loop sees: the zero-order hold, and the one-period transport
+delay (sample, compute, actuate: the rotor command computed at step k acts from step k+1).  The AR.Drone 2.0
 preset has ideal motors (motor_tau = 0), so there is no motor lag.  Without the transport delay
 the rate loop's ultimate gain is the hold's own limit 2 / control_dt = 400 (Tu = 2 control_dt),
 the angle loop's 400 again (Tu = 0.02 s), and the P-rule PD (kp_a ~ 40000, kd_a = 200) is
 dead-beat on paper and fails in flight within 15 s (rotor saturation); the flight loop of
 `jaxquad.simulate` has no transport delay, so tuning with it leaves the gain margin that the
-idealised loop needs.
+idealised loop needs.  (The navigation experiments below run on that flight loop as it is.)
 
-Numbers (AR.Drone 2.0 preset, 1 kHz rk4 / 200 Hz, P rule, `tune()`):
-  rate     Ku = 200.0 rad/s^2 per rad/s, Tu = 0.030 s  -> K_rate = 100.0
-  angle    Ku = 94.6 rad/s per rad,      Tu = 0.050 s  -> K_att  = 47.3
-           => kp_a = 4730.6 1/s^2, kd_a = 100.0 1/s   (the `PDGains` defaults; they fly)
-  velocity Ku = 42.9 m/s^2 per m/s,      Tu = 0.077 s  -> K_vel  = 21.5
-  position Ku ~ 12.6 m/s per m (the growth is not monotone in K here: the bisection's result is
-           not a clean ultimate gain, and no period is detected)
-           => kp_n = 134.9 1/s^2, kd_n = 21.5 1/s.
-The navigation half fails in closed loop (sim-nominal/gust/wind fail within 0.6 s; kd_n = 21.5
-with kp_n = 10 or 21.5 fails too: the velocity loop was tuned at a 5 mm/s step, and at the
-scenarios' initial offsets (0.3, -0.3, 0.2) m, kp_n = 134.9 saturates u_n, R_d jumps by the
-tilt limit, and the attitude PD with saturated rotors overshoots and flips; with kd_n = 21.5,
-kp_n = 2 the finite-difference Omega_d of `pd(rates="fd")` chatters (280 N/s, RMSE 3 m), while
-`pd(rates="jvp")` flies it, RMSE 25 cm: large-signal effects the small-step ZN cannot see).  So
-`PDGains` takes kp_a, kd_a from this procedure and keeps hand-set kp_n = 2, kd_n = 2.5: an open
-problem for the navigation loops, not a solved one.
+Navigation experiments on the flight loop.  ZN's Ku is meant to be found on the real plant, at
+the operating amplitude.  A small-step experiment (`loop_sims`, 5 mm/s and 5 mm hover steps)
+gives velocity Ku = 42.9, Tu = 0.077 s but no clean position Ku (growth not monotone in K), and
+its P-rule gains kp_n = 134.9, kd_n = 21.5 fail every comparison case within 0.6 s: at the
+scenarios' initial conditions (at rest, 0.3 m off a helix moving at 0.31 m/s) u_n saturates,
+R_d jumps by the tilt limit and the rotors saturate.  So `tune()` runs loops 3-4 on the flight
+itself (`flight_sims`): the first 4 s of sim-nominal through `jaxquad.rollout` (the compared
+controller `controllers.pd`, fd desired rates, 1 kHz euler / 200 Hz, every saturation), a
+0.31 m/s velocity step and a 0.47 m position step.  Instability there is measured as the growth
+of the speed error |v - v_ref| (`oscillation_growth` > 1), for the position loop too: a slow
+but stable position loop lags the moving reference, which inflates the position error but not
+the speed error.  Above Ku the loop does not oscillate: the rotors latch into saturation and
+the speed error grows steadily, so Tu is not defined (nan) and only rules that need Ku alone
+apply.  Near Ku the large-signal loop has stable islands above the first unstable gain
+(bisection over [1, 200] landed at 23.27, over [1, 100] at 21.78), so the search raises K in
+2 % steps from below until the first unstable gain and bisects that step, as the procedure is
+run by hand.
 
-Ultimate gains are found by bisection in log K on `oscillation_growth` of a small step
-response (small enough that rotors and tilt do not saturate).  `tune()` returns every Ku, Tu
-and the gains (`ZNResult`); `tune_attitude()` runs the first two loops only.
+Numbers (AR.Drone 2.0 preset, `tune()`):
+  rate     Ku = 200.0 rad/s^2 per rad/s, Tu = 0.030 s  -> K_rate = 0.5 Ku = 100.0
+  angle    Ku = 94.6 rad/s per rad,      Tu = 0.050 s  -> K_att  = 0.5 Ku = 47.3
+           => kp_a = 4730.6 1/s^2, kd_a = 100.0 1/s
+  velocity Ku = 21.78 m/s^2 per m/s (Tu: none, latch) -> K_vel = 0.2 Ku = 4.356
+  position Ku = 0.964 m/s per m (Tu: none, latch)     -> K_pos = 0.5 Ku = 0.482
+           => kp_n = 2.100 1/s^2, kd_n = 4.356 1/s
+  (the `PDGains` defaults; they fly sim-nominal, sim-gust and sim-wind, RMSE 1.2-3.6 cm).
+Sensitivity of the navigation numbers: rk4 instead of euler 21.84 / 0.939; 6 s instead of 4 s
+21.78 / 1.044; the start of sim-wind instead of sim-nominal 14.78 / 1.85 (the wind adds to the
+step), i.e. kp_n 2.05-2.73, kd_n 2.96-4.37.
+
+Attitude ultimate gains are found by bisection in log K on `oscillation_growth` of a small step
+response (small enough that rotors and tilt do not saturate: the attitude loops are linear in
+flight too).  `tune()` returns every Ku, Tu and the gains (`ZNResult`); `tune_attitude()` runs
+the first two loops only, `tune_navigation()` the last two.
 """
 
 from __future__ import annotations
@@ -69,9 +96,13 @@ from . import dynamics, so3
 from .params import VehicleParams, ardrone2
 from .trajectories import Reference
 
-__all__ = ["ZNResult", "tune", "tune_attitude", "oscillation_growth", "ZN_P_RULE", "loop_sims"]
+__all__ = ["ZNResult", "tune", "tune_attitude", "tune_navigation", "oscillation_growth",
+           "ZN_P_RULE", "ZN_VEL_RULE", "loop_sims", "flight_sims"]
 
-ZN_P_RULE = 0.5  # classic Ziegler-Nichols P rule: K = 0.5 Ku
+ZN_P_RULE = 0.5  # classic Ziegler-Nichols P rule: K = 0.5 Ku (attitude loops)
+ZN_VEL_RULE = 0.2  # Ziegler-Nichols "no overshoot" proportional gain K = 0.2 Ku (velocity loop)
+NAV_SCENARIO = "sim-nominal"  # the flight whose start is the navigation loops' experiment
+NAV_DURATION = 4.0  # s of it
 
 
 STEPS = (0.002, 0.002, 0.005, 0.005)
@@ -84,10 +115,10 @@ class ZNResult(NamedTuple):
     Tu_rate: float    # s
     Ku_att: float     # rad/s per rad (angle loop, rate loop closed)
     Tu_att: float     # s
-    Ku_vel: float     # m/s^2 per m/s (velocity loop, attitude loop closed)
-    Tu_vel: float     # s
+    Ku_vel: float     # m/s^2 per m/s (velocity loop, attitude loop closed; flight experiment)
+    Tu_vel: float     # s (nan: no limit cycle at Ku, a saturation latch)
     Ku_pos: float     # m/s per m (position loop, velocity loop closed)
-    Tu_pos: float     # s
+    Tu_pos: float     # s (nan, likewise)
     kp_a: float
     kd_a: float
     kp_n: float
@@ -235,15 +266,77 @@ def tune_attitude(params: VehicleParams | None = None, dt: float = 1e-3,
     return Ku_r, Tu_r, Ku_t, Tu_t, K_r, rule * Ku_t
 
 
+def flight_sims(kp_a: float, kd_a: float, params: VehicleParams | None = None,
+                K_vel: float | None = None, scenario: str = NAV_SCENARIO,
+                duration: float = NAV_DURATION, dt: float = 1e-3, control_dt: float = 5e-3,
+                integrator: str = "euler"):
+    """The navigation ZN experiments on the flight loop itself (module docstring): the
+    `scenario`'s first `duration` s (`jaxquad.rollout`, the `controllers.pd` controller with the
+    attitude PD (kp_a, kd_a), the comparison's integrator, every saturation), with kp_n = 0,
+    kd_n = K ("vel") or kp_n = K_vel K, kd_n = K_vel ("pos").  Each is a jitted function
+    K -> (speed error |v - v_ref| series, north velocity error series)."""
+    from . import controllers, rollout, scenarios
+
+    sc = scenarios.get(scenario, duration=duration)
+    cfg = rollout.RolloutConfig(sc, controllers.pd(), None, dt, control_dt, integrator, True)
+    params = rollout.default_params() if params is None else params
+    draw = sc.disturbance.nominal()
+
+    def run(kp_n, kd_n):
+        lg = rollout.rollout(cfg, _Gains(kp_n, kd_n, kp_a, kd_a), params, draw).log
+        ev = lg.v - lg.ref.v
+        return jnp.linalg.norm(ev, axis=-1), ev[:, 0]
+
+    sims = {"vel": jax.jit(lambda K: run(0.0 * K, K))}
+    if K_vel is not None:
+        sims["pos"] = jax.jit(lambda K: run(K_vel * K, K_vel + 0.0 * K))
+    return sims
+
+
+def _ultimate_flight(sim, k_lo: float, k_hi: float, dt: float, iters: int,
+                     ratio: float = 1.02) -> tuple[float, float]:
+    """The ZN search on a flight experiment, as the procedure is run by hand: raise K from k_lo
+    by `ratio` steps until the speed error grows (`oscillation_growth` > 1), then bisect that
+    last step `iters` times.  The first crossing, not a bisection over [k_lo, k_hi]: near the
+    limit the large-signal loop has stable islands above the first unstable gain, where a
+    bisection lands anywhere.  The period is read off the north velocity error at the first
+    unstable gain (nan when the loss of stability is not a limit cycle but a saturation latch,
+    as on the AR.Drone preset)."""
+    def unstable(k):
+        g = oscillation_growth(np.asarray(sim(k)[0]))
+        return not np.isfinite(g) or g > 1.0
+
+    k = k_lo
+    while not unstable(k * ratio):
+        k *= ratio
+        if k > k_hi:
+            return float("nan"), float("nan")
+    lo, hi = k, k * ratio
+    for _ in range(iters):
+        mid = float(np.sqrt(lo * hi))
+        lo, hi = (lo, mid) if unstable(mid) else (mid, hi)
+    return float(np.sqrt(lo * hi)), _period(np.asarray(sim(hi)[1]), dt)
+
+
+def tune_navigation(kp_a: float, kd_a: float, params: VehicleParams | None = None,
+                    vel_rule: float = ZN_VEL_RULE, pos_rule: float = ZN_P_RULE,
+                    iters: int = 12, **flight):
+    """Loops 3-4 of the cascade on the flight loop (`flight_sims`), K_vel = vel_rule Ku_vel,
+    K_pos = pos_rule Ku_pos: (Ku_vel, Tu_vel, Ku_pos, Tu_pos, K_vel, K_pos)."""
+    control_dt = flight.get("control_dt", 5e-3)
+    s = flight_sims(kp_a, kd_a, params, **flight)
+    Ku_v, Tu_v = _ultimate_flight(s["vel"], 2.0, 200.0, control_dt, iters)
+    K_v = vel_rule * Ku_v
+    s = flight_sims(kp_a, kd_a, params, K_vel=K_v, **flight)
+    Ku_p, Tu_p = _ultimate_flight(s["pos"], 0.1, 20.0, control_dt, iters)
+    return Ku_v, Tu_v, Ku_p, Tu_p, K_v, pos_rule * Ku_p
+
+
 def tune(params: VehicleParams | None = None, dt: float = 1e-3, control_dt: float = 5e-3,
-         rule: float = ZN_P_RULE, iters: int = 30) -> ZNResult:
+         rule: float = ZN_P_RULE, vel_rule: float = ZN_VEL_RULE, iters: int = 30) -> ZNResult:
     """Run the cascade Ziegler-Nichols procedure on the simulated vehicle (module docstring)."""
     Ku_r, Tu_r, Ku_t, Tu_t, K_r, K_t = tune_attitude(params, dt, control_dt, rule, iters)
-    s = loop_sims(params, dt, control_dt, K_rate=K_r, K_att=K_t)
-    Ku_v, Tu_v = _ultimate(s["vel"], 0.01, 4.0 / control_dt, control_dt, iters)
-    K_v = rule * Ku_v
-    s = loop_sims(params, dt, control_dt, K_rate=K_r, K_att=K_t, K_vel=K_v)
-    Ku_p, Tu_p = _ultimate(s["pos"], 0.01, 4.0 / control_dt, control_dt, iters)
-    K_p = rule * Ku_p
+    Ku_v, Tu_v, Ku_p, Tu_p, K_v, K_p = tune_navigation(
+        K_r * K_t, K_r, params, vel_rule, rule, dt=dt, control_dt=control_dt)
     return ZNResult(Ku_r, Tu_r, Ku_t, Tu_t, Ku_v, Tu_v, Ku_p, Tu_p,
                     kp_a=K_r * K_t, kd_a=K_r, kp_n=K_v * K_p, kd_n=K_v)

@@ -50,6 +50,28 @@ def test_cascade_zn_attitude_loops_and_pd_defaults(attitude):
         assert Z.oscillation_growth(np.asarray(sim(1.1 * Ku))) > 1.0
 
 
+@pytest.fixture(scope="module")
+def navigation(attitude):
+    K_r, K_t = attitude[4], attitude[5]
+    return K_r * K_t, K_r, Z.tune_navigation(K_r * K_t, K_r)
+
+
+def test_cascade_zn_navigation_loops_on_the_flight_and_pd_defaults(navigation):
+    kp_a, kd_a, (Ku_v, Tu_v, Ku_p, Tu_p, K_v, K_p) = navigation
+    assert np.isfinite(Ku_v) and np.isfinite(Ku_p)
+    assert abs(Ku_v - 21.78) / 21.78 < 0.03 and abs(Ku_p - 0.964) / 0.964 < 0.05
+    assert abs(K_v - Z.ZN_VEL_RULE * Ku_v) < 1e-9 and abs(K_p - Z.ZN_P_RULE * Ku_p) < 1e-9
+    # the defaults are tune()'s numbers
+    d = PDGains()
+    assert abs(d.kd_n - K_v) / K_v < 0.03
+    assert abs(d.kp_n - K_v * K_p) / (K_v * K_p) < 0.03
+    # at 0.9 Ku the flight's speed error decays, at 1.1 Ku it grows (both loops)
+    s = Z.flight_sims(kp_a, kd_a, K_vel=K_v)
+    for sim, Ku in ((s["vel"], Ku_v), (s["pos"], Ku_p)):
+        assert Z.oscillation_growth(np.asarray(sim(0.9 * Ku)[0])) < 1.0
+        assert Z.oscillation_growth(np.asarray(sim(1.1 * Ku)[0])) > 1.0
+
+
 def test_zn_pd_flies_sim_wind():
     m = simulate("sim-wind", "pd", duration=5.0, integrator="euler", log=False).metrics
     assert not bool(m.failed)
