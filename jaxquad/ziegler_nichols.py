@@ -38,15 +38,15 @@ not be kept for one, and 0.5 Ku is the rule there.  Both rules need Ku only (no 
 matters here (below).  The choice of rule per loop was made with the three comparison cases in
 view; it is the one departure from a uniform rule.
 
-Loop delays.  The attitude experiments run on the simulated vehicle with the delays a real ZN
+Loop delays. The attitude experiments run on the simulated vehicle with the delays a real ZN
 experiment on a 200 Hz digital loop sees: the zero-order hold, and the one-period transport
-delay (sample, compute, actuate: the rotor command computed at step k acts from step k+1).  The AR.Drone 2.0
-preset has ideal motors (motor_tau = 0), so there is no motor lag.  Without the transport delay
-the rate loop's ultimate gain is the hold's own limit 2 / control_dt = 400 (Tu = 2 control_dt),
-the angle loop's 400 again (Tu = 0.02 s), and the P-rule PD (kp_a ~ 40000, kd_a = 200) is
-dead-beat on paper and fails in flight within 15 s (rotor saturation); the flight loop of
-`jaxquad.simulate` has no transport delay, so tuning with it leaves the gain margin that the
-idealised loop needs.  (The navigation experiments below run on that flight loop as it is.)
+delay (sample, compute, actuate: the rotor command computed at step k acts from step k+1). The
+AR.Drone 2.0 preset has ideal motors (motor_tau = 0), so there is no motor lag. Without the
+transport delay the rate loop's ultimate gain is the hold's own limit 2 / control_dt = 400 (Tu =
+2 control_dt), the angle loop's 400 again (Tu = 0.02 s), and the P-rule PD (kp_a ~ 40000, kd_a =
+200) is dead-beat on paper and fails in flight within 15 s (rotor saturation); the flight loop
+of `jaxquad.simulate` has no transport delay, so tuning with it leaves the gain margin that the
+idealised loop needs. (The navigation experiments below run on that flight loop as it is.)
 
 Navigation experiments on the flight loop.  ZN's Ku is meant to be found on the real plant, at
 the operating amplitude.  A small-step experiment (`loop_sims`, 5 mm/s and 5 mm hover steps)
