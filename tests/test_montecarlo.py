@@ -132,8 +132,9 @@ def test_numbers_reuse_the_compiled_program():
 
 
 def test_zero_noise_zero_latency_is_the_plain_rollout():
-    """The wrapper with a latency buffer but latency 0 flies exactly the plain controller;
-    with noise switched on but std 0 (and the nominal model), the same to float rounding."""
+    """The wrapper with a latency buffer but latency 0, and the wrapper with noise switched on
+    but std 0 (and the nominal model), fly the plain controller to float32 rounding (not bit
+    for bit: XLA fuses the three programs differently; seen 1.3e-5 relative in the RMSE)."""
     sc = scn.get("circle", wind="persistent", duration=2.0)
     st = C.super_twisting()
     params = ro.default_params()
@@ -153,7 +154,7 @@ def test_zero_noise_zero_latency_is_the_plain_rollout():
 
     plain, buffered, noisy = all_runs()
     for x, y, z in zip(plain, buffered, noisy):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-7)
         np.testing.assert_allclose(np.asarray(x), np.asarray(z), rtol=1e-4, atol=1e-6)
 
 
