@@ -697,3 +697,74 @@ def test_montecarlo_refuses_an_unwritable_out_before_running(stubs, tmp_path):
     rc, _, err = run_cli(["montecarlo", str(cfg), "--out", "/proc/jaxquad-cannot-write",
                           "--quiet"])
     assert rc == 2 and "--out" in err, (rc, err)
+
+
+# --- `jaxquad figures` and `jaxquad bench` arguments ---------------------------------------------
+
+N_FIG_BENCH = 150 * FUZZ_SCALE
+
+_number_text = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr),
+                         st.integers(-10 ** 6, 10 ** 7).map(str), text)
+
+
+@st.composite
+def figures_or_bench_argv(draw, base: Path):
+    """(argv, out folder or None): random options, valid and invalid, for figures or bench."""
+    import jaxquad.figures as jf
+
+    if draw(st.booleans()):
+        out = base / "figs"
+        argv = ["figures"]
+        if draw(st.integers(0, 9)):  # --out mostly given
+            argv += ["--out", str(out if draw(st.integers(0, 5)) else base / "afile")]
+        for _ in range(draw(st.integers(0, 3))):
+            opt = draw(st.sampled_from(["--only", "--duration", "--dpi", "--formats",
+                                        "--integrator", "--bogus"]))
+            val = {"--only": st.one_of(st.sampled_from(jf.names()),
+                                       st.sampled_from(["fig07", "fig99", "fig04,fig12"]), text),
+                   "--formats": st.sampled_from(["png", "pdf,png", "svg", "jpeg", "", ","]),
+                   "--integrator": st.sampled_from(["rk4", "euler", "leapfrog"])
+                   }.get(opt, _number_text)
+            argv += [opt, draw(val)]
+        return argv, out
+    out = base / "bench.json"
+    argv = ["bench"]
+    for _ in range(draw(st.integers(0, 4))):
+        opt = draw(st.sampled_from(["--batch", "--duration", "--repeats", "--grad-batch",
+                                    "--grad-duration", "--memory-horizons", "--memory-batch",
+                                    "--integrator", "--skip", "--json"]))
+        if opt == "--json":
+            val = draw(st.sampled_from([str(out), str(base), str(base / "no" / "x.json")]))
+        elif opt == "--integrator":
+            val = draw(st.sampled_from(["rk4", "euler", "leapfrog"]))
+        elif opt == "--skip":
+            val = draw(st.sampled_from(["numpy", "crazyflow", "everything"]))
+        else:
+            val = draw(_number_text)
+        argv += [opt, val]
+    return argv, None
+
+
+@fuzz(N_FIG_BENCH)
+@given(st.data())
+def test_fuzz_figures_and_bench_argv(monkeypatch, data):
+    """figures and bench validate every argument before any simulation: exit 0 (accepted, the
+    work stubbed) or 2 with one line; nothing written."""
+    import jaxquad.bench
+    import jaxquad.figures
+
+    monkeypatch.setattr(jaxquad.figures, "make_figures", _stub)
+    monkeypatch.setattr(jaxquad.bench, "run", _stub)
+    with tempfile.TemporaryDirectory() as d:
+        base = Path(d)
+        (base / "afile").write_text("not a folder")
+        argv, out = data.draw(figures_or_bench_argv(base))
+        rc, _, err = run_cli(argv)
+        assert rc in (0, 2), (argv, rc, err)
+        if rc == 2:
+            assert err.startswith("jaxquad: error: ") and _one_line(err), repr(err)
+        else:
+            assert err == "", err
+        assert not (base / "bench.json").exists()
+        if out is not None:
+            assert not out.exists() or not any(out.iterdir())

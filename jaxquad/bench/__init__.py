@@ -16,6 +16,7 @@ from __future__ import annotations
 import importlib.metadata
 import importlib.util
 import json
+import math
 import os
 import platform
 import statistics
@@ -292,14 +293,19 @@ def add_bench_parser(sub) -> None:
 def cmd_bench(args) -> int:
     from .. import _io
 
-    for name in ("batch", "memory_horizons"):
+    limits = {"batch": 2 ** 20, "memory_horizons": 3600.0, "duration": 3600.0,
+              "grad_duration": 3600.0, "repeats": 1000, "grad_batch": 2 ** 20,
+              "memory_batch": 2 ** 20}
+    for name, hi in limits.items():
         vals = getattr(args, name)
-        if any(not (v > 0) for v in vals):
-            raise JaxquadError(f"--{name.replace('_', '-')} values must be > 0 (got {vals})")
-    for name in ("duration", "grad_duration", "repeats", "grad_batch", "memory_batch"):
-        v = getattr(args, name)
-        if not (v > 0) or v != v:
-            raise JaxquadError(f"--{name.replace('_', '-')} must be > 0 (got {v})")
+        for v in (vals if isinstance(vals, list) else [vals]):
+            if not (math.isfinite(v) and 0 < v <= hi):
+                raise JaxquadError(f"--{name.replace('_', '-')} must be in (0, {hi:g}] "
+                                   f"(got {v})")
+    if args.json:
+        target = Path(args.json)
+        if target.is_dir() or not target.parent.is_dir():
+            raise JaxquadError(f"--json {args.json}: not a file in an existing folder")
     res = run(args.batch, tuple(args.integrator), args.duration, args.repeats, args.grad_batch,
               args.grad_duration, tuple(args.memory_horizons), args.memory_batch,
               tuple(args.skip), progress=lambda msg: print(msg, flush=True))
