@@ -89,7 +89,11 @@ class Tuner:
         self.initial_gains = self.space.to_gains(self.theta0)
         self.rollout_cfg = ro.RolloutConfig(self.scenario, self.controller, log=False,
                                             integrator=top["integrator"],
-                                            remat_chunk=t["remat_chunk"])
+                                            # checkpointing only pays in reverse mode
+                                            # (forward mode stores nothing; measured 13 %
+                                            # slower with it)
+                                            remat_chunk=(t["remat_chunk"]
+                                                         if t["gradient"] == "reverse" else 0))
         self.params = ro.default_params()
         key = jax.random.key(d["seed"])
         fam = self.scenario.disturbance

@@ -13,6 +13,7 @@ and step rate.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.metadata
 import importlib.util
 import json
@@ -120,9 +121,12 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
     from tuning.objective import (CostWeights, GainSpace, make_objective,
                                   value_and_grad_forward)
 
-    cfg, gains, params, draws = _setup(duration, integrator, batch, remat_chunk=remat_chunk)
+    cfg, gains, params, draws = _setup(duration, integrator, batch)
     space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
     obj = make_objective(cfg, space, params, CostWeights())
+    # reverse mode with checkpointed chunks (as the tuner runs it); forward mode without
+    obj_remat = make_objective(dataclasses.replace(cfg, remat_chunk=remat_chunk), space, params,
+                               CostWeights())
     theta = space.to_theta(gains)
     fwd = jax.jit(lambda th, d: obj(th, d)[0])
     t = time.perf_counter()
@@ -134,7 +138,7 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
         progress(f"rollout batch {batch} x {duration:g} s: {out['rollout_s']:.2f} s")
     for mode in modes:
         f = (value_and_grad_forward(lambda th, d: obj(th, d)[0]) if mode == "forward"
-             else jax.value_and_grad(lambda th, d: obj(th, d)[0]))
+             else jax.value_and_grad(lambda th, d: obj_remat(th, d)[0]))
         t = time.perf_counter()
         g_c = jax.jit(f).lower(theta, draws).compile()
         out[f"{mode}_compile_s"] = time.perf_counter() - t
