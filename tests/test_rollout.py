@@ -108,3 +108,26 @@ def test_unrolled_and_looped_substeps_agree():
     b = ro.rollout(ro.RolloutConfig(sc, C.super_twisting(), unroll_substeps=False), C.STGains(),
                    p, draw)
     np.testing.assert_allclose(a.log.p, b.log.p, atol=2e-5)
+
+
+def test_blocked_batch_matches_one_vmap():
+    """rollout_batch in padded blocks (lax.map over vmapped blocks) flies the same runs as one
+    vmap over the whole batch, also with per-run gains, and keeps the batch order."""
+    sc = scn.get("circle", wind="persistent", duration=0.5)
+    con = C.make("st")
+    cfg = ro.RolloutConfig(sc, con, integrator="euler", log=False)
+    g, p = con.default_gains(), ro.default_params()
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(3), 37)
+    scale = jnp.linspace(0.5, 2.0, 37)  # every gain of run i times scale[i]
+    gb = jax.tree_util.tree_map(lambda x: scale * jnp.broadcast_to(x, (37,)), g)
+    for gains, axes in ((g, (None, None)), (gb, (0, None))):
+        one = jax.jit(lambda gg, d: ro.rollout_batch(cfg, gg, p, d, axes, chunk=0).metrics)(
+            gains, draws)
+        blocked = jax.jit(lambda gg, d: ro.rollout_batch(cfg, gg, p, d, axes, chunk=8).metrics)(
+            gains, draws)
+        for a, b in zip(one, blocked):
+            assert a.shape == b.shape and a.shape[0] == 37
+            # float32: different batch shapes compile to differently vectorized code
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7)
+    # per-run gains really differ run by run (so the block order is tested)
+    assert float(jnp.std(one.rmse_m)) > 0
