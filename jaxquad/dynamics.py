@@ -259,27 +259,25 @@ def _rk4(params, state: State, f: Array, exo: Exogenous, dt) -> tuple:
     (truncated as RKMK-4 allows), so every stage attitude R0 exp(u) is exactly on SO(3).
     """
     R0 = state.R
-
-    def f_(u, v, Om):
-        R = R0 if u is None else so3.matmul(R0, so3.exp(u))
-        dv, dW = accelerations(params, R, v, Om, f, exo)
-        du = Om if u is None else so3.dexp_inv(u, Om)
-        return v, dv, du, dW
-
     p0, v0, W0 = state.p, state.v, state.Omega
-    k1 = f_(None, v0, W0)
-    k2 = f_(0.5 * dt * k1[2], v0 + 0.5 * dt * k1[1], W0 + 0.5 * dt * k1[3])
-    k3 = f_(0.5 * dt * k2[2], v0 + 0.5 * dt * k2[1], W0 + 0.5 * dt * k2[3])
-    k4 = f_(dt * k3[2], v0 + dt * k3[1], W0 + dt * k3[3])
 
-    def comb(i):
-        return (dt / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    def stage(i, carry):
+        # Stage i evaluates f at (u, v, Omega) = y0 + c_i dt k_{i-1}, c = (0, 1/2, 1/2, 1); the
+        # first stage's u = 0 gives R0 exp(0) = R0 and dexp_inv(0, Omega) = Omega exactly.
+        # One stage body in a fori_loop, not four copies: the graph (and its compile time) is a
+        # quarter of the size.
+        k_u, k_v, k_W, acc = carry
+        c = jnp.where(i == 0, 0.0, jnp.where(i == 3, 1.0, 0.5)) * dt
+        w = jnp.where((i == 0) | (i == 3), 1.0, 2.0) * (dt / 6.0)
+        u, v, Om = c * k_u, v0 + c * k_v, W0 + c * k_W
+        dv, dW = accelerations(params, so3.matmul(R0, so3.exp(u)), v, Om, f, exo)
+        du = so3.dexp_inv(u, Om)
+        acc = tuple(a + w * k for a, k in zip(acc, (v, dv, du, dW)))
+        return du, dv, dW, acc
 
-    p = p0 + comb(0)
-    v = v0 + comb(1)
-    u = comb(2)
-    Omega = W0 + comb(3)
-    return p, v, so3.matmul(R0, so3.exp(u)), Omega
+    z = jnp.zeros_like(v0)
+    _, _, _, (dp, dv, du, dW) = jax.lax.fori_loop(0, 4, stage, (z, z, z, (z, z, z, z)))
+    return p0 + dp, v0 + dv, so3.matmul(R0, so3.exp(du)), W0 + dW
 
 
 _STEPPERS = {"euler": _euler, "rk4": _rk4}
