@@ -30,11 +30,9 @@ import dataclasses
 import hashlib
 import io
 import json
-import math
 import os
 import shutil
 import sys
-import tomllib
 import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -43,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _io
+from . import _config, _io
 from . import controllers as ctl
 from . import rollout as ro
 from . import scenarios as scn
@@ -121,45 +119,17 @@ SCHEMA: dict[str, dict[str, tuple]] = {
 _CHOICES = {("", "integrator"): ("euler", "rk4"), ("", "wind"): scn.WINDS}
 
 
-def _name(section: str, key: str) -> str:
-    return f"{section}.{key}" if section else key
-
-
-def _check_number(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise JaxquadError(f"config key {name} must be a number (got {value!r})")
-    value = float(value)
-    if not math.isfinite(value):
-        raise JaxquadError(f"config key {name} must be finite (got {value})")
-    return value
-
-
 def _check_value(section: str, key: str, value: Any) -> Any:
-    typ, _, (rule, ok), _ = SCHEMA[section][key]
-    name = _name(section, key)
     if section == "uncertainty":
-        return _check_uncertainty(name, value)
-    if typ is float:
-        value = _check_number(name, value)
-    elif typ is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise JaxquadError(f"config key {name} must be an integer (got {value!r})")
-    elif not isinstance(value, typ):
-        raise JaxquadError(f"config key {name} must be a {typ.__name__} (got {value!r})")
-    if not ok(value):
-        raise JaxquadError(f"config key {name} must be {rule.strip()} (got {value!r})")
-    choices = _CHOICES.get((section, key))
-    if choices and value not in choices:
-        raise JaxquadError(f"config key {name} must be one of {', '.join(choices)} "
-                           f"(got {value!r})")
-    return value
+        return _check_uncertainty(_config.key_name(section, key), value)
+    return _config.check_typed(SCHEMA, _CHOICES, section, key, value)
 
 
 def _check_uncertainty(name: str, value: Any) -> dict[str, Any]:
     """A number f -> uniform +- f; a table {dist = "uniform", fraction} or {dist = "normal",
     std}.  Normal factors are clipped to >= 0.05 (a parameter stays positive)."""
     if not isinstance(value, dict):
-        f = _check_number(name, value)
+        f = _config.check_number(name, value)
         if not 0 <= f < 1:
             raise JaxquadError(f"config key {name} must be a fraction in [0, 1) (got {f})")
         return {"dist": "uniform", "fraction": f}
@@ -172,13 +142,13 @@ def _check_uncertainty(name: str, value: Any) -> dict[str, Any]:
             raise JaxquadError(f"unknown config key {name}.{k} (known for {dist}: "
                                f"{', '.join(allowed[dist])})")
     if dist == "uniform":
-        f = _check_number(f"{name}.fraction", value.get("fraction", 0.0))
+        f = _config.check_number(f"{name}.fraction", value.get("fraction", 0.0))
         if not 0 <= f < 1:
             raise JaxquadError(f"config key {name}.fraction must be in [0, 1) (got {f})")
         return {"dist": "uniform", "fraction": f}
     if "std" not in value:
         raise JaxquadError(f"config key {name}.std is required for a normal distribution")
-    s = _check_number(f"{name}.std", value["std"])
+    s = _config.check_number(f"{name}.std", value["std"])
     if s < 0:
         raise JaxquadError(f"config key {name}.std must be >= 0 (got {s})")
     return {"dist": "normal", "std": s}
@@ -286,28 +256,10 @@ def from_dict(data: dict[str, Any], base_dir: str | os.PathLike | None = None) -
     """Validate a parsed TOML document (or the same as a Python dict)."""
     if isinstance(data, Study):
         return data
-    if not isinstance(data, dict):
-        raise JaxquadError("the config must be a TOML table")
-    sections: dict[str, dict[str, Any]] = {s: {} for s in SCHEMA}
-    for key, value in data.items():
-        if key in SCHEMA and key:
-            if not isinstance(value, dict):
-                raise JaxquadError(f"config key {key} must be a table [{key}]")
-            for k, v in value.items():
-                if k not in SCHEMA[key]:
-                    raise JaxquadError(f"unknown config key {key}.{k} (known: "
-                                       f"{', '.join(SCHEMA[key])})")
-                sections[key][k] = _check_value(key, k, v)
-        elif key in SCHEMA[""]:
-            sections[""][key] = _check_value("", key, value)
-        else:
-            raise JaxquadError(f"unknown config key {key} (known: "
-                               f"{', '.join(list(SCHEMA['']) + [s for s in SCHEMA if s])})")
-    for s, keys in SCHEMA.items():
-        for k, (_, default, _, _) in keys.items():
-            if s == "uncertainty" and k not in sections[s]:
-                sections[s][k] = {"dist": "uniform", "fraction": 0.0}
-            sections[s].setdefault(k, default)
+    sections = _config.split_sections(data, SCHEMA, _check_value)
+    for k in SCHEMA["uncertainty"]:  # an error not given is none, in the checked form
+        sections["uncertainty"].setdefault(k, {"dist": "uniform", "fraction": 0.0})
+    _config.fill_defaults(sections, SCHEMA)
     top = sections[""]
     scn.get(top["scenario"])  # unknown scenario -> JaxquadError naming the choices
     sen = sections["sensing"]
@@ -332,18 +284,7 @@ def from_dict(data: dict[str, Any], base_dir: str | os.PathLike | None = None) -
 
 def load(path: str | os.PathLike) -> Study:
     """Read and validate a TOML file."""
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise JaxquadError(f"config file not found: {path}")
-    except IsADirectoryError:
-        raise JaxquadError(f"config path is a folder, not a file: {path}")
-    except tomllib.TOMLDecodeError as e:
-        raise JaxquadError(f"cannot parse {path}: {e}".splitlines()[0])
-    except (OSError, UnicodeDecodeError) as e:
-        raise JaxquadError(f"cannot read config {path}: {e}".splitlines()[0])
-    return from_dict(data, base_dir=Path(path).resolve().parent)
+    return from_dict(_config.read_toml(path), base_dir=Path(path).resolve().parent)
 
 
 def _rollout_cfg_args(top: dict) -> dict:
@@ -495,7 +436,6 @@ def sample_study_draw(study: Study, index, numbers: dict | None = None):
     """(disturbance draw, DrawInfo, sensing key) of draw `index` (pure; vmap over indices)."""
     nums = _numbers(study) if numbers is None else numbers
     unc = study["uncertainty"]
-    ini = study["initial"]
     dtype = jnp.zeros(()).dtype
     sc = _scenario(study)
     key = jax.random.fold_in(jax.random.key(nums["seed"]), index)

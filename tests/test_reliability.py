@@ -19,7 +19,6 @@ import signal
 import subprocess
 import sys
 import time
-import zipfile
 from pathlib import Path
 
 import jax
@@ -31,7 +30,7 @@ from hypothesis import strategies as st
 
 from jaxquad import controllers as ctl
 from jaxquad import disturbances as dist
-from jaxquad import guidance, so3
+from jaxquad import guidance
 from jaxquad import rollout as ro
 from jaxquad import scenarios as scn
 from jaxquad.cli import main
@@ -372,22 +371,21 @@ def tune_setup(tmp_path_factory):
     return {"base": base, "cfg": cfg, "env": env, "ref": ref}
 
 
-def _start_and_kill(args, env, rng, folder: Path, mode: str) -> str:
+def _start_and_kill(args, env, rng, progress, mode: str, settle: float) -> str:
     """Start `jaxquad ARGS`; SIGKILL it at a random moment: 'startup' (0.2-3 s after the start:
-    imports, compilation) or 'loop' (0-1.5 s after its first new checkpoint).  Returns what
-    happened: 'killed-startup', 'killed-loop' or 'finished'."""
-    ck = folder / "checkpoint.json"
-    before = ck.stat().st_mtime_ns if ck.exists() else None
+    imports, compilation) or 'loop' (0-`settle` s after `progress()` first changes: a new
+    checkpoint).  Returns what happened: 'killed-startup', 'killed-loop' or 'finished'."""
+    before = progress()
     p = subprocess.Popen(_cli(*args), env=env, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
     try:
         if mode == "loop":
             deadline = time.monotonic() + 300
             while p.poll() is None and time.monotonic() < deadline:
-                if ck.exists() and ck.stat().st_mtime_ns != before:
+                if progress() != before:
                     break
                 time.sleep(0.01)
-            time.sleep(rng.uniform(0.0, 1.5))
+            time.sleep(rng.uniform(0.0, settle))
         else:
             time.sleep(rng.uniform(0.2, 3.0))
         if p.poll() is None:
@@ -399,6 +397,16 @@ def _start_and_kill(args, env, rng, folder: Path, mode: str) -> str:
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+def _tune_checkpoint_time(folder: Path):
+    ck = folder / "checkpoint.json"
+    return ck.stat().st_mtime_ns if ck.exists() else None
+
+
+def _mc_checkpoint_count(folder: Path) -> int:
+    ck = folder / ".checkpoint"
+    return len(list(ck.glob("chunk_*.npz"))) if ck.exists() else 0
 
 
 KILL_LOG: list[str] = []
@@ -416,8 +424,8 @@ def test_tune_sigkill_then_resume_matches_uninterrupted(tune_setup, chain):
     args = ("tune", str(s["cfg"]), "--out", str(out), "--quiet")
     events = []
     for i, mode in enumerate(KILL_MODES):
-        events.append(_start_and_kill(args + (("--resume",) if i else ()), s["env"], rng, out,
-                                      mode))
+        events.append(_start_and_kill(args + (("--resume",) if i else ()), s["env"], rng,
+                                      lambda: _tune_checkpoint_time(out), mode, 1.5))
         if out.exists():
             assert_outputs_parse(out)
     r = subprocess.run(_cli(*args, "--resume"), env=s["env"], capture_output=True, text=True,
@@ -505,32 +513,6 @@ def mc_setup(tmp_path_factory):
     return {"base": base, "cfg": cfg, "env": env, "ref": ref}
 
 
-def _mc_kill(args, env, rng, folder: Path, mode: str) -> str:
-    ck = folder / ".checkpoint"
-    n_before = len(list(ck.glob("chunk_*.npz"))) if ck.exists() else 0
-    p = subprocess.Popen(_cli(*args), env=env, stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL)
-    try:
-        if mode == "loop":
-            deadline = time.monotonic() + 300
-            while p.poll() is None and time.monotonic() < deadline:
-                if ck.exists() and len(list(ck.glob("chunk_*.npz"))) > n_before:
-                    break
-                time.sleep(0.01)
-            time.sleep(rng.uniform(0.0, 0.5))
-        else:
-            time.sleep(rng.uniform(0.2, 3.0))
-        if p.poll() is None:
-            p.send_signal(signal.SIGKILL)
-            p.wait(60)
-            return f"killed-{mode}"
-        return "finished"
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-
-
 def _same_npz(a: Path, b: Path) -> None:
     with np.load(a) as x, np.load(b) as y:
         assert sorted(x.files) == sorted(y.files)
@@ -548,7 +530,8 @@ def test_montecarlo_sigkill_then_resume_matches_uninterrupted(mc_setup, chain):
     args = ("montecarlo", str(s["cfg"]), "--out", str(out), "--quiet")
     events = []
     for i, mode in enumerate(KILL_MODES):
-        events.append(_mc_kill(args + (("--resume",) if i else ()), s["env"], rng, out, mode))
+        events.append(_start_and_kill(args + (("--resume",) if i else ()), s["env"], rng,
+                                      lambda: _mc_checkpoint_count(out), mode, 0.5))
         if out.exists():
             assert_outputs_parse(out)
     r = subprocess.run(_cli(*args, "--resume"), env=s["env"], capture_output=True, text=True,

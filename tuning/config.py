@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from typing import Any
 
+from jaxquad import _config
 from jaxquad.errors import JaxquadError
 
 __all__ = ["TuneConfig", "load", "from_dict", "SCHEMA"]
@@ -92,55 +92,13 @@ class TuneConfig:
         return out
 
 
-def _name(section: str, key: str) -> str:
-    return f"{section}.{key}" if section else key
-
-
 def _check_value(section: str, key: str, value: Any) -> Any:
-    typ, _, (rule, ok), _ = SCHEMA[section][key]
-    name = _name(section, key)
-    if typ is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise JaxquadError(f"config key {name} must be a number (got {value!r})")
-        value = float(value)
-        if not math.isfinite(value):
-            raise JaxquadError(f"config key {name} must be finite (got {value})")
-    elif typ is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise JaxquadError(f"config key {name} must be an integer (got {value!r})")
-    elif not isinstance(value, typ):
-        raise JaxquadError(f"config key {name} must be a {typ.__name__} (got {value!r})")
-    if not ok(value):
-        raise JaxquadError(f"config key {name} must be {rule.strip()} (got {value!r})")
-    choices = _CHOICES.get((section, key))
-    if choices and value not in choices:
-        raise JaxquadError(f"config key {name} must be one of {', '.join(choices)} "
-                           f"(got {value!r})")
-    return value
+    return _config.check_typed(SCHEMA, _CHOICES, section, key, value)
 
 
 def from_dict(data: dict[str, Any]) -> TuneConfig:
     """Validate a parsed TOML document."""
-    if not isinstance(data, dict):
-        raise JaxquadError("the config must be a TOML table")
-    sections: dict[str, dict[str, Any]] = {s: {} for s in SCHEMA}
-    for key, value in data.items():
-        if key in SCHEMA and key:
-            if not isinstance(value, dict):
-                raise JaxquadError(f"config key {key} must be a table [{key}]")
-            for k, v in value.items():
-                if k not in SCHEMA[key]:
-                    raise JaxquadError(f"unknown config key {key}.{k} (known: "
-                                       f"{', '.join(SCHEMA[key])})")
-                sections[key][k] = _check_value(key, k, v)
-        elif key in SCHEMA[""]:
-            sections[""][key] = _check_value("", key, value)
-        else:
-            raise JaxquadError(f"unknown config key {key} (known: "
-                               f"{', '.join(list(SCHEMA[''])+[s for s in SCHEMA if s])})")
-    for s, keys in SCHEMA.items():
-        for k, (_, default, _, _) in keys.items():
-            sections[s].setdefault(k, default)
+    sections = _config.fill_defaults(_config.split_sections(data, SCHEMA, _check_value), SCHEMA)
     gains = sections["tune"]["gains"]
     if gains is not None:
         if not gains or not all(isinstance(g, str) for g in gains):
@@ -159,15 +117,4 @@ def from_dict(data: dict[str, Any]) -> TuneConfig:
 
 def load(path: str) -> TuneConfig:
     """Read and validate a TOML file."""
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise JaxquadError(f"config file not found: {path}")
-    except IsADirectoryError:
-        raise JaxquadError(f"config path is a folder, not a file: {path}")
-    except tomllib.TOMLDecodeError as e:
-        raise JaxquadError(f"cannot parse {path}: {e}".splitlines()[0])
-    except (OSError, UnicodeDecodeError) as e:
-        raise JaxquadError(f"cannot read config {path}: {e}".splitlines()[0])
-    return from_dict(data)
+    return from_dict(_config.read_toml(path))

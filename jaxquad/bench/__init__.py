@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import importlib.metadata
 import importlib.util
-import json
 import math
 import os
 import platform
