@@ -202,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        from .devices import use_cpu_cores
+
+        use_cpu_cores()  # before JAX starts: one CPU device per core (see jaxquad.devices)
         enable_compilation_cache()
         return int(args.func(args) or 0)
     except JaxquadError as e:

@@ -21,9 +21,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from . import so3
+from ._pytree import concrete_array
 from .params import VehicleParams
 
 __all__ = [
@@ -37,13 +39,20 @@ __all__ = [
     "aerodynamic_force",
     "gyroscopic_moment",
     "accelerations",
+    "motor_coefficients",
     "motor_response",
+    "aero_model",
+    "AERO_MODELS",
     "step",
     "rollout_open_loop",
     "INTEGRATORS",
 ]
 
 INTEGRATORS = ("rk4", "euler")
+# "full": drag, side force, lift and moments (`aerodynamic_force`); "drag": the isotropic drag
+# only, exactly what "full" computes when side_area, lift_area and aero_moment are zero (the
+# default vehicle) without its two atan2 and three square roots per step.
+AERO_MODELS = ("full", "drag")
 
 # Spin sense sigma_i of rotor i about +e3 (body down).  A rotor spinning with sigma_i = +1 exerts a
 # reaction torque -Q_i e3 on the body; tau_psi = Q2+Q3-Q1-Q4 therefore means sigma = (+,-,-,+).
@@ -206,11 +215,42 @@ def gyroscopic_moment(params: VehicleParams, Omega: Array, f: Array) -> Array:
     return -h * jnp.stack([Omega[1], -Omega[0], jnp.zeros_like(Omega[0])])
 
 
+def drag_force(params: VehicleParams, v: Array, wind: Array) -> Array:
+    """Isotropic airframe drag rho C_D A |w - v| (w - v) / 2, inertial, N (`aerodynamic_force`
+    with side_area = lift_area = aero_moment = 0: the body-frame rotation cancels)."""
+    rel = v - wind
+    return (-0.5 * params.air_density * params.drag_area * so3.norm(rel)) * rel
+
+
+def aero_model(params: VehicleParams) -> str:
+    """The cheapest exact aerodynamic model for `params`: "drag" when side_area, lift_area and
+    aero_moment are concretely zero, else "full" (also for traced parameters)."""
+    return "drag" if _beyond_drag(params) is False else "full"
+
+
+def _beyond_drag(params: VehicleParams) -> bool | None:
+    """True if side_area, lift_area or aero_moment is concretely nonzero, False if all three
+    are concretely zero, None if that cannot be known (traced)."""
+    known = True
+    for leaf in (params.side_area, params.lift_area, params.aero_moment):
+        v = concrete_array(leaf)
+        if v is None:
+            known = False
+        elif np.any(v != 0):
+            return True
+    return False if known else None
+
+
 def accelerations(params: VehicleParams, R: Array, v: Array, Omega: Array, f: Array,
-                  exo: Exogenous) -> tuple[Array, Array]:
-    """(dV/dt (3,) NED m/s^2, dOmega/dt (3,) body rad/s^2) from equations (2) and (4)."""
+                  exo: Exogenous, aero: str = "full") -> tuple[Array, Array]:
+    """(dV/dt (3,) NED m/s^2, dOmega/dt (3,) body rad/s^2) from equations (2) and (4).
+
+    `aero` (static): "full" or "drag" (see `AERO_MODELS`)."""
     T, tau = wrench(params, f)
-    D_xi, M_aero = aerodynamic_force(params, R, v, exo.wind)
+    if aero == "drag":
+        D_xi, M_aero = drag_force(params, v, exo.wind), jnp.zeros_like(Omega)
+    else:
+        D_xi, M_aero = aerodynamic_force(params, R, v, exo.wind)
     m = params.mass
     Re3 = jnp.stack([R[0, 2], R[1, 2], R[2, 2]])
     e3 = jnp.stack([jnp.zeros_like(T), jnp.zeros_like(T), jnp.ones_like(T)])
@@ -222,18 +262,26 @@ def accelerations(params: VehicleParams, R: Array, v: Array, Omega: Array, f: Ar
     return dv, dOmega
 
 
-def motor_response(params: VehicleParams, rotor: Array, command: Array, dt: float
-                   ) -> tuple[Array, Array]:
+def motor_coefficients(params: VehicleParams, dt: float) -> tuple[Array, Array]:
+    """(decay, mean weight) of the first-order motor lag over a step dt: exp(-dt / tau) and
+    tau / dt (1 - exp(-dt / tau)), both 0 for ideal motors (tau = 0).  Constant over a flight:
+    a rollout computes them once instead of two exponentials per physics step."""
+    tau = params.motor_tau
+    pos = tau > 0
+    tau_s = jnp.where(pos, tau, 1.0)  # double where: no division by tau = 0 in value or gradient
+    e = jnp.exp(-dt / tau_s)
+    return jnp.where(pos, e, 0.0), jnp.where(pos, tau_s / dt * (1.0 - e), 0.0)
+
+
+def motor_response(params: VehicleParams, rotor: Array, command: Array, dt: float,
+                   coefficients: tuple | None = None) -> tuple[Array, Array]:
     """First-order motor lag over one step of length dt with the command held.
 
     Returns (rotor thrust at the end of the step, its mean over the step), both (4,) N.  The
     exact solution f(t) = c + (f0 - c) exp(-t / tau) is used; tau = 0 means ideal motors.
+    `coefficients`: `motor_coefficients(params, dt)` if already computed.
     """
-    tau = params.motor_tau
-    pos = tau > 0
-    tau_s = jnp.where(pos, tau, 1.0)  # double where: no division by tau = 0 in value or gradient
-    decay = jnp.where(pos, jnp.exp(-dt / tau_s), 0.0)
-    mean_w = jnp.where(pos, tau_s / dt * (1.0 - jnp.exp(-dt / tau_s)), 0.0)
+    decay, mean_w = motor_coefficients(params, dt) if coefficients is None else coefficients
     end = command + (rotor - command) * decay
     mean = command + (rotor - command) * mean_w
     return end, mean
@@ -242,9 +290,9 @@ def motor_response(params: VehicleParams, rotor: Array, command: Array, dt: floa
 # --- integrators ------------------------------------------------------------------------------
 
 
-def _euler(params, state: State, f: Array, exo: Exogenous, dt) -> tuple:
+def _euler(params, state: State, f: Array, exo: Exogenous, dt, aero: str) -> tuple:
     """Semi-implicit (symplectic) Euler with the exponential map for the attitude."""
-    dv, dW = accelerations(params, state.R, state.v, state.Omega, f, exo)
+    dv, dW = accelerations(params, state.R, state.v, state.Omega, f, exo, aero)
     v = state.v + dt * dv
     Omega = state.Omega + dt * dW
     p = state.p + dt * v
@@ -252,7 +300,7 @@ def _euler(params, state: State, f: Array, exo: Exogenous, dt) -> tuple:
     return p, v, R, Omega
 
 
-def _rk4(params, state: State, f: Array, exo: Exogenous, dt) -> tuple:
+def _rk4(params, state: State, f: Array, exo: Exogenous, dt, aero: str) -> tuple:
     """Runge-Kutta-Munthe-Kaas of order 4: classic RK4 on (p, v, u, Omega) with R = R0 exp(u).
 
     u is the body-frame rotation vector from the step's start; it obeys du/dt = dexp_inv(u, Omega)
@@ -270,7 +318,7 @@ def _rk4(params, state: State, f: Array, exo: Exogenous, dt) -> tuple:
         c = jnp.where(i == 0, 0.0, jnp.where(i == 3, 1.0, 0.5)) * dt
         w = jnp.where((i == 0) | (i == 3), 1.0, 2.0) * (dt / 6.0)
         u, v, Om = c * k_u, v0 + c * k_v, W0 + c * k_W
-        dv, dW = accelerations(params, so3.matmul(R0, so3.exp(u)), v, Om, f, exo)
+        dv, dW = accelerations(params, so3.matmul(R0, so3.exp(u)), v, Om, f, exo, aero)
         du = so3.dexp_inv(u, Om)
         acc = tuple(a + w * k for a, k in zip(acc, (v, dv, du, dW)))
         return du, dv, dW, acc
@@ -284,7 +332,8 @@ _STEPPERS = {"euler": _euler, "rk4": _rk4}
 
 
 def step(params: VehicleParams, state: State, command: Array, exo: Exogenous | None, dt,
-         integrator: str = "rk4", renormalize: bool = True) -> State:
+         integrator: str = "rk4", renormalize: bool = True, aero: str = "full",
+         motor: tuple | None = None) -> State:
     """Advance one vehicle by one physics step.
 
     Args:
@@ -298,6 +347,8 @@ def step(params: VehicleParams, state: State, command: Array, exo: Exogenous | N
         a static choice (mark it static under `jax.jit`).
       renormalize: apply one Newton-Schulz correction to R (static; a rollout that takes several
         physics substeps per control step may do it on the last substep only).
+      aero: "full" or "drag" (static; `aero_model(params)` picks the cheapest exact one).
+      motor: `motor_coefficients(params, dt)` if already computed (a rollout hoists them).
 
     Returns:
       The `State` after dt.  Rotor thrusts follow the first-order lag exactly; the body feels
@@ -305,11 +356,13 @@ def step(params: VehicleParams, state: State, command: Array, exo: Exogenous | N
     """
     if integrator not in _STEPPERS:
         raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")
+    if aero not in AERO_MODELS:
+        raise ValueError(f"unknown aerodynamic model {aero!r}; choose one of {AERO_MODELS}")
     if exo is None:
         exo = Exogenous.zero(state.p.dtype)
     cmd, _ = saturate(params, command)
-    rotor, f_mean = motor_response(params, state.rotor, cmd, dt)
-    p, v, R, Omega = _STEPPERS[integrator](params, state, f_mean, exo, dt)
+    rotor, f_mean = motor_response(params, state.rotor, cmd, dt, motor)
+    p, v, R, Omega = _STEPPERS[integrator](params, state, f_mean, exo, dt, aero)
     if renormalize:
         R = so3.reorthonormalize(R)
     return State(p, v, R, Omega, rotor)

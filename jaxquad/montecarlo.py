@@ -45,7 +45,7 @@ from . import _config, _io
 from . import controllers as ctl
 from . import rollout as ro
 from . import scenarios as scn
-from . import so3
+from . import dynamics, so3
 from .errors import JaxquadError
 from .params import ardrone2
 
@@ -521,7 +521,8 @@ def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding, envelope: bool)
     wrapped = per_draw or mismatch
     base = _nominal_params(study)
     con = with_sensing(inner, noise, lmax, base if mismatch else None) if wrapped else inner
-    cfg = ro.RolloutConfig(sc, con, None, log=envelope, **_rollout_cfg_args(top))
+    cfg = ro.RolloutConfig(sc, con, None, log=envelope, aerodynamics=dynamics.aero_model(base),
+                           **_rollout_cfg_args(top))
     gains = inner.default_gains() if spec.gains is None else ctl.gains_from_dict(inner,
                                                                                  spec.gains)
     stride = _stride(cfg.n_control)

@@ -46,6 +46,10 @@ class RolloutConfig:
       unroll_substeps: write the physics substeps out in the graph (faster forward runs, lets
         XLA fuse a whole control step) instead of an inner `lax.scan` (a graph 1/substeps the
         size: much faster to compile, above all for gradients).
+      aerodynamics: "full" (drag, side force, lift, moments) or "drag" (the drag alone: exact
+        and cheaper when the vehicle's side_area, lift_area and aero_moment are zero, as for the
+        default vehicle; `dynamics.aero_model(params)` says which applies).  The conveniences
+        (`simulate`, the tuner, Monte Carlo, bench) choose it from their parameters.
       remat_chunk: if > 0, scan over chunks of about this many control steps, each under
         `jax.checkpoint`, so a reverse-mode gradient stores one carry per chunk and recomputes
         inside it: memory ~ sqrt of the horizon instead of linear (the chunk is the largest
@@ -61,6 +65,7 @@ class RolloutConfig:
     log: bool = True
     unroll_substeps: bool = False
     remat_chunk: int = 0
+    aerodynamics: str = "full"
 
     def __post_init__(self) -> None:
         if not (self.dt > 0 and self.control_dt > 0):
@@ -72,6 +77,9 @@ class RolloutConfig:
         if self.integrator not in dynamics.INTEGRATORS:
             raise JaxquadError(f"unknown integrator {self.integrator!r}; choose one of "
                                f"{', '.join(dynamics.INTEGRATORS)}")
+        if self.aerodynamics not in dynamics.AERO_MODELS:
+            raise JaxquadError(f"unknown aerodynamic model {self.aerodynamics!r}; choose one of "
+                               f"{', '.join(dynamics.AERO_MODELS)}")
         if self.total_time <= 0:
             raise JaxquadError("duration must be > 0")
 
@@ -179,13 +187,14 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
     cs, out = con.update(gains, params, cs, x, ref, dtc)
     f_cmd = dynamics.allocate(params, out.thrust, out.torque)
     f_sat, sat_rotor = dynamics.saturate(params, f_cmd)
+    motor = dynamics.motor_coefficients(params, dt)  # once per control step, not per substep
 
     def physics(xs, i, renormalize):  # one physics step with the command held
         ti = t + i * dt
         exo = dynamics.Exogenous(fam.wind(draw, ti, xs.p), fam.force(draw, ti, xs.p),
                                  fam.torque(draw, ti, xs.p))
         return dynamics.step(params, xs, f_sat, exo, dt, cfg.integrator,
-                             renormalize=renormalize)
+                             renormalize=renormalize, aero=cfg.aerodynamics, motor=motor)
 
     if cfg.unroll_substeps:
         x_new = x
@@ -232,6 +241,9 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
     Returns:
       `Result(log, metrics)`; `log` is None when cfg.log is False.
     """
+    if cfg.aerodynamics == "drag" and dynamics._beyond_drag(params):
+        raise JaxquadError("aerodynamics='drag' ignores this vehicle's side_area, lift_area or "
+                           "aero_moment; use aerodynamics='full'")
     carry0 = _initial_carry(cfg, gains, params, state0)
     step = functools.partial(_control_step, cfg, (gains, params, draw))
     n, c = cfg.n_control, _chunk(cfg)
@@ -251,7 +263,7 @@ BATCH_CHUNK = 256  # vehicles per vmapped block in rollout_batch
 
 def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: Any,
                   axes: tuple = (None, None), state0: dynamics.State | None = None,
-                  chunk: int | None = None) -> Result:
+                  chunk: int | None = None, devices: Any = "all") -> Result:
     """Simulate a batch of flights: `jax.vmap(rollout)` over draws (and gains / params).
 
     Args:
@@ -263,14 +275,23 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
       chunk: vehicles per vmapped block (default `BATCH_CHUNK`); a larger batch runs as a
         `lax.map` over blocks (padded), which keeps each block's working set in cache: measured
         6.2 M steps/s at batch 4096 in blocks of 256 against 3.9 M as one block.
+      devices: "all" (default) splits the batch evenly over every device of the default
+        backend with `shard_map` (padded to a multiple of their count), None runs it on one;
+        a list of devices uses those.  On a CPU the `jaxquad` command line makes one device
+        per core (`XLA_FLAGS=--xla_force_host_platform_device_count`); XLA:CPU runs one
+        device's program on one core, so this is what puts a second core to work (measured
+        7.7 -> 18.1 M steps/s at batch 4096 on 2 cores).
 
     Returns:
       `Result` whose leaves have a leading axis B (log: (B, steps, ...)).
     """
     g_ax, p_ax = axes
     s_ax = None if state0 is None else 0
-    run = jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0, s_ax))
     n = jax.tree_util.tree_leaves(draws)[0].shape[0]
+    devs = _devices(devices)
+    if len(devs) > 1 and n >= len(devs):
+        return _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n)
+    run = jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0, s_ax))
     c = BATCH_CHUNK if chunk is None else int(chunk)
     if c <= 0 or n <= c:
         return run(cfg, gains, params, draws, state0)
@@ -279,11 +300,8 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
     def blocked(tree, batched: bool):
         if not batched or tree is None:
             return None
-
-        def f(a):
-            pad = jnp.concatenate([a, jnp.broadcast_to(a[:1], (blocks * c - n,) + a.shape[1:])])
-            return pad.reshape((blocks, c) + a.shape[1:])
-        return jax.tree_util.tree_map(f, tree)
+        return jax.tree_util.tree_map(
+            lambda a: _pad(a, blocks * c).reshape((blocks, c) + a.shape[1:]), tree)
 
     xs = (blocked(gains, g_ax == 0), blocked(params, p_ax == 0), blocked(draws, True),
           blocked(state0, s_ax == 0))
@@ -296,6 +314,57 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
 
     out = jax.lax.map(block, xs)
     return jax.tree_util.tree_map(lambda a: a.reshape((blocks * c,) + a.shape[2:])[:n], out)
+
+
+def _pad(a: Array, size: int) -> Array:
+    """`a` padded along its leading axis to `size` with copies of its first row."""
+    if a.shape[0] == size:
+        return a
+    return jnp.concatenate([a, jnp.broadcast_to(a[:1], (size - a.shape[0],) + a.shape[1:])])
+
+
+def _devices(devices: Any) -> list:
+    if devices is None:
+        return []
+    if isinstance(devices, str):
+        if devices != "all":
+            raise JaxquadError(f"devices must be 'all', None or a list of devices, "
+                               f"not {devices!r}")
+        return jax.devices()
+    return list(devices)
+
+
+def _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n) -> Result:
+    """`rollout_batch` with the batch axis split over `devs` by `shard_map`: each device runs
+    the one-device path on its share; nothing is communicated but the inputs and results."""
+    from jax.sharding import Mesh, PartitionSpec as P
+
+    g_ax, p_ax = axes
+    nd = len(devs)
+    size = -(-n // nd) * nd
+    mesh = Mesh(devs, ("vehicles",))
+
+    def spec(tree, batched):
+        return jax.tree_util.tree_map(lambda _: P("vehicles") if batched else P(), tree)
+
+    def pad(tree, batched):
+        return jax.tree_util.tree_map(lambda a: _pad(a, size), tree) if batched else tree
+
+    args = (gains, params, draws, state0)
+    batched = (g_ax == 0, p_ax == 0, True, state0 is not None)
+    args = tuple(pad(a, b) for a, b in zip(args, batched))
+
+    def local(g, p, d, s0):
+        return rollout_batch(cfg, g, p, d, axes, s0, chunk, devices=None)
+
+    out_shape = jax.eval_shape(local, *args)
+    # check_vma=False: the single-vehicle code does not know the mesh axis, and its scans'
+    # carries start from replicated values (initial states built from shared params).
+    fn = jax.shard_map(local, mesh=mesh, in_specs=tuple(spec(a, b) for a, b in
+                                                        zip(args, batched)),
+                       out_specs=spec(out_shape, True), check_vma=False)
+    out = fn(*args)
+    return jax.tree_util.tree_map(lambda a: a[:n], out)
 
 
 def sample_draws(family, key: Array, n: int | None = None):
@@ -348,7 +417,8 @@ def simulate(scenario="circle", controller="st", gains=None, params=None, key=No
       >>> float(res.metrics.rmse_m)  # doctest: +SKIP
     """
     sc, con, gains, params = _resolve(scenario, controller, gains, params, wind, duration)
-    cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log)
+    cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log,
+                        aerodynamics=dynamics.aero_model(params))
     draw = sc.disturbance.nominal() if key is None else sc.disturbance.sample(key)
     return _run(cfg, gains, params, draw)
 
@@ -363,7 +433,8 @@ def simulate_batch(scenario="circle", controller="st", gains=None, params=None, 
     too (one set per run).  Returns a `Result` whose leaves have a leading axis n.
     """
     sc, con, gains, params = _resolve(scenario, controller, gains, params, wind, duration)
-    cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log)
+    cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log,
+                        aerodynamics=dynamics.aero_model(params))
     key = jax.random.key(0) if key is None else key
     draws = sample_draws(sc.disturbance, key, n)
     return _run_batch(cfg, gains, params, draws, (0 if batch_gains else None,

@@ -278,8 +278,9 @@ def flight_sims(kp_a: float, kd_a: float, params: VehicleParams | None = None,
     from . import controllers, rollout, scenarios
 
     sc = scenarios.get(scenario, duration=duration)
-    cfg = rollout.RolloutConfig(sc, controllers.pd(), None, dt, control_dt, integrator, True)
     params = rollout.default_params() if params is None else params
+    cfg = rollout.RolloutConfig(sc, controllers.pd(), None, dt, control_dt, integrator, True,
+                                aerodynamics=dynamics.aero_model(params))
     draw = sc.disturbance.nominal()
 
     def run(kp_n, kd_n):

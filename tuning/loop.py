@@ -24,6 +24,7 @@ import optax
 
 from jaxquad import _io
 from jaxquad import controllers as ctl
+from jaxquad import dynamics
 from jaxquad import rollout as ro
 from jaxquad import scenarios as scn
 from jaxquad.errors import JaxquadError
@@ -87,14 +88,15 @@ class Tuner:
                                                  * t["start_scale"] for n in names})
         self.theta0 = self.space.to_theta(start)
         self.initial_gains = self.space.to_gains(self.theta0)
+        self.params = ro.default_params()
         self.rollout_cfg = ro.RolloutConfig(self.scenario, self.controller, log=False,
                                             integrator=top["integrator"],
+                                            aerodynamics=dynamics.aero_model(self.params),
                                             # checkpointing only pays in reverse mode
                                             # (forward mode stores nothing; measured 13 %
                                             # slower with it)
                                             remat_chunk=(t["remat_chunk"]
                                                          if t["gradient"] == "reverse" else 0))
-        self.params = ro.default_params()
         key = jax.random.key(d["seed"])
         fam = self.scenario.disturbance
         self.train_draws = ro.sample_draws(fam, jax.random.fold_in(key, 0), d["train"])

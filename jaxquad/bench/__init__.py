@@ -49,15 +49,18 @@ def _setup(duration: float, integrator: str, batch: int, *, remat_chunk: int = 0
     import jax
 
     from .. import controllers as ctl
+    from .. import dynamics
     from .. import rollout as ro
     from .. import scenarios as scn
 
     sc = scn.get("circle", wind="persistent", duration=duration)
     con = ctl.make("st")
+    params = ro.default_params()
     cfg = ro.RolloutConfig(sc, con, None, 1e-3, 5e-3, integrator, log=False,
-                           unroll_substeps=unroll, remat_chunk=remat_chunk)
+                           unroll_substeps=unroll, remat_chunk=remat_chunk,
+                           aerodynamics=dynamics.aero_model(params))
     draws = ro.sample_draws(sc.disturbance, jax.random.key(seed), batch)
-    return cfg, con.default_gains(), ro.default_params(), draws
+    return cfg, con.default_gains(), params, draws
 
 
 def _forward_fn(cfg):
