@@ -208,9 +208,13 @@ def gyroscopic_moment(params: VehicleParams, Omega: Array, f: Array) -> Array:
     Rotor i has angular momentum I_r sigma_i omega_i e3 in the body; its reaction on the body is
     -Omega x (sum_i I_r sigma_i omega_i e3).  Zero when the four rotors are balanced (Remark 1).
     """
-    w = rotor_speeds(params, f)
-    h = params.rotor_inertia * (_SPIN[0] * w[0] + _SPIN[1] * w[1] + _SPIN[2] * w[2]
-                                + _SPIN[3] * w[3])
+    # omega_i = sqrt(f_i / k_T) = sqrt(f_i) / sqrt(k_T): one flight-constant factor instead of
+    # a division per rotor and step (the closed loop's hottest line after the integrator).
+    x = jnp.maximum(f, 0.0)
+    pos = x > 0
+    r = jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)  # double where: sqrt'(0) = inf
+    h = (params.rotor_inertia * jax.lax.rsqrt(params.thrust_coeff)) * (
+        _SPIN[0] * r[0] + _SPIN[1] * r[1] + _SPIN[2] * r[2] + _SPIN[3] * r[3])
     # Omega x (h e3) = h (Omega_y, -Omega_x, 0)
     return -h * jnp.stack([Omega[1], -Omega[0], jnp.zeros_like(Omega[0])])
 
@@ -296,7 +300,7 @@ def _euler(params, state: State, f: Array, exo: Exogenous, dt, aero: str) -> tup
     v = state.v + dt * dv
     Omega = state.Omega + dt * dW
     p = state.p + dt * v
-    R = so3.matmul(state.R, so3.exp(dt * Omega))
+    R = so3.matmul(state.R, so3.exp_small(dt * Omega))  # |dt Omega| <= 1 rad: see `step`
     return p, v, R, Omega
 
 
@@ -309,23 +313,25 @@ def _rk4(params, state: State, f: Array, exo: Exogenous, dt, aero: str) -> tuple
     R0 = state.R
     p0, v0, W0 = state.p, state.v, state.Omega
 
-    def stage(i, carry):
-        # Stage i evaluates f at (u, v, Omega) = y0 + c_i dt k_{i-1}, c = (0, 1/2, 1/2, 1); the
-        # first stage's u = 0 gives R0 exp(0) = R0 and dexp_inv(0, Omega) = Omega exactly.
-        # One stage body in a fori_loop, not four copies: the graph (and its compile time) is a
-        # quarter of the size.
-        k_u, k_v, k_W, acc = carry
-        c = jnp.where(i == 0, 0.0, jnp.where(i == 3, 1.0, 0.5)) * dt
-        w = jnp.where((i == 0) | (i == 3), 1.0, 2.0) * (dt / 6.0)
-        u, v, Om = c * k_u, v0 + c * k_v, W0 + c * k_W
-        dv, dW = accelerations(params, so3.matmul(R0, so3.exp(u)), v, Om, f, exo, aero)
+    def stage(c, w, k, acc):
+        # Evaluate f at (u, v, Omega) = y0 + c dt k_prev and add w dt / 6 times it to the sum.
+        k_u, k_v, k_W = k
+        u, v, Om = (c * dt) * k_u, v0 + (c * dt) * k_v, W0 + (c * dt) * k_W
+        dv, dW = accelerations(params, so3.matmul(R0, so3.exp_small(u)), v, Om, f, exo, aero)
         du = so3.dexp_inv(u, Om)
-        acc = tuple(a + w * k for a, k in zip(acc, (v, dv, du, dW)))
-        return du, dv, dW, acc
+        acc = tuple(a + (w * dt / 6.0) * x for a, x in zip(acc, (v, dv, du, dW)))
+        return (du, dv, dW), acc
 
-    z = jnp.zeros_like(v0)
-    _, _, _, (dp, dv, du, dW) = jax.lax.fori_loop(0, 4, stage, (z, z, z, (z, z, z, z)))
-    return p0 + dp, v0 + dv, so3.matmul(R0, so3.exp(du)), W0 + dW
+    # Stage 1 (c = 0): u = 0, so R = R0 and du = Omega0 exactly, no exp.
+    dv, dW = accelerations(params, R0, v0, W0, f, exo, aero)
+    k = (W0, dv, dW)
+    acc = tuple((dt / 6.0) * x for x in (v0, dv, W0, dW))
+    # Stages 2 and 3 (c = 1/2, weight 2) share one body in a loop of two: three copies of the
+    # right-hand side in the graph instead of four (compile time), the last stage (c = 1)
+    # written out so that XLA fuses it with the update (measured faster than a loop of 3).
+    k, acc = jax.lax.fori_loop(0, 2, lambda _, ka: stage(0.5, 2.0, *ka), (k, acc))
+    _, (dp, dv, du, dW) = stage(1.0, 1.0, k, acc)
+    return p0 + dp, v0 + dv, so3.matmul(R0, so3.exp_small(du)), W0 + dW
 
 
 _STEPPERS = {"euler": _euler, "rk4": _rk4}
@@ -352,7 +358,9 @@ def step(params: VehicleParams, state: State, command: Array, exo: Exogenous | N
 
     Returns:
       The `State` after dt.  Rotor thrusts follow the first-order lag exactly; the body feels
-      their mean over the step.
+      their mean over the step.  The attitude update uses `so3.exp_small`, exact to rounding
+      while the body turns at most 1 rad per step (|Omega| dt <= 1: 1000 rad/s at 1 kHz); a
+      rollout counts a run beyond that as failed.
     """
     if integrator not in _STEPPERS:
         raise ValueError(f"unknown integrator {integrator!r}; choose one of {INTEGRATORS}")

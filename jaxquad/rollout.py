@@ -203,7 +203,10 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
     else:
         x_new = jax.lax.fori_loop(0, nsub, lambda i, xs: physics(xs, i, False), x)
         x_new = x_new._replace(R=so3.reorthonormalize(x_new.R))
-    finite = _finite(x_new)
+    # A run beyond the integrators' attitude range (|Omega| dt > 1 rad, `so3.exp_small`) is a
+    # tumbling vehicle: counted as failed like a non-finite one.
+    finite = _finite(x_new) & (so3.dot(x_new.Omega, x_new.Omega) * dt * dt
+                               <= so3.EXP_SMALL_MAX ** 2)
     acc = metrics.accumulate(acc, t=t, counting=t >= sc.transient, p=x.p, p_d=ref.p,
                              v_d=ref.v, R=x.R, R_d=out.R_d, f_cmd=f_cmd, f_sat=f_sat,
                              saturated=sat_rotor | out.un_saturated, finite=finite)

@@ -37,6 +37,8 @@ __all__ = [
     "trace",
     "eye",
     "exp",
+    "exp_small",
+    "EXP_SMALL_MAX",
     "log",
     "project",
     "from_columns",
@@ -196,6 +198,32 @@ def exp(w: Array) -> Array:
     a, b = _exp_coeffs(dot(w, w))
     W = hat(w)
     W2 = outer(w, w) - dot(w, w) * eye(w.dtype)  # hat(w)^2 = w w^T - |w|^2 I
+    return eye(w.dtype) + a * W + b * W2
+
+
+EXP_SMALL_MAX = 1.0  # rad: the range of `exp_small`
+
+
+def exp_small(w: Array) -> Array:
+    """exp(hat(w)) for a rotation vector with |w| <= EXP_SMALL_MAX (1 rad), w (3,) -> (3, 3).
+
+    Rodrigues' coefficients A = sin(t)/t and B = (1 - cos(t))/t^2 are entire functions of
+    t^2; their Taylor series, cut where the first dropped term is below the dtype's rounding
+    at t = 1 (t^10/11! = 2.5e-8 in float32, t^18/19! = 8e-18 in float64), give `exp` to
+    rounding with no square root, sine, cosine or division -- a third of a physics step's
+    arithmetic in `exp`.  The integrators use it: a physics step turns the body by
+    dt |Omega| (5e-3 rad at 5 rad/s and 1 kHz); the rollout counts a run whose
+    dt |Omega| exceeds the range as failed.  Beyond 1 rad it degrades; use `exp`.
+    """
+    x = dot(w, w)
+    terms = 4 if jnp.result_type(w) == jnp.float32 else 8
+    a = b = jnp.ones_like(x)
+    for k in range(terms, 0, -1):  # Horner: A = sum (-x)^k/(2k+1)!, B = sum (-x)^k/(2k+2)!
+        a = 1.0 - x * a / ((2 * k) * (2 * k + 1))
+        b = 1.0 - x * b / ((2 * k + 1) * (2 * k + 2))
+    b = 0.5 * b
+    W = hat(w)
+    W2 = outer(w, w) - x * eye(w.dtype)  # hat(w)^2 = w w^T - |w|^2 I
     return eye(w.dtype) + a * W + b * W2
 
 
