@@ -360,12 +360,12 @@ def _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n) -> R
     def local(g, p, d, s0):
         return rollout_batch(cfg, g, p, d, axes, s0, chunk, devices=None)
 
-    out_shape = jax.eval_shape(local, *args)
     # check_vma=False: the single-vehicle code does not know the mesh axis, and its scans'
-    # carries start from replicated values (initial states built from shared params).
+    # carries start from replicated values (initial states built from shared params).  The
+    # out_specs is a prefix (every output leaf split along its batch axis): no extra trace.
     fn = jax.shard_map(local, mesh=mesh, in_specs=tuple(spec(a, b) for a, b in
                                                         zip(args, batched)),
-                       out_specs=spec(out_shape, True), check_vma=False)
+                       out_specs=P("vehicles"), check_vma=False)
     out = fn(*args)
     return jax.tree_util.tree_map(lambda a: a[:n], out)
 
