@@ -740,6 +740,12 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
 
     env = top["envelope_draws"]
     env_chunks = -(-min(env, n) // c)  # the first chunks also log the error series
+    # When a chunk's logged positions are small (c x steps x 3 floats <= 256 MB), every chunk
+    # runs the logging program and the other one is never built: one trace and compilation
+    # fewer (~2 s of a 20 s study) for a per-step store.
+    steps = int(round(top["duration"] / top["control_dt"]))
+    if env_chunks and c * steps * 12 <= 256e6:
+        env_chunks = n_chunks
 
     nums = _numbers(study)
     todo = [i for i in range(n_chunks) if i not in done]
