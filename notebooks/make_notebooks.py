@@ -19,6 +19,8 @@ HERE = Path(__file__).resolve().parent
 SETUP = '''\
 import os
 SMALL = os.environ.get("JAXQUAD_NB_SMALL", "") == "1"  # the test suite's small configuration
+import jaxquad.devices
+jaxquad.devices.use_cpu_cores()  # one JAX CPU device per core; before the first computation
 '''
 
 

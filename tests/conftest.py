@@ -5,6 +5,13 @@ import tempfile
 import jax
 import pytest
 
+from jaxquad.devices import use_cpu_cores
+
+# The suite runs as the command line does: one JAX CPU device per core, set before JAX starts
+# and inherited (through XLA_FLAGS) by the CLI subprocesses that tests start, so in-process and
+# subprocess runs see the same devices (results are bit-reproducible per device count).
+N_DEVICES = use_cpu_cores()
+
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 # Full-size studies only when asked for; CI runs the small versions of the same tests.

@@ -6,7 +6,7 @@ import pytest
 from jaxquad import dynamics as D
 from jaxquad import so3
 from jaxquad.errors import JaxquadError
-from jaxquad.params import VehicleParams, ardrone2
+from jaxquad.params import ardrone2
 
 step_jit = jax.jit(D.step, static_argnames="integrator")
 rollout = jax.jit(D.rollout_open_loop, static_argnames="integrator")

@@ -198,12 +198,15 @@ print("SUMMARY" + json.dumps(s))
 """
 
 
-def test_sharded_over_two_devices_same_summary(good_run):
+def test_another_device_count_same_summary(good_run):
+    """The study sharded over 2 devices and on 1 (whichever the suite's process does not use)
+    gives the same summary."""
     _, s = good_run
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+    n = 1 if len(jax.devices()) > 1 else 2
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}",
                JAX_PLATFORMS="cpu")
     study = json.dumps(dict(GOOD, envelope_draws=12))
-    r = subprocess.run([sys.executable, "-c", _SHARD.format(n=2), study], capture_output=True,
+    r = subprocess.run([sys.executable, "-c", _SHARD.format(n=n), study], capture_output=True,
                        text=True, env=env, cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     s2 = json.loads(r.stdout.split("SUMMARY", 1)[1])

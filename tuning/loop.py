@@ -13,6 +13,7 @@ import dataclasses
 import io
 import json
 import math
+import sys
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -194,6 +195,11 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
             state, theta, opt_state = ck
             if state.get("config") != cfg.as_dict():
                 raise JaxquadError("cannot resume: the config differs from the checkpoint's")
+            if state.get("devices", len(jax.devices())) != len(jax.devices()):
+                # the batch is split over the devices: another count rounds differently
+                print(f"jaxquad: resuming on {len(jax.devices())} devices from a checkpoint "
+                      f"written on {state['devices']}: the continuation is not bit-identical "
+                      "to an uninterrupted run", file=sys.stderr)
             start, history, best = state["iteration"], state["history"], state["best"]
             # JSON stores non-finite floats as null
             best["val_cost"] = math.inf if best["val_cost"] is None else best["val_cost"]
@@ -237,7 +243,8 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
         if out is not None and (it % t["checkpoint_every"] == 0 or it == n_iter
                                 or stopped_early):
             _save_checkpoint(out, it, theta, opt_state,
-                             {"config": cfg.as_dict(), "history": history, "best": best})
+                             {"config": cfg.as_dict(), "history": history, "best": best,
+                              "devices": len(jax.devices())})
             if stop_after is not None and it - start >= stop_after:
                 if bar is not None:
                     bar.close()
@@ -262,6 +269,9 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
         "seeds": {"seed": cfg["draws"]["seed"], "train_key": "fold_in(key(seed), 0)",
                   "validation_key": "fold_in(key(seed), 1)"},
         "config": cfg.as_dict(),
+        # results are bit-reproducible for a seed and a device count (the draws are split
+        # over the devices; another count rounds differently in float32)
+        "devices": len(jax.devices()),
     }
     if out is not None:
         _write_outputs(out, tuner, result, history, tuned_gains)
