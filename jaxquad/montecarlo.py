@@ -762,16 +762,26 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
                desc=f"montecarlo {n} draws")
     computed = 0
     results: dict[int, dict] = dict(done)
+
+    def dispatch(i):  # asynchronous: returns device arrays still being computed
+        idx = _indices(i * c, c, sharding)
+        return [fn(nums, idx) for fn in fns_for(i)]
+
+    # One chunk in flight ahead: chunk i + 1 is dispatched before chunk i is fetched, so its
+    # computation overlaps chunk i's transfer, checkpoint write and bookkeeping.
+    todo = [i for i in range(n_chunks) if i not in results]
+    if _stop_after_chunks is not None:
+        todo = todo[:_stop_after_chunks + 1]
+    pending = dispatch(todo[0]) if todo else None
     try:
-        for i in range(n_chunks):
-            if i in results:
-                continue
+        for pos, i in enumerate(todo):
             if _stop_after_chunks is not None and computed >= _stop_after_chunks:
                 raise StopForTest(f"stopped after {computed} chunks")
-            idx = _indices(i * c, c, sharding)
+            current = pending
+            pending = dispatch(todo[pos + 1]) if pos + 1 < len(todo) else None
             flat: dict[str, np.ndarray] = {}
-            for j, fn in enumerate(fns_for(i)):
-                r = _to_host(fn(nums, idx))
+            for j, out_j in enumerate(current):
+                r = _to_host(out_j)
                 draw_keys = ("param", "latency", "p0_offset", "att0_offset")
                 if j == 0:
                     _flatten("draw.", {k: r[k] for k in draw_keys}, flat)
