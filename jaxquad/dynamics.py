@@ -326,11 +326,12 @@ def _rk4(params, state: State, f: Array, exo: Exogenous, dt, aero: str) -> tuple
     dv, dW = accelerations(params, R0, v0, W0, f, exo, aero)
     k = (W0, dv, dW)
     acc = tuple((dt / 6.0) * x for x in (v0, dv, W0, dW))
-    # Stages written out, not a fori_loop over one stage body: XLA fuses across stages (at
-    # batch 4096: 16.6 M steps/s against 11.8 M for a loop over stages 2-4, compile 4.0 s
-    # against 3.5 s for the whole forward rollout).
-    k, acc = stage(0.5, 2.0, k, acc)
-    k, acc = stage(0.5, 2.0, k, acc)
+    # Stages 2 and 3 (c = 1/2, weight 2) share one body in a loop of two, stage 4 (c = 1) is
+    # written out so that XLA fuses it with the update.  At batch 4096: 14.8 M steps/s; all
+    # stages written out 16.6 M, a fori_loop over stages 2-4 11.8 M.  The loop keeps three
+    # copies of the right-hand side in the graph instead of four: compile time (forward ~0.5 s
+    # less, reverse-mode gradients more) over the last 12 % of throughput.
+    k, acc = jax.lax.fori_loop(0, 2, lambda _, ka: stage(0.5, 2.0, *ka), (k, acc))
     _, (dp, dv, du, dW) = stage(1.0, 1.0, k, acc)
     return p0 + dp, v0 + dv, so3.matmul(R0, so3.exp_small(du)), W0 + dW
 

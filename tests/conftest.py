@@ -7,9 +7,12 @@ import pytest
 
 from jaxquad.devices import use_cpu_cores
 
-# The suite runs as the command line does: one JAX CPU device per core, set before JAX starts
-# and inherited (through XLA_FLAGS) by the CLI subprocesses that tests start, so in-process and
-# subprocess runs see the same devices (results are bit-reproducible per device count).
+# One JAX CPU device for the suite, in-process and in the CLI subprocesses tests start (they
+# inherit JAXQUAD_CPU_DEVICES), so that both see the same devices (results are bit-reproducible
+# per device count).  One, not one per core: the suite's many small compilations run faster
+# (measured: the tuner's resume test 40 s against 75 s on 2 devices).  The sharded path is
+# tested explicitly in subprocesses with 2 devices (test_sharding, test_montecarlo).
+os.environ.setdefault("JAXQUAD_CPU_DEVICES", "1")
 N_DEVICES = use_cpu_cores()
 
 os.environ.setdefault("MPLBACKEND", "Agg")

@@ -103,10 +103,12 @@ def test_unrolled_and_looped_substeps_agree():
     sc = scn.get("sim-wind", duration=2.0)
     p = ro.default_params()
     draw = sc.disturbance.nominal()
-    a = ro.rollout(ro.RolloutConfig(sc, C.super_twisting(), unroll_substeps=True), C.STGains(),
-                   p, draw)
-    b = ro.rollout(ro.RolloutConfig(sc, C.super_twisting(), unroll_substeps=False), C.STGains(),
-                   p, draw)
+    # euler: the substep structure is the same for both integrators, and five written-out
+    # RKMK-4 steps make a graph that takes long to compile
+    a = ro.rollout(ro.RolloutConfig(sc, C.super_twisting(), integrator="euler",
+                                    unroll_substeps=True), C.STGains(), p, draw)
+    b = ro.rollout(ro.RolloutConfig(sc, C.super_twisting(), integrator="euler",
+                                    unroll_substeps=False), C.STGains(), p, draw)
     np.testing.assert_allclose(a.log.p, b.log.p, atol=2e-5)
 
 

@@ -136,13 +136,13 @@ def test_exp_small_is_exp_to_rounding_within_its_range(x64):
     """The integrators' series exp equals Rodrigues' formula to the dtype's rounding for
     |w| <= 1 rad (and its gradient too), and it is not valid far beyond (so the range matters)."""
     rng = np.random.default_rng(5)
-    for r in list(rng.uniform(0.0, 1.0, 200)) + [0.0, 1e-9, 1.0]:
-        d = rng.normal(size=3)
-        w = jnp.asarray(d / np.linalg.norm(d) * r)
-        np.testing.assert_allclose(so3.exp_small(w), so3.exp(w), atol=4e-16)
-        np.testing.assert_allclose(so3.exp_small(w.astype(jnp.float32)), so3.exp(w),
-                                   atol=3e-7)
-        jac = jax.jacfwd(so3.exp_small)(w)
-        np.testing.assert_allclose(jac, jax.jacfwd(so3.exp)(w), atol=2e-15)
+    d = rng.normal(size=(60, 3))
+    r = np.concatenate([rng.uniform(0.0, 1.0, 57), [0.0, 1e-9, 1.0]])
+    w = jnp.asarray(d / np.linalg.norm(d, axis=1, keepdims=True) * r[:, None])
+    small, exact = jax.jit(jax.vmap(so3.exp_small)), jax.jit(jax.vmap(so3.exp))
+    np.testing.assert_allclose(small(w), exact(w), atol=4e-16)
+    np.testing.assert_allclose(small(w.astype(jnp.float32)), exact(w), atol=3e-7)
+    jac = jax.jit(jax.vmap(jax.jacfwd(so3.exp_small)))(w)
+    np.testing.assert_allclose(jac, jax.jit(jax.vmap(jax.jacfwd(so3.exp)))(w), atol=2e-15)
     w = jnp.asarray([0.0, 0.0, 4.0])
     assert float(jnp.max(jnp.abs(so3.exp_small(w) - so3.exp(w)))) > 1e-6
