@@ -151,10 +151,12 @@ def saturate(params: VehicleParams, f: Array) -> tuple[Array, Array]:
 
 def rotor_speeds(params: VehicleParams, f: Array) -> Array:
     """Rotor speeds omega_i = sqrt(f_i / k_T), rad/s, from thrusts f (4,) N."""
-    x = jnp.maximum(f, 0.0) / params.thrust_coeff
+    x = jnp.maximum(f, 0.0)
     pos = x > 0
-    # Double where: sqrt has an infinite gradient at 0 (an idle rotor).
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+    # Double where: sqrt has an infinite gradient at 0 (an idle rotor).  sqrt(f) / sqrt(k_T):
+    # one flight-constant factor instead of a division per rotor and step.
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0) * jax.lax.rsqrt(
+        params.thrust_coeff)
 
 
 # --- forces and moments -----------------------------------------------------------------------
@@ -208,13 +210,9 @@ def gyroscopic_moment(params: VehicleParams, Omega: Array, f: Array) -> Array:
     Rotor i has angular momentum I_r sigma_i omega_i e3 in the body; its reaction on the body is
     -Omega x (sum_i I_r sigma_i omega_i e3).  Zero when the four rotors are balanced (Remark 1).
     """
-    # omega_i = sqrt(f_i / k_T) = sqrt(f_i) / sqrt(k_T): one flight-constant factor instead of
-    # a division per rotor and step (the closed loop's hottest line after the integrator).
-    x = jnp.maximum(f, 0.0)
-    pos = x > 0
-    r = jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)  # double where: sqrt'(0) = inf
-    h = (params.rotor_inertia * jax.lax.rsqrt(params.thrust_coeff)) * (
-        _SPIN[0] * r[0] + _SPIN[1] * r[1] + _SPIN[2] * r[2] + _SPIN[3] * r[3])
+    w = rotor_speeds(params, f)
+    h = params.rotor_inertia * (_SPIN[0] * w[0] + _SPIN[1] * w[1] + _SPIN[2] * w[2]
+                                + _SPIN[3] * w[3])
     # Omega x (h e3) = h (Omega_y, -Omega_x, 0)
     return -h * jnp.stack([Omega[1], -Omega[0], jnp.zeros_like(Omega[0])])
 
@@ -269,7 +267,7 @@ def accelerations(params: VehicleParams, R: Array, v: Array, Omega: Array, f: Ar
 def motor_coefficients(params: VehicleParams, dt: float) -> tuple[Array, Array]:
     """(decay, mean weight) of the first-order motor lag over a step dt: exp(-dt / tau) and
     tau / dt (1 - exp(-dt / tau)), both 0 for ideal motors (tau = 0).  Constant over a flight:
-    a rollout computes them once instead of two exponentials per physics step."""
+    a rollout computes them once per control step, not in every physics substep."""
     tau = params.motor_tau
     pos = tau > 0
     tau_s = jnp.where(pos, tau, 1.0)  # double where: no division by tau = 0 in value or gradient

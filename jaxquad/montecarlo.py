@@ -769,7 +769,6 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
 
     # One chunk in flight ahead: chunk i + 1 is dispatched before chunk i is fetched, so its
     # computation overlaps chunk i's transfer, checkpoint write and bookkeeping.
-    todo = [i for i in range(n_chunks) if i not in results]
     if _stop_after_chunks is not None:
         todo = todo[:_stop_after_chunks + 1]
     pending = dispatch(todo[0]) if todo else None

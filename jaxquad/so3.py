@@ -210,10 +210,10 @@ def exp_small(w: Array) -> Array:
     Rodrigues' coefficients A = sin(t)/t and B = (1 - cos(t))/t^2 are entire functions of
     t^2; their Taylor series, cut where the first dropped term is below the dtype's rounding
     at t = 1 (t^10/11! = 2.5e-8 in float32, t^18/19! = 8e-18 in float64), give `exp` to
-    rounding with no square root, sine, cosine or division -- a third of a physics step's
-    arithmetic in `exp`.  The integrators use it: a physics step turns the body by
-    dt |Omega| (5e-3 rad at 5 rad/s and 1 kHz); the rollout counts a run whose
-    dt |Omega| exceeds the range as failed.  Beyond 1 rad it degrades; use `exp`.
+    rounding with no square root, sine, cosine or division.  The integrators use it: a
+    physics step turns the body by dt |Omega| (5e-3 rad at 5 rad/s and 1 kHz); the rollout
+    counts a run whose dt |Omega| exceeds the range as failed.  Beyond 1 rad it degrades; use
+    `exp`.
     """
     x = dot(w, w)
     terms = 4 if jnp.result_type(w) == jnp.float32 else 8
