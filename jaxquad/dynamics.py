@@ -43,6 +43,9 @@ __all__ = [
     "motor_response",
     "aero_model",
     "AERO_MODELS",
+    "inertia_model",
+    "INERTIA_MODELS",
+    "exact_models",
     "step",
     "rollout_open_loop",
     "INTEGRATORS",
@@ -53,6 +56,9 @@ INTEGRATORS = ("rk4", "euler")
 # only, exactly what "full" computes when side_area, lift_area and aero_moment are zero (the
 # default vehicle) without its two atan2 and three square roots per step.
 AERO_MODELS = ("full", "drag")
+# "full": any inertia matrix; "diagonal": its diagonal only, exact (and cheaper in the rollout's
+# structure-of-arrays physics, `soa`) when the off-diagonal products of inertia are zero.
+INERTIA_MODELS = ("full", "diagonal")
 
 # Spin sense sigma_i of rotor i about +e3 (body down).  A rotor spinning with sigma_i = +1 exerts a
 # reaction torque -Q_i e3 on the body; tau_psi = Q2+Q3-Q1-Q4 therefore means sigma = (+,-,-,+).
@@ -228,6 +234,28 @@ def aero_model(params: VehicleParams) -> str:
     """The cheapest exact aerodynamic model for `params`: "drag" when side_area, lift_area and
     aero_moment are concretely zero, else "full" (also for traced parameters)."""
     return "drag" if _beyond_drag(params) is False else "full"
+
+
+def inertia_model(params: VehicleParams) -> str:
+    """"diagonal" when the inertia matrix is concretely diagonal (the default vehicle, and Monte
+    Carlo's per-axis inertia errors of it), else "full" (also for traced parameters)."""
+    return "diagonal" if _off_diagonal(params) is False else "full"
+
+
+def exact_models(params: VehicleParams) -> dict:
+    """The cheapest exact static model choices for `params`, as `RolloutConfig` keywords:
+    {"aerodynamics": `aero_model(params)`, "inertia": `inertia_model(params)`}."""
+    return {"aerodynamics": aero_model(params), "inertia": inertia_model(params)}
+
+
+def _off_diagonal(params: VehicleParams) -> bool | None:
+    """True if the inertia has a concretely nonzero off-diagonal entry, False if it is concretely
+    diagonal, None if that cannot be known (traced)."""
+    v = concrete_array(params.inertia)
+    if v is None:
+        return None
+    v = np.asarray(v)
+    return bool(np.any(v[..., ~np.eye(3, dtype=bool)] != 0))
 
 
 def _beyond_drag(params: VehicleParams) -> bool | None:

@@ -521,7 +521,7 @@ def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding, envelope: bool)
     wrapped = per_draw or mismatch
     base = _nominal_params(study)
     con = with_sensing(inner, noise, lmax, base if mismatch else None) if wrapped else inner
-    cfg = ro.RolloutConfig(sc, con, None, log=envelope, aerodynamics=dynamics.aero_model(base),
+    cfg = ro.RolloutConfig(sc, con, None, log=envelope, **dynamics.exact_models(base),
                            **_rollout_cfg_args(top))
     gains = inner.default_gains() if spec.gains is None else ctl.gains_from_dict(inner,
                                                                                  spec.gains)

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import controllers as ctl
-from . import dynamics, metrics, so3
+from . import dynamics, metrics, so3, soa
 from . import scenarios as scn
 from .errors import JaxquadError
 from .params import VehicleParams, ardrone2
@@ -29,6 +29,9 @@ from .trajectories import Reference
 
 __all__ = ["RolloutConfig", "Log", "Result", "rollout", "initial_state", "simulate",
            "simulate_batch", "rollout_batch", "sample_draws", "default_params"]
+
+
+PHYSICS = ("soa", "reference")  # the physics substeps: `soa.substeps` or `dynamics.step`
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,13 +46,20 @@ class RolloutConfig:
       control_dt: control period, s (200 Hz); a whole multiple of dt.
       integrator: "rk4" (RKMK-4) or "euler" (semi-implicit Euler with exp).
       log: return the per-control-step `Log` (False: metrics only, for batched studies).
-      unroll_substeps: write the physics substeps out in the graph (faster forward runs, lets
-        XLA fuse a whole control step) instead of an inner `lax.scan` (a graph 1/substeps the
-        size: much faster to compile, above all for gradients).
+      unroll_substeps: write the physics substeps out in the graph instead of an inner loop
+        (no faster at run time, measured; a graph 1/substeps the size compiles much faster,
+        above all for gradients; `bench` unrolls one control step to count its FLOPs).
       aerodynamics: "full" (drag, side force, lift, moments) or "drag" (the drag alone: exact
         and cheaper when the vehicle's side_area, lift_area and aero_moment are zero, as for the
-        default vehicle; `dynamics.aero_model(params)` says which applies).  The conveniences
-        (`simulate`, the tuner, Monte Carlo, bench) choose it from their parameters.
+        default vehicle; `dynamics.aero_model(params)` says which applies).
+      inertia: "full" or "diagonal" (exact and cheaper when the inertia matrix is diagonal, as
+        for the default vehicle; `dynamics.inertia_model(params)`).  The conveniences
+        (`simulate`, the tuner, Monte Carlo, bench, ZN) choose both from their parameters with
+        `dynamics.exact_models(params)`.
+      physics: "soa" (default: `soa.substeps`, the equations of `dynamics.step` written with
+        every 3-vector as three scalars, which XLA fuses into far fewer loops; measured at
+        batch 4096: Euler 34 -> 40 M, RK4 14 -> 20 M steps/s) or "reference" (`dynamics.step`
+        itself).  Both give the same trajectories to float rounding (tests compare them).
       remat_chunk: if > 0, scan over chunks of about this many control steps, each under
         `jax.checkpoint`, so a reverse-mode gradient stores one carry per chunk and recomputes
         inside it: memory ~ sqrt of the horizon instead of linear (the chunk is the largest
@@ -66,6 +76,8 @@ class RolloutConfig:
     unroll_substeps: bool = False
     remat_chunk: int = 0
     aerodynamics: str = "full"
+    inertia: str = "full"
+    physics: str = "soa"
 
     def __post_init__(self) -> None:
         if not (self.dt > 0 and self.control_dt > 0):
@@ -80,6 +92,12 @@ class RolloutConfig:
         if self.aerodynamics not in dynamics.AERO_MODELS:
             raise JaxquadError(f"unknown aerodynamic model {self.aerodynamics!r}; choose one of "
                                f"{', '.join(dynamics.AERO_MODELS)}")
+        if self.inertia not in dynamics.INERTIA_MODELS:
+            raise JaxquadError(f"unknown inertia model {self.inertia!r}; choose one of "
+                               f"{', '.join(dynamics.INERTIA_MODELS)}")
+        if self.physics not in PHYSICS:
+            raise JaxquadError(f"unknown physics implementation {self.physics!r}; choose one "
+                               f"of {', '.join(PHYSICS)}")
         if self.total_time <= 0:
             raise JaxquadError("duration must be > 0")
 
@@ -196,7 +214,13 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
         return dynamics.step(params, xs, f_sat, exo, dt, cfg.integrator,
                              renormalize=renormalize, aero=cfg.aerodynamics, motor=motor)
 
-    if cfg.unroll_substeps:
+    if cfg.physics == "soa":
+        x_new = soa.substeps(params, x, f_sat, lambda ti, p: dynamics.Exogenous(
+            fam.wind(draw, ti, p), fam.force(draw, ti, p), fam.torque(draw, ti, p)),
+            t, dt, nsub, cfg.integrator, cfg.aerodynamics, cfg.inertia, motor,
+            cfg.unroll_substeps)
+        x_new = x_new._replace(R=so3.reorthonormalize(x_new.R))
+    elif cfg.unroll_substeps:
         x_new = x
         for i in range(nsub):
             x_new = physics(x_new, i, i == nsub - 1)
@@ -247,6 +271,9 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
     if cfg.aerodynamics == "drag" and dynamics._beyond_drag(params):
         raise JaxquadError("aerodynamics='drag' ignores this vehicle's side_area, lift_area or "
                            "aero_moment; use aerodynamics='full'")
+    if cfg.inertia == "diagonal" and dynamics._off_diagonal(params):
+        raise JaxquadError("inertia='diagonal' ignores this vehicle's products of inertia; use "
+                           "inertia='full'")
     carry0 = _initial_carry(cfg, gains, params, state0)
     step = functools.partial(_control_step, cfg, (gains, params, draw))
     n, c = cfg.n_control, _chunk(cfg)
@@ -421,7 +448,7 @@ def simulate(scenario="circle", controller="st", gains=None, params=None, key=No
     """
     sc, con, gains, params = _resolve(scenario, controller, gains, params, wind, duration)
     cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log,
-                        aerodynamics=dynamics.aero_model(params))
+                        **dynamics.exact_models(params))
     draw = sc.disturbance.nominal() if key is None else sc.disturbance.sample(key)
     return _run(cfg, gains, params, draw)
 
@@ -437,7 +464,7 @@ def simulate_batch(scenario="circle", controller="st", gains=None, params=None, 
     """
     sc, con, gains, params = _resolve(scenario, controller, gains, params, wind, duration)
     cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log,
-                        aerodynamics=dynamics.aero_model(params))
+                        **dynamics.exact_models(params))
     key = jax.random.key(0) if key is None else key
     draws = sample_draws(sc.disturbance, key, n)
     return _run_batch(cfg, gains, params, draws, (0 if batch_gains else None,

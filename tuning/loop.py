@@ -92,7 +92,7 @@ class Tuner:
         self.params = ro.default_params()
         self.rollout_cfg = ro.RolloutConfig(self.scenario, self.controller, log=False,
                                             integrator=top["integrator"],
-                                            aerodynamics=dynamics.aero_model(self.params),
+                                            **dynamics.exact_models(self.params),
                                             # checkpointing only pays in reverse mode
                                             # (forward mode stores nothing; measured 13 %
                                             # slower with it)

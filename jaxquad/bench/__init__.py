@@ -58,7 +58,7 @@ def _setup(duration: float, integrator: str, batch: int, *, remat_chunk: int = 0
     params = ro.default_params()
     cfg = ro.RolloutConfig(sc, con, None, 1e-3, 5e-3, integrator, log=False,
                            unroll_substeps=unroll, remat_chunk=remat_chunk,
-                           aerodynamics=dynamics.aero_model(params))
+                           **dynamics.exact_models(params))
     draws = ro.sample_draws(sc.disturbance, jax.random.key(seed), batch)
     return cfg, con.default_gains(), params, draws
 
@@ -80,12 +80,17 @@ def _flops_per_step(integrator: str) -> float:
     import jax.numpy as jnp
 
     from .. import rollout as ro
+    from .. import soa
 
     cfg, gains, params, draws = _setup(0.005, integrator, 1, unroll=True)
     draw = jax.tree_util.tree_map(lambda a: a[0], draws)
     carry = ro._initial_carry(cfg, gains, params)
     fn = jax.jit(lambda c, k: ro._control_step(cfg, (gains, params, draw), c, k)[0])
-    cost = fn.lower(carry, jnp.zeros((), jnp.int32)).compile().cost_analysis()
+    soa._UNROLL_STAGES = True  # RK4's loop over stages 2-3 too
+    try:
+        cost = fn.lower(carry, jnp.zeros((), jnp.int32)).compile().cost_analysis()
+    finally:
+        soa._UNROLL_STAGES = False
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     return float(cost.get("flops", float("nan"))) / cfg.substeps
 

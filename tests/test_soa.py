@@ -1,0 +1,138 @@
+"""The structure-of-arrays physics (`jaxquad.soa`) against the reference `dynamics.step`."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxquad import controllers as C
+from jaxquad import dynamics, so3, soa
+from jaxquad import rollout as ro
+from jaxquad import scenarios as scn
+from jaxquad.errors import JaxquadError
+from jaxquad.params import ardrone2
+
+vec = st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3)
+
+
+@settings(max_examples=30, deadline=None)
+@given(vec, vec, st.lists(st.floats(-2.0, 2.0), min_size=9, max_size=9))
+def test_vec3_mat3_algebra_matches_so3(a, b, m):
+    a, b, M = np.array(a), np.array(b), np.array(m).reshape(3, 3)
+    A, B, MM = soa.Vec3.of(a), soa.Vec3.of(b), soa.Mat3.of(M)
+    np.testing.assert_allclose(A.cross(B).array(), np.cross(a, b), atol=1e-6)
+    np.testing.assert_allclose(A.dot(B), a @ b, atol=1e-6)
+    np.testing.assert_allclose((MM @ A).array(), M @ a, atol=1e-5)
+    np.testing.assert_allclose((MM @ MM).array(), M @ M, atol=1e-5)
+    np.testing.assert_allclose((2.0 * A - B + A).array(), 3 * a - b, atol=1e-6)
+    np.testing.assert_allclose(soa.exp_small(A).array(), so3.exp_small(jnp.asarray(a)),
+                               atol=1e-6)
+    np.testing.assert_allclose(soa._exp_small_e3(A).array(),
+                               np.asarray(so3.exp_small(jnp.asarray(a)))[:, 2], atol=1e-6)
+
+
+def _vehicle(tilted_inertia: bool, motor_tau: float, lift: bool):
+    kw = {"motor_tau": motor_tau}
+    if tilted_inertia:  # products of inertia: the "full" path must use all of J
+        J = np.diag([2.2e-3, 3.0e-3, 4.8e-3])
+        J[0, 1] = J[1, 0] = 2e-4
+        J[0, 2] = J[2, 0] = -1e-4
+        kw["inertia"] = J
+    if lift:
+        kw.update(lift_area=0.02, side_area=0.01, aero_moment=np.array([1e-4, 2e-4, 1e-4]))
+    return ardrone2(**kw)
+
+
+def _exogenous(t, p):  # wind, force and torque varying in time and space
+    return dynamics.Exogenous(
+        wind=jnp.stack([1.5 * jnp.sin(3.0 * t), 0.5 + p[0], -0.3 * p[2]]),
+        force=jnp.stack([0.05 * jnp.cos(t), -0.02, 0.01 * p[1]]),
+        torque=jnp.stack([1e-4 * jnp.sin(t), -2e-4, 5e-5 * p[0]]))
+
+
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+@pytest.mark.parametrize("tilted,tau,lift", [(False, 0.0, False), (True, 0.02, True)])
+def test_substeps_match_the_reference_step_in_float64(x64, integrator, tilted, tau, lift):
+    params = _vehicle(tilted, tau, lift).astype(jnp.float64)
+    R = so3.exp(jnp.array([0.3, -0.2, 1.0]))
+    x0 = dynamics.State(p=jnp.array([0.2, -0.1, -1.5]), v=jnp.array([0.4, -0.3, 0.1]), R=R,
+                        Omega=jnp.array([0.8, -1.1, 0.5]), rotor=jnp.array([1.0, 1.1, 0.9, 1.05]))
+    cmd = jnp.array([1.2, 0.9, 1.0, 1.1])
+    dt, n, t0 = 1e-3, 5, 0.37
+    aero = "full" if lift else "drag"
+    ref = x0
+    for i in range(n):
+        ref = dynamics.step(params, ref, cmd, _exogenous(t0 + i * dt, ref.p), dt, integrator,
+                            renormalize=False, aero=aero)
+    inertias = ["full"] if tilted else ["full", "diagonal"]
+    for inertia in inertias:
+        for unroll in (False, True):
+            got = soa.substeps(params, x0, cmd, _exogenous, t0, dt, n, integrator, aero,
+                               inertia, unroll=unroll)
+            for a, b in zip(got, ref):
+                np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-13)
+    # ... and the state really moved (the comparison is not between two copies of x0)
+    assert float(jnp.max(jnp.abs(ref.Omega - x0.Omega))) > 1e-3
+
+
+def test_substeps_need_a_known_inertia_model():
+    p = ro.default_params()
+    x0 = dynamics.hover_state(p)
+    with pytest.raises(ValueError, match="unknown inertia model"):
+        soa.substeps(p, x0, x0.rotor, lambda t, q: dynamics.Exogenous.zero(), 0.0, 1e-3, 2,
+                     inertia="sparse")
+
+
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+def test_rollout_trajectories_match_the_reference_path(integrator):
+    sc = scn.get("circle", wind="persistent", duration=2.0)
+    p = ro.default_params()
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(3), 4)
+    cfg = ro.RolloutConfig(sc, C.make("st"), integrator=integrator, **dynamics.exact_models(p))
+    assert (cfg.physics, cfg.inertia, cfg.aerodynamics) == ("soa", "diagonal", "drag")
+    fast = ro.rollout_batch(cfg, C.STGains(), p, draws)
+    ref = ro.rollout_batch(dataclasses.replace(cfg, physics="reference"), C.STGains(), p, draws)
+    # float32 over 400 control steps of a chattering closed loop (measured: 2e-7 m, 1e-5 rad/s)
+    np.testing.assert_allclose(fast.log.p, ref.log.p, atol=2e-6)
+    np.testing.assert_allclose(fast.log.R, ref.log.R, atol=1e-5)
+    np.testing.assert_allclose(fast.log.Omega, ref.log.Omega, atol=2e-4)
+    np.testing.assert_allclose(fast.metrics.rmse_m, ref.metrics.rmse_m, rtol=1e-3)
+
+
+def test_gradient_through_the_soa_physics_matches_the_reference(x64):
+    sc = scn.get("circle", wind="persistent", duration=0.2)
+    p = ro.default_params(jnp.float64)
+    draw = sc.disturbance.nominal()
+    g0 = C.STGains()
+
+    def loss(cfg, scale):
+        g = dataclasses.replace(g0, k_n=g0.k_n * scale[0], H_a=g0.H_a * scale[1])
+        return ro.rollout(cfg, g, p, draw).metrics.mse_m2
+
+    cfg = ro.RolloutConfig(sc, C.make("st"), integrator="rk4", log=False,
+                           **dynamics.exact_models(p))
+    ones = jnp.ones(2)
+    fast = jax.jacfwd(lambda s: loss(cfg, s))(ones)
+    ref = jax.jacfwd(lambda s: loss(dataclasses.replace(cfg, physics="reference"), s))(ones)
+    np.testing.assert_allclose(fast, ref, rtol=1e-7)
+    assert np.all(np.abs(np.asarray(ref)) > 0)
+
+
+def test_inertia_model_choice_and_its_guard():
+    assert dynamics.inertia_model(ardrone2()) == "diagonal"
+    tilted = _vehicle(True, 0.0, False).astype(jnp.float32)
+    assert dynamics.inertia_model(tilted) == "full"
+    assert dynamics.exact_models(ardrone2(lift_area=0.01)) == {"aerodynamics": "full",
+                                                               "inertia": "diagonal"}
+    sc = scn.get("hover-fan", duration=0.05)
+    cfg = ro.RolloutConfig(sc, C.make("st"), inertia="diagonal")
+    with pytest.raises(JaxquadError, match="inertia='diagonal' ignores"):
+        ro.rollout(cfg, C.STGains(), tilted, sc.disturbance.nominal())
+    with pytest.raises(JaxquadError, match="unknown inertia model"):
+        ro.RolloutConfig(sc, C.make("st"), inertia="sparse")
+    with pytest.raises(JaxquadError, match="unknown physics implementation"):
+        ro.RolloutConfig(sc, C.make("st"), physics="fast")
