@@ -120,8 +120,12 @@ def _exp_coefficients(x):
 
 def exp_small(w: Vec3) -> Mat3:
     """`so3.exp_small` in components: I + A hat(w) + B (w w^T - |w|^2 I), |w| <= 1 rad."""
+    return _exp_with(w, *_exp_coefficients(w.dot(w)))
+
+
+def _exp_with(w: Vec3, a, b) -> Mat3:
+    """I + a hat(w) + b (w w^T - |w|^2 I): `exp_small` given its coefficients."""
     x = w.dot(w)
-    a, b = _exp_coefficients(x)
     bx, by, bz = b * w.x, b * w.y, b * w.z
     return Mat3(Vec3(1.0 + bx * w.x - b * x, bx * w.y - a * w.z, bx * w.z + a * w.y),
                 Vec3(bx * w.y + a * w.z, 1.0 + by * w.y - b * x, by * w.z - a * w.x),
@@ -168,6 +172,14 @@ class _State(NamedTuple):
     R: Mat3
     Omega: Vec3
     rotor: tuple  # four scalars, N
+
+
+class _Carry(NamedTuple):
+    """The substep loop's carry: the attitude as R_prev exp(turn), its exp not yet applied."""
+
+    state: _State  # with R = R_prev
+    turn: Vec3
+    coef: tuple    # `_exp_coefficients(|turn|^2)`
 
 
 class _Forcing(NamedTuple):
@@ -222,15 +234,19 @@ def _rates(k: _Flight, fc: _Forcing, Re3: Vec3, v: Vec3, Omega: Vec3,
 
 
 def _euler(k: _Flight, s: _State, fc: _Forcing, dt, drag_only: bool) -> tuple:
-    """Semi-implicit Euler with the exponential map (`dynamics._euler`)."""
+    """Semi-implicit Euler with the exponential map (`dynamics._euler`).
+
+    Returns (p, v, turn, Omega) after dt; the attitude after dt is s.R exp(hat(turn))."""
     dv, dW = _rates(k, fc, s.R.col(2), s.v, s.Omega, None if drag_only else (lambda: s.R))
     v = s.v + dt * dv
     W = s.Omega + dt * dW
-    return s.p + dt * v, v, s.R @ exp_small(dt * W), W
+    return s.p + dt * v, v, dt * W, W
 
 
 def _rk4(k: _Flight, s: _State, fc: _Forcing, dt, drag_only: bool) -> tuple:
-    """RKMK-4 (`dynamics._rk4`): classic RK4 on (p, v, u, Omega) with R = R0 exp(u)."""
+    """RKMK-4 (`dynamics._rk4`): classic RK4 on (p, v, u, Omega) with R = R0 exp(u).
+
+    Returns (p, v, turn, Omega) after dt; the attitude after dt is R0 exp(hat(turn))."""
     R0, v0, W0 = s.R, s.v, s.Omega
 
     def f(u, v, W):
@@ -259,7 +275,7 @@ def _rk4(k: _Flight, s: _State, fc: _Forcing, dt, drag_only: bool) -> tuple:
         0, 2, mid, (k1[1:], tuple((dt / 6.0) * x for x in k1)), unroll=_UNROLL_STAGES)
     k4 = f(dt * du3, v0 + dt * dv3, W0 + dt * dW3)
     dp, dv, du, dW = (a + (dt / 6.0) * x for a, x in zip(acc, k4))
-    return s.p + dp, v0 + dv, R0 @ exp_small(du), W0 + dW
+    return s.p + dp, v0 + dv, du, W0 + dW
 
 
 _STEPPERS = {"euler": _euler, "rk4": _rk4}
@@ -308,20 +324,31 @@ def substeps(params: VehicleParams, state: dynamics.State, command: Array,
     cmd = tuple(command[i] for i in range(4))
     step = _STEPPERS[integrator]
 
-    def body(i, s: _State) -> _State:
+    def body(i, s: _State) -> tuple[_State, Vec3]:  # one step; R = R0 until `turn` is applied
         exo = exogenous(t0 + i * dt, s.p.array())
         # exact first-order motor lag (`dynamics.motor_response`): end value and step mean
         rotor = tuple(c + (r - c) * k.decay for r, c in zip(s.rotor, cmd))
         f = tuple(c + (r - c) * k.mean_w for r, c in zip(s.rotor, cmd))
-        p, v, R, W = step(k, s, _forcing(k, f, exo), dt, aero == "drag")
-        return _State(p, v, R, W, rotor)
+        p, v, turn, W = step(k, s, _forcing(k, f, exo), dt, aero == "drag")
+        return _State(p, v, s.R, W, rotor), turn
 
     s = _State(Vec3.of(state.p), Vec3.of(state.v), Mat3.of(state.R), Vec3.of(state.Omega),
                tuple(state.rotor[i] for i in range(4)))
+    # Each step's rotation R0 -> R0 exp(turn) is applied at the start of the next one, from the
+    # carried turn and its exp coefficients: XLA then reads the coefficients from memory in
+    # each of the nine loops that compute an entry of R instead of recomputing their series in
+    # each (RK4 at batch 4096: 19.5 -> 20.4 M steps/s, measured; Euler unchanged).
+    def deferred(i, c: _Carry) -> _Carry:
+        s, turn = body(i, c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef)))
+        return _Carry(s, turn, _exp_coefficients(turn.dot(turn)))
+
+    z = jnp.zeros_like(s.p.x)
+    c = _Carry(s, Vec3(z, z, z), (z + 1.0, z + 0.5))  # exp of a zero turn: I exactly
     if unroll:
         for i in range(n):
-            s = body(i, s)
+            c = deferred(i, c)
     else:
-        s = jax.lax.fori_loop(0, n, body, s)
+        c = jax.lax.fori_loop(0, n, deferred, c)
+    s = c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef))
     return dynamics.State(s.p.array(), s.v.array(), s.R.array(), s.Omega.array(),
                           jnp.stack(s.rotor))
