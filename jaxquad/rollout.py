@@ -31,7 +31,13 @@ __all__ = ["RolloutConfig", "Log", "Result", "rollout", "initial_state", "simula
            "simulate_batch", "rollout_batch", "sample_draws", "default_params"]
 
 
-PHYSICS = ("soa", "reference")  # the physics substeps: `soa.substeps` or `dynamics.step`
+# The physics substeps: `soa.substeps`, `dynamics.step`, or "auto": "soa" where a vmapped block
+# has at least SOA_MIN_BATCH vehicles, else "reference" (its fewer, wider loops cost less per
+# vehicle in small batches).  Measured, Euler at batch 64 / 256 / 512 on 2 devices: reference
+# 16.8 / 29.0 / 32.5 M steps/s, soa 11.0 / 28.0 / 34.3 M; RK4 at 64 / 256: 6.0 / 12.4 against
+# 5.4 / 16.2 M; one vehicle: 1.0 against 0.36 M (Euler).
+PHYSICS = ("auto", "soa", "reference")
+SOA_MIN_BATCH = 128
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,10 +62,12 @@ class RolloutConfig:
         for the default vehicle; `dynamics.inertia_model(params)`).  The conveniences
         (`simulate`, the tuner, Monte Carlo, bench, ZN) choose both from their parameters with
         `dynamics.exact_models(params)`.
-      physics: "soa" (default: `soa.substeps`, the equations of `dynamics.step` written with
-        every 3-vector as three scalars, which XLA fuses into far fewer loops; measured at
-        batch 4096: Euler 34 -> 40 M, RK4 14 -> 20 M steps/s) or "reference" (`dynamics.step`
-        itself).  Both give the same trajectories to float rounding (tests compare them).
+      physics: "soa" (`soa.substeps`: the equations of `dynamics.step` written with every
+        3-vector as three scalars, which XLA fuses into far fewer loops over a batch; measured
+        at batch 4096: Euler 35 -> 41 M, RK4 14 -> 20 M steps/s), "reference" (`dynamics.step`
+        itself: faster for one vehicle and small batches), or "auto" (default: "soa" for
+        vmapped blocks of at least `SOA_MIN_BATCH` vehicles, else "reference").  Both give the
+        same trajectories to float rounding (tests compare them).
       remat_chunk: if > 0, scan over chunks of about this many control steps, each under
         `jax.checkpoint`, so a reverse-mode gradient stores one carry per chunk and recomputes
         inside it: memory ~ sqrt of the horizon instead of linear (the chunk is the largest
@@ -77,7 +85,7 @@ class RolloutConfig:
     remat_chunk: int = 0
     aerodynamics: str = "full"
     inertia: str = "full"
-    physics: str = "soa"
+    physics: str = "auto"
 
     def __post_init__(self) -> None:
         if not (self.dt > 0 and self.control_dt > 0):
@@ -323,6 +331,9 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
         return _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n)
     run = jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0, s_ax))
     c = BATCH_CHUNK if chunk is None else int(chunk)
+    if cfg.physics == "auto":  # the width of one vmapped block decides
+        width = n if c <= 0 else min(n, c)
+        cfg = dataclasses.replace(cfg, physics="soa" if width >= SOA_MIN_BATCH else "reference")
     if c <= 0 or n <= c:
         return run(cfg, gains, params, draws, state0)
     blocks = -(-n // c)

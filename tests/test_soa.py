@@ -92,8 +92,9 @@ def test_rollout_trajectories_match_the_reference_path(integrator):
     sc = scn.get("circle", wind="persistent", duration=2.0)
     p = ro.default_params()
     draws = ro.sample_draws(sc.disturbance, jax.random.key(3), 4)
-    cfg = ro.RolloutConfig(sc, C.make("st"), integrator=integrator, **dynamics.exact_models(p))
-    assert (cfg.physics, cfg.inertia, cfg.aerodynamics) == ("soa", "diagonal", "drag")
+    cfg = ro.RolloutConfig(sc, C.make("st"), integrator=integrator, physics="soa",
+                           **dynamics.exact_models(p))
+    assert (cfg.inertia, cfg.aerodynamics) == ("diagonal", "drag")
     fast = ro.rollout_batch(cfg, C.STGains(), p, draws)
     ref = ro.rollout_batch(dataclasses.replace(cfg, physics="reference"), C.STGains(), p, draws)
     # float32 over 400 control steps of a chattering closed loop (measured: 2e-7 m, 1e-5 rad/s)
@@ -113,7 +114,7 @@ def test_gradient_through_the_soa_physics_matches_the_reference(x64):
         g = dataclasses.replace(g0, k_n=g0.k_n * scale[0], H_a=g0.H_a * scale[1])
         return ro.rollout(cfg, g, p, draw).metrics.mse_m2
 
-    cfg = ro.RolloutConfig(sc, C.make("st"), integrator="rk4", log=False,
+    cfg = ro.RolloutConfig(sc, C.make("st"), integrator="rk4", log=False, physics="soa",
                            **dynamics.exact_models(p))
     ones = jnp.ones(2)
     fast = jax.jacfwd(lambda s: loss(cfg, s))(ones)
@@ -136,3 +137,23 @@ def test_inertia_model_choice_and_its_guard():
         ro.RolloutConfig(sc, C.make("st"), inertia="sparse")
     with pytest.raises(JaxquadError, match="unknown physics implementation"):
         ro.RolloutConfig(sc, C.make("st"), physics="fast")
+
+
+def test_auto_physics_takes_soa_for_wide_blocks_only(monkeypatch):
+    calls = []
+    real = soa.substeps
+    monkeypatch.setattr(soa, "substeps", lambda *a, **k: calls.append(1) or real(*a, **k))
+    sc = scn.get("hover-fan", duration=0.01)
+    p = ro.default_params()
+    cfg = ro.RolloutConfig(sc, C.make("st"), integrator="euler", log=False)
+    assert cfg.physics == "auto"
+    for n, chunk, expected in ((8, None, 0), (ro.SOA_MIN_BATCH, None, 1),
+                               (2 * ro.SOA_MIN_BATCH, ro.SOA_MIN_BATCH // 2, 0)):
+        calls.clear()
+        draws = ro.sample_draws(sc.disturbance, jax.random.key(0), n)
+        jax.eval_shape(lambda d: ro.rollout_batch(cfg, C.STGains(), p, d, chunk=chunk,
+                                                  devices=None), draws)
+        assert len(calls) == expected, (n, chunk)
+    calls.clear()
+    jax.eval_shape(lambda: ro.rollout(cfg, C.STGains(), p, sc.disturbance.nominal()))
+    assert not calls  # one vehicle: the reference path
