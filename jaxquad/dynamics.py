@@ -357,12 +357,16 @@ def _rk4(params, state: State, f: Array, exo: Exogenous, dt, aero: str) -> tuple
     # stages written out 16.6 M, a fori_loop over stages 2-4 11.8 M.  The loop keeps three
     # copies of the right-hand side in the graph instead of four: compile time (forward ~0.5 s
     # less, reverse-mode gradients more) over the last 12 % of throughput.
-    k, acc = jax.lax.fori_loop(0, 2, lambda _, ka: stage(0.5, 2.0, *ka), (k, acc))
+    k, acc = jax.lax.fori_loop(0, 2, lambda _, ka: stage(0.5, 2.0, *ka), (k, acc),
+                               unroll=_UNROLL_STAGES)
     _, (dp, dv, du, dW) = stage(1.0, 1.0, k, acc)
     return p0 + dp, v0 + dv, so3.matmul(R0, so3.exp_small(du)), W0 + dW
 
 
 _STEPPERS = {"euler": _euler, "rk4": _rk4}
+# Write RK4's loop over stages 2-3 out (here and in `soa`): True only while `bench` counts
+# FLOPs, since XLA's cost analysis counts a loop body once; never for running (see `_rk4`).
+_UNROLL_STAGES = False
 
 
 def step(params: VehicleParams, state: State, command: Array, exo: Exogenous | None, dt,

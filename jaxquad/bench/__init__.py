@@ -71,26 +71,28 @@ def _forward_fn(cfg):
     return jax.jit(lambda g, p, d: ro.rollout_batch(cfg, g, p, d).metrics.rmse_m)
 
 
-def _flops_per_step(integrator: str) -> float:
+def _flops_per_step(integrator: str, physics: str) -> float:
     """XLA's FLOP count of one control step of one vehicle, per physics step.
 
     Cost analysis counts a loop body once, so it is asked about one control step with its
-    substeps written out, not about the scanned rollout."""
+    substeps (and RK4's stages) written out, not about the scanned rollout.  It counts the
+    fused program, so work that XLA duplicates into several loops is counted each time."""
     import jax
     import jax.numpy as jnp
 
+    from .. import dynamics
     from .. import rollout as ro
-    from .. import soa
 
     cfg, gains, params, draws = _setup(0.005, integrator, 1, unroll=True)
+    cfg = dataclasses.replace(cfg, physics=physics)
     draw = jax.tree_util.tree_map(lambda a: a[0], draws)
     carry = ro._initial_carry(cfg, gains, params)
     fn = jax.jit(lambda c, k: ro._control_step(cfg, (gains, params, draw), c, k)[0])
-    soa._UNROLL_STAGES = True  # RK4's loop over stages 2-3 too
+    dynamics._UNROLL_STAGES = True
     try:
         cost = fn.lower(carry, jnp.zeros((), jnp.int32)).compile().cost_analysis()
     finally:
-        soa._UNROLL_STAGES = False
+        dynamics._UNROLL_STAGES = False
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     return float(cost.get("flops", float("nan"))) / cfg.substeps
 
@@ -98,11 +100,18 @@ def _flops_per_step(integrator: str) -> float:
 def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
                 repeats: int = 5, progress=None) -> list[dict]:
     """Closed-loop physics steps per second at each batch size and integrator."""
+    import jax
+
+    from .. import rollout as ro
+
     rows = []
     for integ in integrators:
-        fps = _flops_per_step(integ)
+        fps = {p: _flops_per_step(integ, p) for p in ("soa", "reference")}
         for b in batches:
             cfg, gains, params, draws = _setup(duration, integ, b)
+            # the path "auto" takes: the width of one vmapped block on one device
+            width = min(-(-b // len(jax.devices())), ro.BATCH_CHUNK)
+            physics = "soa" if width >= ro.SOA_MIN_BATCH else "reference"
             fn = _forward_fn(cfg)
             t = time.perf_counter()
             compiled = fn.lower(gains, params, draws).compile()
@@ -112,7 +121,8 @@ def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
             sps = steps / t_run
             rows.append({"batch": b, "integrator": integ, "steps_per_s": sps,
                          "seconds": t_run, "simulated_s": duration, "compile_s": t_compile,
-                         "flops_per_step": fps, "gflops_per_s": fps * sps / 1e9})
+                         "physics": physics, "flops_per_step": fps[physics],
+                         "gflops_per_s": fps[physics] * sps / 1e9})
             if progress:
                 progress(f"closed loop {integ:5s} batch {b:6d}: {sps / 1e6:8.3f} M steps/s "
                          f"(compile {t_compile:.1f} s)")
