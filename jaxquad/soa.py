@@ -4,9 +4,11 @@
 `vmap` those become (B, 3) and (B, 3, 3) arrays, and XLA:CPU splits each physics step into a
 dozen loops of different shapes whose intermediates go through memory.  Here the same equations
 are written with `Vec3` / `Mat3`, pytrees of scalar leaves, so under `vmap` every value is a
-(B,) array and XLA fuses a physics step into a few loops over the batch.  Same equations, same
-order of integration, same results to float rounding (tests compare the two); `rollout` uses
-this path by default (`RolloutConfig.physics`).
+(B,) array -- a batch-last structure of arrays -- and every loop XLA makes of a physics step
+has one shape and reads only (B,) arrays.  Same equations, same order of integration, same
+results to float rounding (tests compare the two).  `rollout_batch` takes this path for vmapped
+blocks of at least `rollout.SOA_MIN_BATCH` vehicles (`RolloutConfig.physics = "auto"`); for one
+vehicle or a narrow block the reference's fewer, wider loops are faster.
 
 Only the hot loop lives here: the substeps of one control period with the rotor command held
 (`substeps`).  The control law, the metrics and everything else stay on arrays.
@@ -167,6 +169,8 @@ class _Flight(NamedTuple):
 
 
 class _State(NamedTuple):
+    """`dynamics.State` in components."""
+
     p: Vec3
     v: Vec3
     R: Mat3
