@@ -53,8 +53,8 @@ class RolloutConfig:
       integrator: "rk4" (RKMK-4) or "euler" (semi-implicit Euler with exp).
       log: return the per-control-step `Log` (False: metrics only, for batched studies).
       unroll_substeps: write the physics substeps out in the graph instead of an inner loop
-        (no faster at run time, measured; a graph 1/substeps the size compiles much faster,
-        above all for gradients; `bench` unrolls one control step to count its FLOPs).
+        (measured no faster at run time; the loop's graph, 1/substeps the size, compiles much
+        faster, above all for gradients; `bench` unrolls one control step to count its FLOPs).
       aerodynamics: "full" (drag, side force, lift, moments) or "drag" (the drag alone: exact
         and cheaper when the vehicle's side_area, lift_area and aero_moment are zero, as for the
         default vehicle; `dynamics.aero_model(params)` says which applies).
