@@ -40,6 +40,11 @@ PHYSICS = ("auto", "soa", "reference")
 SOA_MIN_BATCH = 128
 
 
+def auto_physics(width: int) -> str:
+    """The physics path `physics="auto"` takes for a vmapped block of `width` vehicles."""
+    return "soa" if width >= SOA_MIN_BATCH else "reference"
+
+
 @dataclasses.dataclass(frozen=True)
 class RolloutConfig:
     """Static structure of a rollout (hashable: a new value means a new compilation).
@@ -332,8 +337,7 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
     run = jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0, s_ax))
     c = BATCH_CHUNK if chunk is None else int(chunk)
     if cfg.physics == "auto":  # the width of one vmapped block decides
-        width = n if c <= 0 else min(n, c)
-        cfg = dataclasses.replace(cfg, physics="soa" if width >= SOA_MIN_BATCH else "reference")
+        cfg = dataclasses.replace(cfg, physics=auto_physics(n if c <= 0 else min(n, c)))
     if c <= 0 or n <= c:
         return run(cfg, gains, params, draws, state0)
     blocks = -(-n // c)

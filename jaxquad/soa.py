@@ -28,21 +28,28 @@ from .params import VehicleParams
 __all__ = ["Vec3", "Mat3", "substeps", "exp_small"]
 
 
-@jax.tree_util.register_pytree_node_class
-class Vec3:
-    """A 3-vector as three scalars (x, y, z): under `vmap`, three (B,) arrays."""
+class _Parts:
+    """A pytree node of three named parts (`__slots__`), each a leaf or a node."""
 
-    __slots__ = ("x", "y", "z")
+    __slots__ = ()
 
-    def __init__(self, x, y, z):
-        self.x, self.y, self.z = x, y, z
+    def __init__(self, a, b, c):
+        for name, value in zip(self.__slots__, (a, b, c)):
+            setattr(self, name, value)
 
     def tree_flatten(self):
-        return (self.x, self.y, self.z), None
+        return tuple(getattr(self, name) for name in self.__slots__), None
 
     @classmethod
     def tree_unflatten(cls, _, leaves):
         return cls(*leaves)
+
+
+@jax.tree_util.register_pytree_node_class
+class Vec3(_Parts):
+    """A 3-vector as three scalars (x, y, z): under `vmap`, three (B,) arrays."""
+
+    __slots__ = ("x", "y", "z")
 
     @classmethod
     def of(cls, a: Array) -> "Vec3":
@@ -74,20 +81,10 @@ class Vec3:
 
 
 @jax.tree_util.register_pytree_node_class
-class Mat3:
+class Mat3(_Parts):
     """A 3x3 matrix as three rows of `Vec3` (row-major, like the (3, 3) arrays elsewhere)."""
 
     __slots__ = ("r0", "r1", "r2")
-
-    def __init__(self, r0: Vec3, r1: Vec3, r2: Vec3):
-        self.r0, self.r1, self.r2 = r0, r1, r2
-
-    def tree_flatten(self):
-        return (self.r0, self.r1, self.r2), None
-
-    @classmethod
-    def tree_unflatten(cls, _, leaves):
-        return cls(*leaves)
 
     @classmethod
     def of(cls, A: Array) -> "Mat3":

@@ -106,12 +106,13 @@ def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
 
     rows = []
     for integ in integrators:
-        fps = {p: _flops_per_step(integ, p) for p in ("soa", "reference")}
+        fps: dict[str, float] = {}  # FLOPs per step of each physics path, counted when first met
         for b in batches:
             cfg, gains, params, draws = _setup(duration, integ, b)
             # the path "auto" takes: the width of one vmapped block on one device
-            width = min(-(-b // len(jax.devices())), ro.BATCH_CHUNK)
-            physics = "soa" if width >= ro.SOA_MIN_BATCH else "reference"
+            physics = ro.auto_physics(min(-(-b // len(jax.devices())), ro.BATCH_CHUNK))
+            if physics not in fps:
+                fps[physics] = _flops_per_step(integ, physics)
             fn = _forward_fn(cfg)
             t = time.perf_counter()
             compiled = fn.lower(gains, params, draws).compile()
