@@ -40,9 +40,10 @@ PHYSICS = ("auto", "soa", "reference")
 SOA_MIN_BATCH = 128
 
 
-def auto_physics(width: int) -> str:
-    """The physics path `physics="auto"` takes for a vmapped block of `width` vehicles."""
-    return "soa" if width >= SOA_MIN_BATCH else "reference"
+def auto_physics(width: int, unroll_substeps: bool = False) -> str:
+    """The physics path `physics="auto"` takes for a vmapped block of `width` vehicles (always
+    "reference" when the substeps are written out: see `RolloutConfig.unroll_substeps`)."""
+    return "soa" if width >= SOA_MIN_BATCH and not unroll_substeps else "reference"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +61,10 @@ class RolloutConfig:
       unroll_substeps: write the physics substeps out in the graph instead of an inner loop
         (measured no faster at run time; the loop's graph, 1/substeps the size, compiles much
         faster, above all for gradients; `bench` unrolls one control step to count its FLOPs).
+        Reference physics only: written out, the soa substeps are fused across steps and
+        XLA:CPU duplicates each step's work into the next ones' loops (5 substeps at batch 256:
+        25x slower, 0.03 M steps/s measured), so "auto" then takes the reference and "soa"
+        refuses it.
       aerodynamics: "full" (drag, side force, lift, moments) or "drag" (the drag alone: exact
         and cheaper when the vehicle's side_area, lift_area and aero_moment are zero, as for the
         default vehicle; `dynamics.aero_model(params)` says which applies).
@@ -111,6 +116,9 @@ class RolloutConfig:
         if self.physics not in PHYSICS:
             raise JaxquadError(f"unknown physics implementation {self.physics!r}; choose one "
                                f"of {', '.join(PHYSICS)}")
+        if self.physics == "soa" and self.unroll_substeps:
+            raise JaxquadError("unroll_substeps=True needs physics='reference' or 'auto': the "
+                               "soa substeps run in a loop (written out they are ~25x slower)")
         if self.total_time <= 0:
             raise JaxquadError("duration must be > 0")
 
@@ -230,8 +238,7 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
     if cfg.physics == "soa":
         x_new = soa.substeps(params, x, f_sat, lambda ti, p: dynamics.Exogenous(
             fam.wind(draw, ti, p), fam.force(draw, ti, p), fam.torque(draw, ti, p)),
-            t, dt, nsub, cfg.integrator, cfg.aerodynamics, cfg.inertia, motor,
-            cfg.unroll_substeps)
+            t, dt, nsub, cfg.integrator, cfg.aerodynamics, cfg.inertia, motor)
         x_new = x_new._replace(R=so3.reorthonormalize(x_new.R))
     elif cfg.unroll_substeps:
         x_new = x
@@ -337,7 +344,8 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
     run = jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0, s_ax))
     c = BATCH_CHUNK if chunk is None else int(chunk)
     if cfg.physics == "auto":  # the width of one vmapped block decides
-        cfg = dataclasses.replace(cfg, physics=auto_physics(n if c <= 0 else min(n, c)))
+        cfg = dataclasses.replace(cfg, physics=auto_physics(n if c <= 0 else min(n, c),
+                                                            cfg.unroll_substeps))
     if c <= 0 or n <= c:
         return run(cfg, gains, params, draws, state0)
     blocks = -(-n // c)

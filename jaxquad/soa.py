@@ -303,7 +303,9 @@ def substeps(params: VehicleParams, state: dynamics.State, command: Array,
         dOmega/dt be computed on its own (measured 14 % faster RK4 at batch 4096).
       motor: `dynamics.motor_coefficients(params, dt)` if already computed.
       unroll: write the n steps out in the graph instead of a loop (RK4 keeps its loop over
-        stages 2-3).
+        stages 2-3).  For tests only: XLA:CPU fuses the written-out steps into each other and
+        duplicates their work (5 steps at batch 256: 25x slower than the loop, measured), so
+        the rollout never asks for it.
 
     Returns:
       The `dynamics.State` after n steps.

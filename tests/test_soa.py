@@ -157,3 +157,11 @@ def test_auto_physics_takes_soa_for_wide_blocks_only(monkeypatch):
     calls.clear()
     jax.eval_shape(lambda: ro.rollout(cfg, C.STGains(), p, sc.disturbance.nominal()))
     assert not calls  # one vehicle: the reference path
+    # written-out substeps always take the reference path (soa written out is ~25x slower)
+    unrolled = dataclasses.replace(cfg, unroll_substeps=True)
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(0), ro.SOA_MIN_BATCH)
+    jax.eval_shape(lambda d: ro.rollout_batch(unrolled, C.STGains(), p, d, devices=None), draws)
+    assert not calls
+    assert ro.auto_physics(ro.SOA_MIN_BATCH, unroll_substeps=True) == "reference"
+    with pytest.raises(JaxquadError, match="unroll_substeps=True needs physics='reference'"):
+        dataclasses.replace(cfg, physics="soa", unroll_substeps=True)

@@ -71,12 +71,14 @@ def _forward_fn(cfg):
     return jax.jit(lambda g, p, d: ro.rollout_batch(cfg, g, p, d).metrics.rmse_m)
 
 
-def _flops_per_step(integrator: str, physics: str) -> float:
-    """XLA's FLOP count of one control step of one vehicle, per physics step.
+def _flops_per_step(integrator: str) -> float:
+    """XLA's FLOP count of one control step of one vehicle, per physics step: the model's
+    arithmetic, counted on the reference physics.
 
     Cost analysis counts a loop body once, so it is asked about one control step with its
-    substeps (and RK4's stages) written out, not about the scanned rollout.  It counts the
-    fused program, so work that XLA duplicates into several loops is counted each time."""
+    substeps (and RK4's stages) written out, not about the scanned rollout.  The soa path does
+    the same arithmetic in its loop; written out, it would be fused across steps and counted
+    with the work XLA then duplicates, which the loop does not execute."""
     import jax
     import jax.numpy as jnp
 
@@ -84,7 +86,7 @@ def _flops_per_step(integrator: str, physics: str) -> float:
     from .. import rollout as ro
 
     cfg, gains, params, draws = _setup(0.005, integrator, 1, unroll=True)
-    cfg = dataclasses.replace(cfg, physics=physics)
+    cfg = dataclasses.replace(cfg, physics="reference")
     draw = jax.tree_util.tree_map(lambda a: a[0], draws)
     carry = ro._initial_carry(cfg, gains, params)
     fn = jax.jit(lambda c, k: ro._control_step(cfg, (gains, params, draw), c, k)[0])
@@ -106,13 +108,11 @@ def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
 
     rows = []
     for integ in integrators:
-        fps: dict[str, float] = {}  # FLOPs per step of each physics path, counted when first met
+        flops = _flops_per_step(integ)
         for b in batches:
             cfg, gains, params, draws = _setup(duration, integ, b)
             # the path "auto" takes: the width of one vmapped block on one device
             physics = ro.auto_physics(min(-(-b // len(jax.devices())), ro.BATCH_CHUNK))
-            if physics not in fps:
-                fps[physics] = _flops_per_step(integ, physics)
             fn = _forward_fn(cfg)
             t = time.perf_counter()
             compiled = fn.lower(gains, params, draws).compile()
@@ -122,8 +122,8 @@ def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
             sps = steps / t_run
             rows.append({"batch": b, "integrator": integ, "steps_per_s": sps,
                          "seconds": t_run, "simulated_s": duration, "compile_s": t_compile,
-                         "physics": physics, "flops_per_step": fps[physics],
-                         "gflops_per_s": fps[physics] * sps / 1e9})
+                         "physics": physics, "flops_per_step": flops,
+                         "gflops_per_s": flops * sps / 1e9})
             if progress:
                 progress(f"closed loop {integ:5s} batch {b:6d}: {sps / 1e6:8.3f} M steps/s "
                          f"(compile {t_compile:.1f} s)")
