@@ -78,6 +78,17 @@ Sensitivity of the navigation numbers: rk4 instead of euler 21.84 / 0.939; 6 s i
 21.78 / 1.044; the start of sim-wind instead of sim-nominal 14.78 / 1.85 (the wind adds to the
 step), i.e. kp_n 2.05-2.73, kd_n 2.96-4.37.
 
+Why not the classic ZN PD rule (Kp = 0.8 Ku, Td = Tu/8) on the navigation loops.  It needs
+Tu, which the flight experiment does not have (latch, above).  A relay experiment
+(`relay_position`: the position loop around the closed velocity loop, hovering) does give a
+limit cycle, but the loop is far from linear: relay amplitude 0.01 / 0.02 / 0.05 / 0.1 / 0.3 /
+0.5 m/s gives Ku = 84.3 / 52.5 / 38.8 / 29.4 / 20.4 / 9.7 and Tu = 0.32 / 0.42 / 0.50 / 0.58 /
+0.75 s / none (measured).  At the flight's own speed (0.3 m/s) the classic PD rule on the position loop
+(`classic_pd_from_cascade`) gives kp_n = 71.2, kd_n = 11.0, and with them the PD loses the
+vehicle in all three comparison cases (sim-nominal, sim-gust, sim-wind: failed), with either
+the P-rule attitude gains above or the classic PD rule on the angle loop (Ku = 94.6,
+Tu = 0.050 s: kp_a = 7568, kd_a = 147.3).  So the navigation gains keep the Ku-only rules.
+
 Attitude ultimate gains are found by bisection in log K on `oscillation_growth` of a small step
 response (small enough that rotors and tilt do not saturate: the attitude loops are linear in
 flight too).  `tune()` returns every Ku, Tu and the gains (`ZNResult`); `tune_attitude()` runs
@@ -97,7 +108,8 @@ from .params import VehicleParams, ardrone2
 from .trajectories import Reference
 
 __all__ = ["ZNResult", "tune", "tune_attitude", "tune_navigation", "oscillation_growth",
-           "ZN_P_RULE", "ZN_VEL_RULE", "loop_sims", "flight_sims"]
+           "ZN_P_RULE", "ZN_VEL_RULE", "loop_sims", "flight_sims", "relay_position",
+           "classic_pd_from_cascade"]
 
 ZN_P_RULE = 0.5  # classic Ziegler-Nichols P rule: K = 0.5 Ku (attitude loops)
 ZN_VEL_RULE = 0.2  # Ziegler-Nichols "no overshoot" proportional gain K = 0.2 Ku (velocity loop)
@@ -331,6 +343,51 @@ def tune_navigation(kp_a: float, kd_a: float, params: VehicleParams | None = Non
     s = flight_sims(kp_a, kd_a, params, K_vel=K_v, **flight)
     Ku_p, Tu_p = _ultimate_flight(s["pos"], 0.1, 20.0, control_dt, iters)
     return Ku_v, Tu_v, Ku_p, Tu_p, K_v, pos_rule * Ku_p
+
+
+def relay_position(amplitude: float, params: VehicleParams | None = None, K_vel: float = 4.356,
+                   kp_a: float = 4730.6, kd_a: float = 100.0, dt: float = 1e-3,
+                   control_dt: float = 5e-3, duration: float = 12.0) -> tuple[float, float]:
+    """Relay experiment (Astrom-Hagglund) on the position loop, the velocity loop closed.
+
+    The ZN ultimate point without driving the loop unstable: hovering, the north velocity
+    command is a relay v_ref = amplitude sign(p_ref - p) (m/s) around the velocity P loop
+    (`controllers.pd` with kp_n = 0, kd_n = K_vel, fixed yaw) and the attitude PD (kp_a, kd_a).
+    The limit cycle's half peak-to-peak a (m) of the position error and its period give
+    Ku = 4 amplitude / (pi a) (m/s per m) and Tu (s); Tu is nan when no cycle settles.
+    """
+    from .controllers import pd
+
+    params = ardrone2() if params is None else params
+    con, nsub = pd(heading="fixed"), int(round(control_dt / dt))
+    x0 = dynamics.hover_state(params)
+    z = jnp.zeros(3)
+    p_ref = x0.p + jnp.array([0.02, 0.0, 0.0])
+    gains = _Gains(0.0, K_vel, kp_a, kd_a)
+    c0 = con.init(gains, params, x0, Reference(p_ref, z, z, z, jnp.zeros(())))
+
+    def body(carry, _):
+        x, f_prev, cs = carry
+        e = p_ref[0] - x.p[0]
+        v_ref = jnp.stack([amplitude * jnp.sign(e), 0.0, 0.0])
+        cs, out = con.update(gains, params, cs, x, Reference(p_ref, v_ref, z, z, jnp.zeros(())),
+                             control_dt)
+        f, _ = dynamics.saturate(params, dynamics.allocate(params, out.thrust, out.torque))
+        return (_physics(params, x, f_prev, dt, nsub), f, cs), e
+
+    n = int(round(duration / control_dt))
+    err = np.asarray(jax.jit(lambda: jax.lax.scan(body, (x0, x0.rotor, c0), None, length=n)[1])())
+    tail = err[n // 2:]
+    a = 0.5 * float(tail.max() - tail.min())
+    return 4.0 * amplitude / (np.pi * a), _period(err, control_dt)
+
+
+def classic_pd_from_cascade(K_inner: float, Ku: float, Tu: float) -> tuple[float, float]:
+    """The classic ZN PD rule (Kp = 0.8 Ku, Td = Tu / 8) on the outer loop of a P cascade,
+    written as the PD baseline's (kp, kd): outer command Kp (e + Td de/dt) into an inner P loop
+    of gain K_inner gives kp = K_inner Kp, kd = K_inner (1 + Kp Td)."""
+    Kp = 0.8 * Ku
+    return K_inner * Kp, K_inner * (1.0 + Kp * Tu / 8.0)
 
 
 def tune(params: VehicleParams | None = None, dt: float = 1e-3, control_dt: float = 5e-3,

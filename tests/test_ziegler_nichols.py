@@ -76,3 +76,19 @@ def test_zn_pd_flies_sim_wind():
     m = simulate("sim-wind", "pd", duration=5.0, integrator="euler", log=False).metrics
     assert not bool(m.failed)
     assert float(m.rmse_m) < 0.2
+
+
+def test_relay_experiment_and_why_the_classic_pd_rule_is_not_used():
+    # the relay finds a limit cycle, but its Ku depends on the amplitude: a nonlinear loop
+    Ku_small, Tu_small = Z.relay_position(0.02)
+    Ku_flight, Tu_flight = Z.relay_position(0.3)
+    assert 0.2 < Tu_small < Tu_flight < 1.0
+    assert Ku_small > 2.0 * Ku_flight > 20.0
+    kp, kd = Z.classic_pd_from_cascade(2.0, 10.0, 0.4)
+    assert kp == pytest.approx(2.0 * 8.0) and kd == pytest.approx(2.0 * (1.0 + 8.0 * 0.05))
+    # the classic PD rule at the flight's speed loses the vehicle where the defaults fly
+    kp_n, kd_n = Z.classic_pd_from_cascade(PDGains().kd_n, Ku_flight, Tu_flight)
+    assert kp_n > 50.0
+    m = simulate("sim-wind", "pd", gains=PDGains(kp_n=kp_n, kd_n=kd_n), duration=5.0,
+                 integrator="euler", log=False).metrics
+    assert bool(m.failed)
