@@ -82,7 +82,7 @@ Why not the classic ZN PD rule (Kp = 0.8 Ku, Td = Tu/8) on the navigation loops.
 Tu, which the flight experiment does not have (latch, above).  A relay experiment
 (`relay_position`: the position loop around the closed velocity loop, hovering) does give a
 limit cycle, but the loop is far from linear: relay amplitude 0.01 / 0.02 / 0.05 / 0.1 / 0.3 /
-0.5 m/s gives Ku = 84.3 / 52.5 / 38.8 / 29.4 / 20.4 / 9.7 and Tu = 0.32 / 0.42 / 0.50 / 0.58 /
+0.5 m/s gives Ku = 84.3 / 52.5 / 38.8 / 29.4 / 20.4 / 9.7 and Tu = 0.32 / 0.43 / 0.50 / 0.58 /
 0.75 s / none (measured).  At the flight's own speed (0.3 m/s) the classic PD rule on the position loop
 (`classic_pd_from_cascade`) gives kp_n = 71.2, kd_n = 11.0, and with them the PD loses the
 vehicle in all three comparison cases (sim-nominal, sim-gust, sim-wind: failed), with either
