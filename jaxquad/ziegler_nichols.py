@@ -83,11 +83,12 @@ Tu, which the flight experiment does not have (latch, above).  A relay experimen
 (`relay_position`: the position loop around the closed velocity loop, hovering) does give a
 limit cycle, but the loop is far from linear: relay amplitude 0.01 / 0.02 / 0.05 / 0.1 / 0.3 /
 0.5 m/s gives Ku = 84.3 / 52.5 / 38.8 / 29.4 / 20.4 / 9.7 and Tu = 0.32 / 0.43 / 0.50 / 0.58 /
-0.75 s / none (measured).  At the flight's own speed (0.3 m/s) the classic PD rule on the position loop
-(`classic_pd_from_cascade`) gives kp_n = 71.2, kd_n = 11.0, and with them the PD loses the
-vehicle in all three comparison cases (sim-nominal, sim-gust, sim-wind: failed), with either
-the P-rule attitude gains above or the classic PD rule on the angle loop (Ku = 94.6,
-Tu = 0.050 s: kp_a = 7568, kd_a = 147.3).  So the navigation gains keep the Ku-only rules.
+0.75 s / none (measured).  At the flight's own speed (0.3 m/s) the classic PD rule on the
+position loop (`classic_pd_from_cascade`) gives kp_n = 71.2, kd_n = 11.0, and with them the PD
+loses the vehicle in all three comparison cases (sim-nominal, sim-gust, sim-wind: failed),
+with either the P-rule attitude gains above or the classic PD rule on the angle loop
+(Ku = 94.6, Tu = 0.050 s: kp_a = 7568, kd_a = 147.3).  So the navigation gains keep the
+Ku-only rules.
 
 Attitude ultimate gains are found by bisection in log K on `oscillation_growth` of a small step
 response (small enough that rotors and tilt do not saturate: the attitude loops are linear in
