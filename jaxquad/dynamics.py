@@ -364,8 +364,8 @@ def _rk4(params, state: State, f: Array, exo: Exogenous, dt, aero: str) -> tuple
 
 
 _STEPPERS = {"euler": _euler, "rk4": _rk4}
-# Write RK4's loop over stages 2-3 out (here and in `soa`): True only while `bench` counts
-# FLOPs, since XLA's cost analysis counts a loop body once; never for running (see `_rk4`).
+# Write RK4's loop over stages 2-3 out: True only while `bench` counts FLOPs (on this reference
+# path), since XLA's cost analysis counts a loop body once; never for running (see `_rk4`).
 _UNROLL_STAGES = False
 
 

@@ -272,8 +272,7 @@ def _rk4(k: _Flight, s: _State, fc: _Forcing, dt, drag_only: bool) -> tuple:
         kn = f(h * du, v0 + h * dv, W0 + h * dW)
         return kn[1:], tuple(a + (dt / 3.0) * x for a, x in zip(acc, kn))
 
-    (dv3, du3, dW3), acc = jax.lax.fori_loop(0, 2, mid, (k1[1:], tuple((dt / 6.0) * x for x in k1)),
-                                             unroll=dynamics._UNROLL_STAGES)
+    (dv3, du3, dW3), acc = jax.lax.fori_loop(0, 2, mid, (k1[1:], tuple((dt / 6.0) * x for x in k1)))
     k4 = f(dt * du3, v0 + dt * dv3, W0 + dt * dW3)
     dp, dv, du, dW = (a + (dt / 6.0) * x for a, x in zip(acc, k4))
     return s.p + dp, v0 + dv, du, W0 + dW
