@@ -68,17 +68,25 @@ def test_two_devices_same_runs_and_gradients():
 
 def test_use_cpu_cores_reads_and_validates_its_setting(monkeypatch):
     monkeypatch.setattr(devices, "_backends_started", lambda: False)
+    monkeypatch.setattr(devices, "_knows_region_flag", lambda: True)
+    region = "--xla_cpu_copy_insertion_use_region_analysis=true"
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo=1")
     monkeypatch.setenv("JAXQUAD_CPU_DEVICES", "3")
     assert devices.use_cpu_cores() == 3
-    assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_foo=1",
+    assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_foo=1", region,
                                                "--xla_force_host_platform_device_count=3"]
-    # a count the user already gave wins
-    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=5")
+    # a count the user already gave wins, and so does their choice of copy insertion
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=5 "
+                                    "--xla_cpu_copy_insertion_use_region_analysis=false")
     assert devices.use_cpu_cores() == 5
-    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=5"
+    assert os.environ["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=5 "
+                                       "--xla_cpu_copy_insertion_use_region_analysis=false")
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("JAXQUAD_CPU_DEVICES", "1")
+    assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == region
+    # a jaxlib that may not know the flag does not get it (XLA aborts on unknown flags)
+    monkeypatch.setattr(devices, "_knows_region_flag", lambda: False)
+    monkeypatch.setenv("XLA_FLAGS", "")
     assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == ""
     monkeypatch.setenv("JAXQUAD_CPU_DEVICES", "two")
     with pytest.raises(JaxquadError, match="JAXQUAD_CPU_DEVICES must be a whole number"):
