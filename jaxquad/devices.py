@@ -20,11 +20,30 @@ RK4 0.37 -> 0.41 M; the forward-mode gradient 533 -> 432 ms at 256 x 10 s (see
 BENCHMARKS.md).  It changes buffer assignment only, not the arithmetic (the suite runs with
 it).  Set only for jaxlib >= 0.5, where the flag is known to exist (an unknown flag in
 XLA_FLAGS aborts XLA), and only when XLA_FLAGS does not set it already.
+
+And it raises the size limit of XLA:CPU's small-while-loop pass to 10 MB
+(`--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=10000000`; the default
+is 1 kB).  That pass compiles a while loop whose buffers it deems small into one kernel instead
+of a sequence of thunks, one per fusion and copy, each dispatched by the runtime.  A rollout's
+loops are dozens of small fusions each (a few hundred vehicles wide), so the dispatch was most
+of their cost.  Measured with `jaxquad bench` (empty cache, region analysis on; batch 4096
+Euler / RK4, batch 1 RK4, forward-mode and reverse-mode gradient at 256 x 30 s, the latter's
+compile): 1 kB (default) 30-42 M / 19-20 M / 0.29-0.43 M / 1.33-1.45 s / 23-27 s; 1 MB 48 M /
+24 M / 1.4 M / 0.93 s / 23 s; **10 MB 64 M / 34 M / 2.7 M / 0.81 s / 26 s**; 100 MB and 10 GB
+much the same at run time, but the reverse-mode gradient then compiles in 70-92 s (its loops,
+which carry the stacked residuals, are hoisted too, into kernels that LLVM is slow to
+compile).  Set only for jaxlib >= 0.7.1 (the thunk runtime with this pass), and only when
+XLA_FLAGS passes no backend options of its own.  `JAXQUAD_SMALL_LOOP_BYTES` sets another limit
+(0: leave XLA's default).  The price is compile time for reverse-mode gradients of small
+batches: 41 -> 123 s for the float64 2-draw, 2 s gradient of `tests/test_tuning.py` (32 draws
+x 30 s, the tuner's size: 28 -> 52 s, while that gradient runs 3.0 -> 0.77 s); the test suite
+therefore runs with 0 and checks in a subprocess that the hoisted loops give the same runs.
 """
 
 from __future__ import annotations
 
 import os
+import re
 
 from .errors import JaxquadError
 
@@ -32,6 +51,9 @@ __all__ = ["use_cpu_cores", "usable_cores"]
 
 _FLAG = "--xla_force_host_platform_device_count"
 _REGION_FLAG = "--xla_cpu_copy_insertion_use_region_analysis"
+_BACKEND_FLAG = "--xla_backend_extra_options"
+_HOIST_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+SMALL_LOOP_BYTES = 10_000_000  # default of $JAXQUAD_SMALL_LOOP_BYTES
 
 
 def usable_cores() -> int:
@@ -48,7 +70,8 @@ def use_cpu_cores(n: int | None = None) -> int:
 
     A count already in $XLA_FLAGS is left as it is; so is a JAX whose backends already started
     (it then keeps the devices it has, and their count is returned).  Also adds XLA:CPU's
-    region-analysis copy insertion to $XLA_FLAGS unless it is set there (module docstring).
+    region-analysis copy insertion and a larger small-while-loop limit to $XLA_FLAGS unless
+    it sets them itself (module docstring).
     """
     env = os.environ.get("JAXQUAD_CPU_DEVICES")
     if n is None and env:
@@ -60,13 +83,17 @@ def use_cpu_cores(n: int | None = None) -> int:
         n = usable_cores()
     if n < 1:
         raise JaxquadError(f"the CPU device count must be >= 1 (got {n})")
+    hoist = _small_loop_bytes()
     flags = os.environ.get("XLA_FLAGS", "")
     if _backends_started():
         import jax
 
         return len(jax.devices("cpu"))
-    if _REGION_FLAG not in flags and _knows_region_flag():
+    if _REGION_FLAG not in flags and _jaxlib_at_least(0, 5):
         flags = (flags + f" {_REGION_FLAG}=true").strip()
+        os.environ["XLA_FLAGS"] = flags
+    if hoist and _BACKEND_FLAG not in flags and _jaxlib_at_least(0, 7, 1):
+        flags = (flags + f" {_BACKEND_FLAG}={_HOIST_OPTION}={hoist}").strip()
         os.environ["XLA_FLAGS"] = flags
     if _FLAG in flags:
         for tok in flags.split():
@@ -81,15 +108,30 @@ def use_cpu_cores(n: int | None = None) -> int:
     return n
 
 
-def _knows_region_flag() -> bool:
-    """Whether the installed jaxlib's XLA knows `_REGION_FLAG` (jaxlib >= 0.5)."""
+def _small_loop_bytes() -> int:
+    """$JAXQUAD_SMALL_LOOP_BYTES (default `SMALL_LOOP_BYTES`), validated."""
+    env = os.environ.get("JAXQUAD_SMALL_LOOP_BYTES")
+    if env is None or env == "":
+        return SMALL_LOOP_BYTES
+    try:
+        value = int(env)
+    except ValueError:
+        raise JaxquadError(f"JAXQUAD_SMALL_LOOP_BYTES must be a whole number, not {env!r}")
+    if value < 0:
+        raise JaxquadError(f"JAXQUAD_SMALL_LOOP_BYTES must be >= 0 (got {value})")
+    return value
+
+
+def _jaxlib_at_least(*release: int) -> bool:
+    """Whether the installed jaxlib is at least `release` (False when that is unknown)."""
     try:
         from importlib.metadata import version
 
-        major, minor = (int(x) for x in version("jaxlib").split(".")[:2])
+        parts = re.match(r"(\d+)\.(\d+)(?:\.(\d+))?", version("jaxlib"))
+        have = tuple(int(x or 0) for x in parts.groups())
     except Exception:
         return False
-    return (major, minor) >= (0, 5)
+    return have >= release + (0,) * (3 - len(release))
 
 
 def _backends_started() -> bool:

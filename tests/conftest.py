@@ -13,6 +13,12 @@ from jaxquad.devices import use_cpu_cores
 # (measured: the tuner's resume test 40 s against 75 s on 2 devices).  The sharded path is
 # tested explicitly in subprocesses with 2 devices (test_sharding, test_montecarlo).
 os.environ.setdefault("JAXQUAD_CPU_DEVICES", "1")
+# XLA's own small-while-loop limit for the suite, likewise inherited by the CLI subprocesses:
+# `use_cpu_cores` raises it so that a rollout's loops compile into single kernels (2-8x faster
+# runs), but the suite is dominated by compiles, and the small float64 reverse-mode gradients
+# it checks compile ~3x slower that way (the suite: 15.6 min against the CI's 15).  The shipped
+# setting is tested in a subprocess (test_sharding: the same runs and gradients, hoisted).
+os.environ.setdefault("JAXQUAD_SMALL_LOOP_BYTES", "0")
 N_DEVICES = use_cpu_cores()
 
 os.environ.setdefault("MPLBACKEND", "Agg")

@@ -66,26 +66,99 @@ def test_two_devices_same_runs_and_gradients():
     assert any(abs(x) > 0 for x in g1)
 
 
+# The shipped XLA settings (`jaxquad.devices.use_cpu_cores` with nothing set: region-analysis
+# copy insertion, loops up to 10 MB compiled into single kernels) in a fresh process, against
+# the suite's own (XLA's small-loop limit): the same runs and forward-mode gradient, on the soa
+# physics (a block of 128) and the reference (one vehicle, RK4).
+_SHIPPED = r"""
+import json, os, sys
+from jaxquad.devices import use_cpu_cores
+use_cpu_cores()
+import jax, jax.numpy as jnp
+from jaxquad import controllers as C, dynamics, rollout as ro, scenarios as scn
+from tuning.objective import CostWeights, GainSpace, make_objective, value_and_grad_forward
+sc = scn.get("circle", wind="persistent", duration=0.5)
+p = ro.default_params()
+out = {"flags": os.environ.get("XLA_FLAGS", "")}
+for integ, n in (("euler", 128), ("rk4", 1)):
+    cfg = ro.RolloutConfig(sc, C.make("st"), integrator=integ, log=False,
+                           **dynamics.exact_models(p))
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(3), n)
+    f = jax.jit(lambda d: ro.rollout_batch(cfg, C.STGains(), p, d).metrics.rmse_m)
+    out[integ] = [float(x) for x in f(draws)]
+    out[integ + "_hoisted"] = f.lower(draws).compile().as_text().count("xla_cpu_small_call")
+space = GainSpace.build(C.STGains(), ("k_n", "k_a", "H_n", "H_a"))
+obj = make_objective(cfg, space, p, CostWeights())
+v, g = jax.jit(value_and_grad_forward(lambda th, d: obj(th, d)[0]))(
+    space.to_theta(C.STGains()), ro.sample_draws(sc.disturbance, jax.random.key(4), 4))
+out["grad"] = [float(v)] + [float(x) for x in g]
+print("OUT" + json.dumps(out))
+"""
+
+
+def _shipped_run(env_changes: dict) -> dict:
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", "JAXQUAD_SMALL_LOOP_BYTES")}
+    env.update(env_changes, JAX_PLATFORMS="cpu", JAXQUAD_CPU_DEVICES="1")
+    r = subprocess.run([sys.executable, "-c", _SHIPPED], capture_output=True, text=True,
+                       env=env, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.split("OUT", 1)[1])
+
+
+@pytest.mark.skipif(not devices._jaxlib_at_least(0, 7, 1), reason="jaxlib without the pass")
+def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
+    shipped = _shipped_run({})
+    plain = _shipped_run({"JAXQUAD_SMALL_LOOP_BYTES": "0"})
+    assert "xla_cpu_small_while_loop_byte_threshold=10000000" in shipped["flags"]
+    assert "small_while_loop" not in plain["flags"]
+    assert "use_region_analysis=true" in shipped["flags"] and "use_region_analysis" in (
+        plain["flags"])
+    # the shipped setting compiles more of the rollouts' loops into single kernels (XLA's
+    # 1 kB limit already takes the one-vehicle RK4 stage loop)
+    assert shipped["euler_hoisted"] > plain["euler_hoisted"], (shipped, plain)
+    assert shipped["rk4_hoisted"] > plain["rk4_hoisted"], (shipped, plain)
+    for key in ("euler", "rk4", "grad"):
+        np.testing.assert_allclose(shipped[key], plain[key], rtol=2e-5, atol=1e-9, err_msg=key)
+    assert min(shipped["euler"]) > 0 and len(set(shipped["euler"])) > 1
+
+
 def test_use_cpu_cores_reads_and_validates_its_setting(monkeypatch):
     monkeypatch.setattr(devices, "_backends_started", lambda: False)
-    monkeypatch.setattr(devices, "_knows_region_flag", lambda: True)
+    monkeypatch.setattr(devices, "_jaxlib_at_least", lambda *release: True)
+    monkeypatch.delenv("JAXQUAD_SMALL_LOOP_BYTES", raising=False)  # the default
     region = "--xla_cpu_copy_insertion_use_region_analysis=true"
+    hoist = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=10000000"
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo=1")
     monkeypatch.setenv("JAXQUAD_CPU_DEVICES", "3")
     assert devices.use_cpu_cores() == 3
-    assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_foo=1", region,
+    assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_foo=1", region, hoist,
                                                "--xla_force_host_platform_device_count=3"]
-    # a count the user already gave wins, and so does their choice of copy insertion
-    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=5 "
-                                    "--xla_cpu_copy_insertion_use_region_analysis=false")
+    # a count the user already gave wins, and so do their copy insertion and backend options
+    mine = ("--xla_force_host_platform_device_count=5 "
+            "--xla_cpu_copy_insertion_use_region_analysis=false "
+            "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0")
+    monkeypatch.setenv("XLA_FLAGS", mine)
     assert devices.use_cpu_cores() == 5
-    assert os.environ["XLA_FLAGS"] == ("--xla_force_host_platform_device_count=5 "
-                                       "--xla_cpu_copy_insertion_use_region_analysis=false")
+    assert os.environ["XLA_FLAGS"] == mine
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("JAXQUAD_CPU_DEVICES", "1")
+    assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == f"{region} {hoist}"
+    # another limit, or none (XLA's own)
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setenv("JAXQUAD_SMALL_LOOP_BYTES", "5000")
+    assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == (
+        f"{region} --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=5000")
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setenv("JAXQUAD_SMALL_LOOP_BYTES", "0")
     assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == region
-    # a jaxlib that may not know the flag does not get it (XLA aborts on unknown flags)
-    monkeypatch.setattr(devices, "_knows_region_flag", lambda: False)
+    for bad, msg in [("lots", "whole number"), ("-1", ">= 0")]:
+        monkeypatch.setenv("JAXQUAD_SMALL_LOOP_BYTES", bad)
+        with pytest.raises(JaxquadError, match=f"JAXQUAD_SMALL_LOOP_BYTES must be.*{msg}"):
+            devices.use_cpu_cores()
+    monkeypatch.delenv("JAXQUAD_SMALL_LOOP_BYTES")
+    # a jaxlib that may not know them does not get them (XLA aborts on an unknown flag)
+    monkeypatch.setattr(devices, "_jaxlib_at_least", lambda *release: False)
     monkeypatch.setenv("XLA_FLAGS", "")
     assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == ""
     monkeypatch.setenv("JAXQUAD_CPU_DEVICES", "two")
@@ -94,6 +167,19 @@ def test_use_cpu_cores_reads_and_validates_its_setting(monkeypatch):
     monkeypatch.delenv("JAXQUAD_CPU_DEVICES")
     with pytest.raises(JaxquadError, match=">= 1"):
         devices.use_cpu_cores(0)
+
+
+def test_jaxlib_release_comparison(monkeypatch):
+    import importlib.metadata as md
+
+    for have, release, expected in [("0.10.2", (0, 7, 1), True), ("0.7.1", (0, 7, 1), True),
+                                    ("0.7.0", (0, 7, 1), False), ("0.4.38", (0, 5), False),
+                                    ("0.5", (0, 5), True), ("0.11.0.dev20261005", (0, 7, 1),
+                                                             True)]:
+        monkeypatch.setattr(md, "version", lambda name, have=have: have)
+        assert devices._jaxlib_at_least(*release) is expected, (have, release)
+    monkeypatch.setattr(md, "version", lambda name: "unknown")
+    assert devices._jaxlib_at_least(0, 5) is False
 
 
 def test_rollout_batch_rejects_an_unknown_devices_value():
