@@ -36,8 +36,10 @@ compile).  Set only for jaxlib >= 0.7.1 (the thunk runtime with this pass), and 
 XLA_FLAGS passes no backend options of its own.  `JAXQUAD_SMALL_LOOP_BYTES` sets another limit
 (0: leave XLA's default).  The price is compile time for reverse-mode gradients of small
 batches: 41 -> 123 s for the float64 2-draw, 2 s gradient of `tests/test_tuning.py` (32 draws
-x 30 s, the tuner's size: 28 -> 52 s, while that gradient runs 3.0 -> 0.77 s); the test suite
-therefore runs with 0 and checks in a subprocess that the hoisted loops give the same runs.
+x 30 s, the tuner's size: 28 -> 52 s, while that gradient runs 3.0 -> 0.77 s).  Region analysis
+adds to it (that float64 gradient: 25.7 s without, 46.6 s with).  The test suite, which is
+compile-bound, therefore runs with XLA's defaults for both and checks in a subprocess that the
+shipped settings give the same runs.
 """
 
 from __future__ import annotations
