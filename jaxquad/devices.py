@@ -17,8 +17,8 @@ the rollout's block sizes every kernel is a few hundred vehicles wide, so each o
 with it 10 and 4.  Measured, interleaved in one process (median of 9-11 runs, 2 devices):
 batch 4096 RK4 18.8 -> 21.0 M steps/s, Euler 33.4 -> 34.4 M (best 36.4 -> 41.1 M); batch 1
 RK4 0.37 -> 0.41 M; the forward-mode gradient 533 -> 432 ms at 256 x 10 s (see
-BENCHMARKS.md).  It changes buffer assignment only, not the arithmetic (the suite runs with
-it).  Set only for jaxlib >= 0.5, where the flag is known to exist (an unknown flag in
+BENCHMARKS.md).  It changes buffer assignment only, not the arithmetic (a test compares the
+shipped settings with XLA's defaults, below).  Set only for jaxlib >= 0.5, where the flag is known to exist (an unknown flag in
 XLA_FLAGS aborts XLA), and only when XLA_FLAGS does not set it already.
 
 And it raises the size limit of XLA:CPU's small-while-loop pass to 10 MB

@@ -238,7 +238,7 @@ def _machine() -> dict:
     return {"cpu": model, "cores": os.cpu_count(), "python": platform.python_version(),
             "jax": jax.__version__, "devices": [str(d) for d in jax.devices()],
             "backend": jax.default_backend(),
-            "xla_flags": os.environ.get("XLA_FLAGS", "")}  # device count, copy insertion
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}  # devices, copy insertion, loop limit
 
 
 def run(batches=DEFAULT_BATCHES, integrators=("euler", "rk4"), duration: float = 2.0,
