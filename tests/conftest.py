@@ -5,7 +5,7 @@ import tempfile
 import jax
 import pytest
 
-from jaxquad.devices import _jaxlib_at_least, use_cpu_cores
+from jaxquad.devices import _REGION_FLAG, _jaxlib_at_least, use_cpu_cores
 
 # One JAX CPU device for the suite, in-process and in the CLI subprocesses tests start (they
 # inherit JAXQUAD_CPU_DEVICES), so that both see the same devices (results are bit-reproducible
@@ -22,9 +22,8 @@ os.environ.setdefault("JAXQUAD_SMALL_LOOP_BYTES", "0")
 # Likewise XLA's own copy insertion: the region analysis that `use_cpu_cores` turns on makes
 # those gradients compile ~1.8x slower again (25.7 -> 46.6 s for the float64 one of
 # test_tuning; the suite took 14.6 min with it).  Tested shipped in the same subprocess.
-if "use_region_analysis" not in os.environ.get("XLA_FLAGS", "") and _jaxlib_at_least(0, 5):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_cpu_copy_insertion_use_region_analysis=false").strip()
+if _REGION_FLAG not in os.environ.get("XLA_FLAGS", "") and _jaxlib_at_least(0, 5):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_REGION_FLAG}=false").strip()
 N_DEVICES = use_cpu_cores()
 
 os.environ.setdefault("MPLBACKEND", "Agg")
