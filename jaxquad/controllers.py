@@ -237,9 +237,9 @@ def _torque(params: VehicleParams, Omega: Array, u_a: Array) -> Array:
 
 def _thrust(params: VehicleParams, u_n: Array, R: Array) -> Array:
     """T = m (g e3 - u_n) . R e3 (DESIGN §3d: projection on the current body axis)."""
-    F = -u_n + jnp.stack([jnp.zeros_like(u_n[0]), jnp.zeros_like(u_n[0]),
-                          jnp.broadcast_to(params.gravity, u_n[0].shape)])
-    Re3 = jnp.stack([R[0, 2], R[1, 2], R[2, 2]])
+    ux, uy, uz = so3.components(u_n)
+    F = jnp.stack([-ux, -uy, params.gravity - uz])
+    Re3 = so3.column(R, 2)
     return params.mass * jnp.maximum(so3.dot(F, Re3), 0.0)
 
 
@@ -288,7 +288,7 @@ def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, s
     if rates == "jvp":
         _, (u_n0, _) = frame(*primals)
         e3 = jnp.stack([jnp.zeros_like(g), jnp.zeros_like(g), jnp.ones_like(g)])
-        Re3 = jnp.stack([state.R[0, 2], state.R[1, 2], state.R[2, 2]])
+        Re3 = so3.column(state.R, 2)
         a_est = g * e3 - so3.dot(g * e3 - u_n0, Re3) * Re3
         tangents = (state.v, jax.lax.stop_gradient(a_est), ref.v, ref.a, ref.j, extra_rate)
         R_d, dR_d, (u_n, sat) = jax.jvp(frame, primals, tangents, has_aux=True)
@@ -435,7 +435,7 @@ def pd(rates: str = "fd", heading: str = "tangent") -> Controller:
                                              cs.R_d, cs.Omega_d, dt)
         eta_d, eta = so3.euler_zyx(R_d), so3.euler_zyx(state.R)
         e = _wrap(eta_d - eta)  # (yaw, pitch, roll) errors
-        e_body = jnp.stack([e[2], e[1], e[0]])
+        e_body = e[::-1]
         e_W = state.Omega - Omega_d
         u_a = gains.kp_a * e_body - gains.kd_a * e_W
         s_n = (state.v - ref.v) + gains.kp_n / gains.kd_n * (state.p - ref.p)

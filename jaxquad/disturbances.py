@@ -719,11 +719,13 @@ class Dryden(Disturbance):
         p = jnp.asarray(p)
         c, s = math.cos(self.heading), math.sin(self.heading)
         # Distance travelled by the frozen field relative to p, along the mean-wind direction.
-        xi = c * p[0] + s * p[1] - self.airspeed * t
+        px, py, _ = so3.components(p)
+        xi = c * px + s * py - self.airspeed * t
         amp = jnp.asarray(self.sigmas) * math.sqrt(2.0 / self.n_modes)
         uvw = amp * jnp.sum(jnp.cos(draw.omega * xi + draw.phase), axis=-1)  # (3,)
-        u = uvw[0] + self.mean_speed
-        v = jnp.stack([c * u - s * uvw[1], s * u + c * uvw[1], uvw[2]])
+        u, v, w = so3.components(uvw)
+        u = u + self.mean_speed
+        v = jnp.stack([c * u - s * v, s * u + c * v, w])
         return v.astype(_dtype(t, p, v))
 
 

@@ -126,11 +126,12 @@ def wrench(params: VehicleParams, f: Array) -> tuple[Array, Array]:
     """Total thrust T (N) and body torque tau_a (3,) N m from rotor thrusts f (4,) N (paper §2)."""
     d = params.moment_arm
     c = params.c_tf
-    T = f[0] + f[1] + f[2] + f[3]
+    f0, f1, f2, f3 = so3.components(f)
+    T = f0 + f1 + f2 + f3
     tau = jnp.stack([
-        d * ((f[1] + f[3]) - (f[0] + f[2])),
-        d * ((f[2] + f[3]) - (f[0] + f[1])),
-        c * (f[1] + f[2] - f[0] - f[3]),
+        d * ((f1 + f3) - (f0 + f2)),
+        d * ((f2 + f3) - (f0 + f1)),
+        c * (f1 + f2 - f0 - f3),
     ])
     return T, tau
 
@@ -143,9 +144,8 @@ def allocate(params: VehicleParams, thrust: Array, torque: Array) -> Array:
     d = params.moment_arm
     c = params.c_tf
     t0 = thrust / 4.0
-    r = torque[0] / (4.0 * d)
-    q = torque[1] / (4.0 * d)
-    y = torque[2] / (4.0 * c)
+    r, q, y = so3.components(torque)
+    r, q, y = r / (4.0 * d), q / (4.0 * d), y / (4.0 * c)
     return jnp.stack([t0 - r - q - y, t0 + r - q + y, t0 - r + q + y, t0 + r + q - y])
 
 
@@ -180,7 +180,7 @@ def aerodynamic_force(params: VehicleParams, R: Array, v: Array, wind: Array
     D_xi = rho C_D A V (wind - v) / 2.  Moments: q * aero_moment * (beta, alpha, beta).
     """
     ub = so3.matTvec(R, v - wind)
-    u, vv, w = ub[0], ub[1], ub[2]
+    u, vv, w = so3.components(ub)
     V = so3.norm(ub)
     q_over_V = 0.5 * params.air_density * V  # q / V: drag = q_over_V * C_D A * u_b, smooth at V=0
     # Angles, NaN-safe at zero airspeed (double where on every division and atan2).
@@ -216,11 +216,12 @@ def gyroscopic_moment(params: VehicleParams, Omega: Array, f: Array) -> Array:
     Rotor i has angular momentum I_r sigma_i omega_i e3 in the body; its reaction on the body is
     -Omega x (sum_i I_r sigma_i omega_i e3).  Zero when the four rotors are balanced (Remark 1).
     """
-    w = rotor_speeds(params, f)
+    w = so3.components(rotor_speeds(params, f))
     h = params.rotor_inertia * (_SPIN[0] * w[0] + _SPIN[1] * w[1] + _SPIN[2] * w[2]
                                 + _SPIN[3] * w[3])
+    wx, wy, _ = so3.components(Omega)
     # Omega x (h e3) = h (Omega_y, -Omega_x, 0)
-    return -h * jnp.stack([Omega[1], -Omega[0], jnp.zeros_like(Omega[0])])
+    return -h * jnp.stack([wy, -wx, jnp.zeros_like(wx)])
 
 
 def drag_force(params: VehicleParams, v: Array, wind: Array) -> Array:
@@ -282,7 +283,7 @@ def accelerations(params: VehicleParams, R: Array, v: Array, Omega: Array, f: Ar
     else:
         D_xi, M_aero = aerodynamic_force(params, R, v, exo.wind)
     m = params.mass
-    Re3 = jnp.stack([R[0, 2], R[1, 2], R[2, 2]])
+    Re3 = so3.column(R, 2)
     e3 = jnp.stack([jnp.zeros_like(T), jnp.zeros_like(T), jnp.ones_like(T)])
     dv = (-T / m) * Re3 + params.gravity * e3 + (D_xi + exo.force) / m
     J = params.inertia

@@ -63,9 +63,10 @@ def saturate_un(u_n: Array, g: Array, lim: Limits) -> tuple[Array, Array]:
     Returns:
       (u_n saturated (3,), saturated flag).
     """
-    Fz = g - u_n[2]
+    ux, uy, uz = so3.components(u_n)
+    Fz = g - uz
     Fz_s = jnp.clip(Fz, lim.f_vertical_min, lim.f_max)
-    h_sq = u_n[0] * u_n[0] + u_n[1] * u_n[1]
+    h_sq = ux * ux + uy * uy
     h_max_tilt = Fz_s * jnp.tan(lim.tilt_max)
     room = jnp.maximum(lim.f_max * lim.f_max - Fz_s * Fz_s, 0.0)
     # double where: sqrt(0) has an infinite gradient
@@ -76,9 +77,9 @@ def saturate_un(u_n: Array, g: Array, lim: Limits) -> tuple[Array, Array]:
     scale = jnp.where(big, h_max / h, 1.0)
     clipped = Fz_s != Fz
     # unchanged components are passed through exactly (g - (g - u) is not u in floating point)
-    u_sat = jnp.stack([jnp.where(big, u_n[0] * scale, u_n[0]),
-                       jnp.where(big, u_n[1] * scale, u_n[1]),
-                       jnp.where(clipped, g - Fz_s, u_n[2])])
+    u_sat = jnp.stack([jnp.where(big, ux * scale, ux),
+                       jnp.where(big, uy * scale, uy),
+                       jnp.where(clipped, g - Fz_s, uz)])
     return u_sat, big | clipped
 
 
@@ -101,9 +102,10 @@ def heading_vector(v_d: Array, yaw: Array, mode: str = "tangent", blend_speed: f
         return e_yaw
     if mode != "tangent":
         raise ValueError(f"unknown heading mode {mode!r}; use 'tangent' or 'fixed'")
-    vxy = jnp.stack([v_d[0], v_d[1], jnp.zeros_like(v_d[0])])
+    vx, vy, _ = so3.components(v_d)
+    vxy = jnp.stack([vx, vy, jnp.zeros_like(vx)])
     b2 = blend_speed * blend_speed
-    sigma = blend_speed * b2 / (b2 + v_d[0] * v_d[0] + v_d[1] * v_d[1])
+    sigma = blend_speed * b2 / (b2 + vx * vx + vy * vy)
     return vxy + sigma * e_yaw
 
 

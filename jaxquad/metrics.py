@@ -97,7 +97,8 @@ def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_s
       saturated: bool, any saturation this step.  finite: bool, the state is finite.
     """
     e = p - p_d
-    tilted = R[2, 2] < 0.0  # body down axis pointing up: tilt beyond 90 deg
+    Rc = so3.entries(R)
+    tilted = Rc[2][2] < 0.0  # body down axis pointing up: tilt beyond 90 deg
     err2 = so3.dot(e, e)
     fail_now = (~finite) | tilted | (err2 > FAILURE_ERROR_M ** 2)
     failed = acc.failed | fail_now
@@ -108,9 +109,10 @@ def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_s
     err2 = jnp.where(safe, err2, 0.0)
     f_sat_s = jnp.where(safe, f_sat, acc.prev_f)
     f_cmd_s = jnp.where(safe, f_cmd, acc.prev_f)
-    yaw = jnp.arctan2(R[1, 0], R[0, 0])
-    speed_xy = jnp.sqrt(v_d[0] ** 2 + v_d[1] ** 2 + 1e-12)
-    yaw_t = jnp.arctan2(v_d[1], v_d[0])
+    yaw = jnp.arctan2(Rc[1][0], Rc[0][0])
+    vdx, vdy, _ = so3.components(v_d)
+    speed_xy = jnp.sqrt(vdx ** 2 + vdy ** 2 + 1e-12)
+    yaw_t = jnp.arctan2(vdy, vdx)
     herr = jnp.where(safe & counting & (speed_xy > 0.1), jnp.abs(_wrap(yaw - yaw_t)), 0.0)
     att = jnp.where(safe, attitude_error(R, R_d), 0.0)
     return Accumulator(

@@ -4,7 +4,9 @@ Every 3-vector / 3x3 operation inside a rollout goes through the few helpers her
 `cross`, `matvec`, `matmul`, ...), written out by components instead of with `@`.  Under `vmap`
 XLA then sees only elementwise arithmetic, slices and concatenations -- no small `dot` ops -- and
 fuses a whole closed-loop step into one loop (a prototype measured 3.7x more steps/s than the same
-code with `@`).  Changing the layout later means changing this file only.
+code with `@`).  Changing the layout later means changing this file only.  The helpers read the
+entries of their operands once each, with `components` / `entries` (one `split`), never by
+indexing entry by entry: see `components` for what indexing costs a reverse-mode gradient.
 
 Conventions: vectors are arrays of shape (..., 3) only at the API boundary of a single vehicle,
 i.e. shape (3,); matrices (3, 3).  `R` maps body (FRD) to inertial (NED).
@@ -17,9 +19,11 @@ nor its gradient can be NaN, and then discarded by the outer `where`.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jax import Array
+from jax import Array, lax
 
 __all__ = [
+    "components",
+    "entries",
     "dot",
     "cross",
     "norm",
@@ -31,6 +35,7 @@ __all__ = [
     "matmulT",
     "transpose",
     "outer",
+    "column",
     "hat",
     "vee",
     "skew_vee",
@@ -52,6 +57,22 @@ __all__ = [
 ]
 
 
+def components(a: Array) -> list[Array]:
+    """The entries of `a` along its first axis: a (n, ...) -> n arrays of shape (...).
+
+    One `split` instead of n index slices: in reverse mode each slice `a[i]` transposes into a
+    zero array of a's shape with one entry set (a pad) and an add, so a function that reads
+    the 9 entries of two matrices one by one pays ~10x its own arithmetic in its gradient;
+    a split transposes into one concatenate (measured: reverse-mode FLOPs of a closed-loop
+    step 33-40x -> 3.4-3.7x the forward pass)."""
+    return [p.reshape(p.shape[1:]) for p in lax.split(a, (1,) * a.shape[0])]
+
+
+def entries(A: Array) -> list[list[Array]]:
+    """The entries A[i][j] of a (3, 3) matrix (see `components`)."""
+    return [components(r) for r in components(A)]
+
+
 def _v(*components: Array) -> Array:
     return jnp.stack(jnp.broadcast_arrays(*components))
 
@@ -61,12 +82,17 @@ def _v(*components: Array) -> Array:
 
 def dot(a: Array, b: Array) -> Array:
     """Inner product of two 3-vectors (shape (3,)) -> scalar."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    a_ = components(a)
+    b_ = components(b)
+    return a_[0] * b_[0] + a_[1] * b_[1] + a_[2] * b_[2]
 
 
 def cross(a: Array, b: Array) -> Array:
     """Cross product a x b of two 3-vectors (shape (3,))."""
-    return _v(a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    a_ = components(a)
+    b_ = components(b)
+    return _v(a_[1] * b_[2] - a_[2] * b_[1], a_[2] * b_[0] - a_[0] * b_[2],
+              a_[0] * b_[1] - a_[1] * b_[0])
 
 
 def norm(a: Array, eps: float = 0.0) -> Array:
@@ -111,66 +137,91 @@ def eye(dtype=None) -> Array:
 
 def matvec(A: Array, v: Array) -> Array:
     """A v for A (3, 3), v (3,)."""
-    return _v(*[A[i, 0] * v[0] + A[i, 1] * v[1] + A[i, 2] * v[2] for i in range(3)])
+    v_ = components(v)
+    A_ = entries(A)
+    return _v(*[A_[i][0] * v_[0] + A_[i][1] * v_[1] + A_[i][2] * v_[2] for i in range(3)])
 
 
 def matTvec(A: Array, v: Array) -> Array:
     """A^T v for A (3, 3), v (3,)."""
-    return _v(*[A[0, i] * v[0] + A[1, i] * v[1] + A[2, i] * v[2] for i in range(3)])
+    v_ = components(v)
+    A_ = entries(A)
+    return _v(*[A_[0][i] * v_[0] + A_[1][i] * v_[1] + A_[2][i] * v_[2] for i in range(3)])
 
 
 def matmul(A: Array, B: Array) -> Array:
     """A B for two (3, 3) matrices."""
-    return _m([[A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j] for j in range(3)]
+    A_ = entries(A)
+    B_ = entries(B)
+    return _m([[A_[i][0] * B_[0][j] + A_[i][1] * B_[1][j] + A_[i][2] * B_[2][j] for j in range(3)]
                for i in range(3)])
 
 
 def matTmul(A: Array, B: Array) -> Array:
     """A^T B for two (3, 3) matrices."""
-    return _m([[A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j] for j in range(3)]
+    A_ = entries(A)
+    B_ = entries(B)
+    return _m([[A_[0][i] * B_[0][j] + A_[1][i] * B_[1][j] + A_[2][i] * B_[2][j] for j in range(3)]
                for i in range(3)])
 
 
 def matmulT(A: Array, B: Array) -> Array:
     """A B^T for two (3, 3) matrices."""
-    return _m([[A[i, 0] * B[j, 0] + A[i, 1] * B[j, 1] + A[i, 2] * B[j, 2] for j in range(3)]
+    A_ = entries(A)
+    B_ = entries(B)
+    return _m([[A_[i][0] * B_[j][0] + A_[i][1] * B_[j][1] + A_[i][2] * B_[j][2] for j in range(3)]
                for i in range(3)])
 
 
 def transpose(A: Array) -> Array:
     """A^T of a (3, 3) matrix."""
-    return _m([[A[j, i] for j in range(3)] for i in range(3)])
+    A_ = entries(A)
+    return _m([[A_[j][i] for j in range(3)] for i in range(3)])
 
 
 def outer(a: Array, b: Array) -> Array:
     """a b^T for two 3-vectors."""
-    return _m([[a[i] * b[j] for j in range(3)] for i in range(3)])
+    a_ = components(a)
+    b_ = components(b)
+    return _m([[a_[i] * b_[j] for j in range(3)] for i in range(3)])
 
 
 def trace(A: Array) -> Array:
     """Trace of a (3, 3) matrix."""
-    return A[0, 0] + A[1, 1] + A[2, 2]
+    A_ = entries(A)
+    return A_[0][0] + A_[1][1] + A_[2][2]
 
 
 def from_columns(c0: Array, c1: Array, c2: Array) -> Array:
     """The matrix [c0 c1 c2] whose columns are the given 3-vectors."""
-    return _m([[c0[i], c1[i], c2[i]] for i in range(3)])
+    c0_ = components(c0)
+    c1_ = components(c1)
+    c2_ = components(c2)
+    return _m([[c0_[i], c1_[i], c2_[i]] for i in range(3)])
+
+
+def column(A: Array, j: int) -> Array:
+    """Column j of a (3, 3) matrix as a 3-vector, e.g. R e3 = column(R, 2)."""
+    return _v(*(row[j] for row in entries(A)))
 
 
 def hat(w: Array) -> Array:
     """Skew-symmetric matrix hat(w) with hat(w) b = w x b; w (3,) -> (3, 3)."""
-    z = jnp.zeros_like(w[0])
-    return _m([[z, -w[2], w[1]], [w[2], z, -w[0]], [-w[1], w[0], z]])
+    w_ = components(w)
+    z = jnp.zeros_like(w_[0])
+    return _m([[z, -w_[2], w_[1]], [w_[2], z, -w_[0]], [-w_[1], w_[0], z]])
 
 
 def vee(S: Array) -> Array:
     """Inverse of `hat` for a skew-symmetric (3, 3) matrix -> (3,)."""
-    return _v(S[2, 1], S[0, 2], S[1, 0])
+    S_ = entries(S)
+    return _v(S_[2][1], S_[0][2], S_[1][0])
 
 
 def skew_vee(A: Array) -> Array:
     """(A - A^T)^vee / 2: the vee of the skew part of any (3, 3) matrix."""
-    return 0.5 * _v(A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1])
+    A_ = entries(A)
+    return 0.5 * _v(A_[2][1] - A_[1][2], A_[0][2] - A_[2][0], A_[1][0] - A_[0][1])
 
 
 # --- exponential and logarithm ----------------------------------------------------------------
@@ -310,14 +361,15 @@ def from_euler_zyx(yaw: Array | float, pitch: Array | float, roll: Array | float
 
 def inverse(A: Array) -> Array:
     """Inverse of a (3, 3) matrix by its adjugate (component form, no LAPACK call)."""
-    c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
-    c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
-    c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
-    det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+    A_ = entries(A)
+    c00 = A_[1][1] * A_[2][2] - A_[1][2] * A_[2][1]
+    c01 = A_[1][2] * A_[2][0] - A_[1][0] * A_[2][2]
+    c02 = A_[1][0] * A_[2][1] - A_[1][1] * A_[2][0]
+    det = A_[0][0] * c00 + A_[0][1] * c01 + A_[0][2] * c02
     inv = _m([
-        [c00, A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2], A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]],
-        [c01, A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0], A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]],
-        [c02, A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1], A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]],
+        [c00, A_[0][2] * A_[2][1] - A_[0][1] * A_[2][2], A_[0][1] * A_[1][2] - A_[0][2] * A_[1][1]],
+        [c01, A_[0][0] * A_[2][2] - A_[0][2] * A_[2][0], A_[0][2] * A_[1][0] - A_[0][0] * A_[1][2]],
+        [c02, A_[0][1] * A_[2][0] - A_[0][0] * A_[2][1], A_[0][0] * A_[1][1] - A_[0][1] * A_[1][0]],
     ])
     return inv / det
 

@@ -54,7 +54,7 @@ class Vec3(_Parts):
     @classmethod
     def of(cls, a: Array) -> "Vec3":
         """From a (3,) array."""
-        return cls(a[0], a[1], a[2])
+        return cls(*so3.components(a))
 
     def array(self) -> Array:
         """As a (3,) array."""
@@ -89,7 +89,7 @@ class Mat3(_Parts):
     @classmethod
     def of(cls, A: Array) -> "Mat3":
         """From a (3, 3) array."""
-        return cls(Vec3.of(A[0]), Vec3.of(A[1]), Vec3.of(A[2]))
+        return cls(*(Vec3(*row) for row in so3.entries(A)))
 
     def array(self) -> Array:
         """As a (3, 3) array."""
@@ -312,8 +312,8 @@ def substeps(params: VehicleParams, state: dynamics.State, command: Array,
     decay, mean_w = dynamics.motor_coefficients(params, dt) if motor is None else motor
     J = params.inertia
     if inertia == "diagonal":
-        J_, J_inv = Vec3(J[0, 0], J[1, 1], J[2, 2]), Vec3(1.0 / J[0, 0], 1.0 / J[1, 1],
-                                                          1.0 / J[2, 2])
+        Jd = [row[i] for i, row in enumerate(so3.entries(J))]
+        J_, J_inv = Vec3(*Jd), Vec3(*(1.0 / j for j in Jd))
     elif inertia == "full":
         J_, J_inv = Mat3.of(J), Mat3.of(so3.inverse(J))
     else:
