@@ -298,7 +298,7 @@ def log(R: Array) -> Array:
     w_regular = factor * s_vec
     # Regime 2 (theta near pi): R + R^T - 2c I = 2(1 - c) a a^T; take the largest diagonal column.
     B = 0.5 * (R + transpose(R)) - c * eye(R.dtype)
-    diag = _v(B[0, 0], B[1, 1], B[2, 2])
+    diag = _v(*(row[i] for i, row in enumerate(entries(B))))
     k = jnp.argmax(diag)
     col = B[:, k]
     axis, _ = normalize(col)

@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxquad import so3
+from jaxpr_util import primitive_counts
 
 vec = st.lists(st.floats(-3.0, 3.0, allow_nan=False), min_size=3, max_size=3)
 
@@ -43,6 +44,38 @@ def test_matrix_helpers_match_numpy(x64):
     np.testing.assert_allclose(so3.matTvec(A, v), A.T @ v, atol=1e-12)
     np.testing.assert_allclose(so3.inverse(A), np.linalg.inv(A), rtol=1e-10)
     np.testing.assert_allclose(so3.trace(A), np.trace(A))
+
+
+def _helpers_chain(A, B, v):
+    M = so3.matmul(A, so3.matTmul(B, so3.matmulT(A, so3.transpose(B))))
+    w = (so3.matvec(M, v) + so3.matTvec(M, v) + so3.cross(v, so3.vee(so3.hat(v)))
+         + so3.skew_vee(M) + so3.column(M, 2))
+    M2 = (so3.outer(w, v) + so3.from_columns(v, w, v) + so3.inverse(A + 3.0 * so3.eye())
+          + so3.exp_small(0.1 * v) + so3.exp(v))
+    return so3.dot(w, w) + so3.trace(M2) + so3.norm(w)
+
+
+def _helpers_chain_jnp(A, B, v):
+    M = A @ (B.T @ (A @ B))
+    w = M @ v + M.T @ v + jnp.cross(v, v) + 0.5 * jnp.array(
+        [M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]]) + M[:, 2]
+    M2 = (jnp.outer(w, v) + jnp.stack([v, w, v], axis=1) + jnp.linalg.inv(A + 3.0 * jnp.eye(3))
+          + jax.scipy.linalg.expm(so3.hat(0.1 * v)) + jax.scipy.linalg.expm(so3.hat(v)))
+    return w @ w + jnp.trace(M2) + jnp.linalg.norm(w)
+
+
+def test_helpers_gradients_are_right_and_need_no_index_slices(x64):
+    """Reverse mode through the component-form helpers.  An index slice a[i] transposes into a
+    pad of a zero array of a's shape plus an add, which made a closed-loop gradient cost ~40x
+    the forward pass's FLOPs; the helpers read their operands with one split each instead."""
+    rng = np.random.default_rng(1)
+    args = (jnp.asarray(rng.normal(size=(3, 3))), jnp.asarray(rng.normal(size=(3, 3))),
+            jnp.asarray(rng.normal(size=3)))
+    grad = jax.grad(_helpers_chain, argnums=(0, 1, 2))
+    for g, g_ref in zip(grad(*args), jax.grad(_helpers_chain_jnp, argnums=(0, 1, 2))(*args)):
+        np.testing.assert_allclose(g, g_ref, rtol=1e-9, atol=1e-9)
+    counts = primitive_counts(jax.make_jaxpr(grad)(*args))
+    assert counts["pad"] == 0 and counts["slice"] == 0, counts
 
 
 @settings(max_examples=60, deadline=None)

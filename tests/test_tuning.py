@@ -15,9 +15,26 @@ from tuning import config as tc
 from tuning.loop import run
 from tuning.objective import CostWeights, GainSpace, aggregate, make_objective
 
+from jaxpr_util import primitive_counts
+
 QUICK = {"scenario": "sim-wind", "duration": 3.0, "iterations": 4,
          "draws": {"train": 2, "validation": 3, "seed": 7},
          "tune": {"checkpoint_every": 2, "validate_every": 2, "start_scale": 0.3}}
+
+
+def test_reverse_mode_gradient_has_no_index_slice_transposes():
+    """The objective's reverse-mode graph: each index slice of a vector or matrix transposes into
+    a pad and an add (566-682 of them in one control step before `so3.components`, and ~40x
+    the forward pass's FLOPs); the few left come from outside the hot loop."""
+    sc = scn.get("circle", wind="persistent", duration=0.01)
+    cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler")
+    space = GainSpace.build(C.STGains(), ("k_n", "H_n", "k_a", "H_a"))
+    obj = make_objective(cfg, space, ro.default_params(), CostWeights())
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(0), 2)
+    jaxpr = jax.make_jaxpr(jax.grad(lambda th: obj(th, draws)[0]))(
+        space.to_theta(C.STGains()))
+    counts = primitive_counts(jaxpr)
+    assert counts["pad"] <= 16, counts
 
 
 @pytest.mark.parametrize("scenario", ["circle", "sim-gust"])
