@@ -32,14 +32,14 @@ compile): 1 kB (default) 30-42 M / 19-20 M / 0.29-0.43 M / 1.33-1.45 s / 23-27 s
 24 M / 1.4 M / 0.93 s / 23 s; **10 MB 64 M / 34 M / 2.7 M / 0.81 s / 26 s**; 100 MB and 10 GB
 much the same at run time, but the reverse-mode gradient then compiles in 70-92 s (its loops,
 which carry the stacked residuals, are hoisted too, into kernels that LLVM is slow to
-compile).  Set only for jaxlib >= 0.7.1 (the thunk runtime with this pass), and only when
-XLA_FLAGS passes no backend options of its own.  `JAXQUAD_SMALL_LOOP_BYTES` sets another limit
+compile).  (Those figures predate `so3.components`, after which the reverse-mode gradient at
+10 MB runs in 0.95-0.99 s and compiles in 14.9-15.2 s.)  Set only for jaxlib >= 0.7.1 (the
+thunk runtime with this pass), and only when XLA_FLAGS passes no backend options of its own.  `JAXQUAD_SMALL_LOOP_BYTES` sets another limit
 (0: leave XLA's default).  The price is compile time for reverse-mode gradients of small
-batches: 41 -> 123 s for the float64 2-draw, 2 s gradient of `tests/test_tuning.py` (32 draws
-x 30 s, the tuner's size: 28 -> 52 s, while that gradient runs 3.0 -> 0.77 s).  Region analysis
-adds to it (that float64 gradient: 25.7 s without, 46.6 s with).  The test suite, which is
-compile-bound, therefore runs with XLA's defaults for both and checks in a subprocess that the
-shipped settings give the same runs.
+batches: 16 -> 35 s for each float64 2-draw, 2 s gradient of `tests/test_tuning.py` (measured
+with `so3.components`; before it, 41 -> 123 s).  The test suite, which is compile-bound,
+therefore runs with XLA's defaults for both options and checks in a subprocess that the shipped
+settings give the same runs.
 """
 
 from __future__ import annotations

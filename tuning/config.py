@@ -51,7 +51,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "checkpoint_every": (int, 10, _POS, "iterations between checkpoints"),
         "validate_every": (int, 5, _POS, "iterations between validation evaluations"),
         "patience": (int, 4, _POS, "validations without improvement before stopping"),
-        "gradient": (str, "forward", _ANY, "forward (default; 6-7x a rollout for 4 gains) | reverse (~50x)"),
+        "gradient": (str, "forward", _ANY, "forward (default; 6.5-7x a rollout for 4 gains) | reverse (8x; slower to compile)"),
         "remat_chunk": (int, 100, _NONNEG, "control steps per checkpointed chunk in reverse mode (0: none)"),
         "start_scale": (float, 1.0, _POS, "multiply the initial gains (0.2: a poor start)"),
         "bounds": (dict, None, _ANY, "{gain = [lo, hi]} (default: initial / 20 .. * 20)"),
