@@ -82,6 +82,14 @@ class RolloutConfig:
         `jax.checkpoint`, so a reverse-mode gradient stores one carry per chunk and recomputes
         inside it: memory ~ sqrt of the horizon instead of linear (the chunk is the largest
         divisor of the step count not above the value).
+      remat_steps: run each control step under `jax.checkpoint`, so a reverse-mode gradient
+        stores only the step's carry (~40 floats per vehicle) and recomputes the step's
+        intermediates in its backward pass instead of stacking them (~700 floats per vehicle
+        per step, which then stream through memory).  Measured at 256 vehicles x 30 s: 0.85 s,
+        compiled in 12.5 s, against 1.07 s and 14.3 s with chunks of 100 control steps alone.
+        Memory stays linear in the horizon, ~1 MB per simulated second per 64 vehicles; with
+        `remat_chunk` as well the two nest (memory ~ sqrt of the horizon, slower: 0.86 s,
+        compiled in 18 s).  No effect on forward mode or a plain rollout.
     """
 
     scenario: Any
@@ -93,6 +101,7 @@ class RolloutConfig:
     log: bool = True
     unroll_substeps: bool = False
     remat_chunk: int = 0
+    remat_steps: bool = False
     aerodynamics: str = "full"
     inertia: str = "full"
     physics: str = "auto"
@@ -296,6 +305,9 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
                            "inertia='full'")
     carry0 = _initial_carry(cfg, gains, params, state0)
     step = functools.partial(_control_step, cfg, (gains, params, draw))
+    if cfg.remat_steps:
+        # prevent_cse=False: under lax.scan, CSE cannot merge the recomputation away
+        step = jax.checkpoint(step, prevent_cse=False)
     n, c = cfg.n_control, _chunk(cfg)
     if c:
         @jax.checkpoint

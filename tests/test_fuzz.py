@@ -100,6 +100,7 @@ VALID_TUNE = {
     ("tune", "patience"): st.integers(1, 1000),
     ("tune", "gradient"): st.sampled_from(["forward", "reverse"]),
     ("tune", "remat_chunk"): st.integers(0, 10 ** 4),
+    ("tune", "remat_steps"): st.booleans(),
     ("tune", "start_scale"): _num(1e-6, 1e6),
     **{("cost", k): _num(0.0, 1e6) for k in ("position", "attitude", "effort", "chattering",
                                             "saturation", "failure")},
@@ -180,6 +181,8 @@ def invalid_value(draw, section: str, key: str):
     elif typ is str:
         options = [st.one_of(st.integers(), _num(-1, 1), st.booleans(),
                              st.lists(ident, max_size=2))]
+    elif typ is bool:
+        options = [st.one_of(text, st.integers(), _num(-1, 1))]
     elif typ is list:  # tune.gains
         options = [st.one_of(text, st.integers(), st.booleans()), st.just([]),
                    st.lists(st.integers(), min_size=1, max_size=3),

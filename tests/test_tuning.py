@@ -37,12 +37,13 @@ def test_reverse_mode_gradient_has_no_index_slice_transposes():
     assert counts["pad"] <= 16, counts
 
 
-@pytest.mark.parametrize("scenario", ["circle", "sim-gust"])
-def test_gradient_matches_central_differences_float64(x64, scenario):
-    """jax.grad of the objective vs central differences, all four ST gains, 2 s horizon."""
+@pytest.mark.parametrize("scenario, remat", [("circle", {"remat_chunk": 50}),
+                                             ("sim-gust", {"remat_steps": True})])
+def test_gradient_matches_central_differences_float64(x64, scenario, remat):
+    """jax.grad of the objective vs central differences, all four ST gains, 2 s horizon, through
+    checkpointed chunks and through checkpointed control steps."""
     sc = scn.get(scenario, wind="persistent" if scenario == "circle" else None, duration=2.0)
-    cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler",
-                           remat_chunk=50)
+    cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler", **remat)
     space = GainSpace.build(C.STGains(), ("k_n", "H_n", "k_a", "H_a"))
     params = ro.default_params(jnp.float64)
     draws = ro.sample_draws(sc.disturbance, jax.random.key(0), 2)

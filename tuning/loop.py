@@ -97,7 +97,9 @@ class Tuner:
                                             # (forward mode stores nothing; measured 13 %
                                             # slower with it)
                                             remat_chunk=(t["remat_chunk"]
-                                                         if t["gradient"] == "reverse" else 0))
+                                                         if t["gradient"] == "reverse" else 0),
+                                            remat_steps=(t["remat_steps"]
+                                                         and t["gradient"] == "reverse"))
         key = jax.random.key(d["seed"])
         fam = self.scenario.disturbance
         self.train_draws = ro.sample_draws(fam, jax.random.fold_in(key, 0), d["train"])
@@ -309,7 +311,7 @@ def _report_figure(tuner: Tuner, history: list[dict], tuned):
     axes[0].set_ylabel("cost (m^2)")
     axes[0].legend()
     draw = jax.tree_util.tree_map(lambda x: x[0], tuner.val_draws)
-    cfg = dataclasses.replace(tuner.rollout_cfg, log=True, remat_chunk=0)
+    cfg = dataclasses.replace(tuner.rollout_cfg, log=True, remat_chunk=0, remat_steps=False)
     for gains, label, c in [(tuner.initial_gains, "initial", "C1"), (tuned, "tuned", "C0")]:
         log = ro._run(cfg, gains, tuner.params, draw).log
         err = np.linalg.norm(np.asarray(log.p) - np.asarray(log.ref.p), axis=1)

@@ -45,7 +45,7 @@ def _timed(fn: Callable[[], Any], repeats: int) -> float:
 
 
 def _setup(duration: float, integrator: str, batch: int, *, remat_chunk: int = 0,
-           unroll: bool = False, seed: int = 0):
+           remat_steps: bool = False, unroll: bool = False, seed: int = 0):
     import jax
 
     from .. import controllers as ctl
@@ -58,6 +58,7 @@ def _setup(duration: float, integrator: str, batch: int, *, remat_chunk: int = 0
     params = ro.default_params()
     cfg = ro.RolloutConfig(sc, con, None, 1e-3, 5e-3, integrator, log=False,
                            unroll_substeps=unroll, remat_chunk=remat_chunk,
+                           remat_steps=remat_steps,
                            **dynamics.exact_models(params))
     draws = ro.sample_draws(sc.disturbance, jax.random.key(seed), batch)
     return cfg, con.default_gains(), params, draws
@@ -131,9 +132,10 @@ def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
 
 
 def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "euler",
-                  modes=("forward", "reverse"), remat_chunk: int = 100, repeats: int = 3,
-                  progress=None) -> dict:
-    """One gradient of the tuner's objective (4 ST gains) against one forward rollout."""
+                  modes=("forward", "reverse"), remat_chunk: int = 0, remat_steps: bool = True,
+                  repeats: int = 3, progress=None) -> dict:
+    """One gradient of the tuner's objective (4 ST gains) against one forward rollout; reverse
+    mode checkpointed as the tuner's defaults do (every control step, no chunks)."""
     import jax
 
     from tuning.objective import (CostWeights, GainSpace, make_objective,
@@ -142,9 +144,10 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
     cfg, gains, params, draws = _setup(duration, integrator, batch)
     space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
     obj = make_objective(cfg, space, params, CostWeights())
-    # reverse mode with checkpointed chunks (as the tuner runs it); forward mode without
-    obj_remat = make_objective(dataclasses.replace(cfg, remat_chunk=remat_chunk), space, params,
-                               CostWeights())
+    # reverse mode checkpointed (as the tuner runs it); forward mode without
+    obj_remat = make_objective(dataclasses.replace(cfg, remat_chunk=remat_chunk,
+                                                   remat_steps=remat_steps),
+                               space, params, CostWeights())
     theta = space.to_theta(gains)
     fwd = jax.jit(lambda th, d: obj(th, d)[0])
     t = time.perf_counter()
@@ -170,7 +173,8 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
 
 def gradient_memory(horizons=(10.0, 30.0, 60.0), batch: int = 64, remat_chunk: int = 100,
                     integrator: str = "euler", progress=None) -> list[dict]:
-    """Peak memory of one reverse-mode gradient, with and without checkpointed chunks.
+    """Peak memory of one reverse-mode gradient: without checkpointing, with checkpointed
+    chunks of `remat_chunk` control steps, and with every control step checkpointed.
 
     Read from XLA's memory analysis of the compiled gradient (arguments + outputs + temporaries;
     nothing is run), in MB."""
@@ -180,8 +184,9 @@ def gradient_memory(horizons=(10.0, 30.0, 60.0), batch: int = 64, remat_chunk: i
 
     rows = []
     for h in horizons:
-        for chunk in (0, remat_chunk):
-            cfg, gains, params, draws = _setup(h, integrator, batch, remat_chunk=chunk)
+        for chunk, steps in ((0, False), (remat_chunk, False), (0, True)):
+            cfg, gains, params, draws = _setup(h, integrator, batch, remat_chunk=chunk,
+                                               remat_steps=steps)
             space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
             obj = make_objective(cfg, space, params, CostWeights())
             theta = space.to_theta(gains)
@@ -191,10 +196,12 @@ def gradient_memory(horizons=(10.0, 30.0, 60.0), batch: int = 64, remat_chunk: i
             peak = (ma.temp_size_in_bytes + ma.argument_size_in_bytes
                     + ma.output_size_in_bytes) / 2 ** 20
             rows.append({"horizon_s": h, "batch": batch, "checkpoint_chunk": chunk,
+                         "checkpoint_steps": steps,
                          "peak_mb": peak, "temp_mb": ma.temp_size_in_bytes / 2 ** 20,
                          "compile_s": time.perf_counter() - t})
             if progress:
-                progress(f"gradient memory {h:g} s x {batch}, chunk {chunk}: {peak:.0f} MB")
+                how = "every step" if steps else f"chunk {chunk}" if chunk else "none"
+                progress(f"gradient memory {h:g} s x {batch}, checkpoint {how}: {peak:.0f} MB")
     return rows
 
 
