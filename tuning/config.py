@@ -51,7 +51,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "checkpoint_every": (int, 10, _POS, "iterations between checkpoints"),
         "validate_every": (int, 5, _POS, "iterations between validation evaluations"),
         "patience": (int, 4, _POS, "validations without improvement before stopping"),
-        "gradient": (str, "forward", _ANY, "forward (default; 6.5-7x a rollout for 4 gains) | reverse (8x; slower to compile)"),
+        "gradient": (str, "forward", _ANY, "forward (default; one tangent per gain) | reverse (cost independent of the gain count)"),
         "remat_chunk": (int, 0, _NONNEG, "control steps per checkpointed chunk in reverse mode (0: none; memory ~ sqrt(horizon))"),
         "remat_steps": (bool, True, _ANY, "checkpoint every control step in reverse mode (one carry stored per step; fastest)"),
         "start_scale": (float, 1.0, _POS, "multiply the initial gains (0.2: a poor start)"),
