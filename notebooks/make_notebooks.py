@@ -168,7 +168,7 @@ from tuning.objective import CostWeights, GainSpace, make_objective
 
 NAMES = ("k_n", "H_n", "k_a", "H_a")
 sc = scn.get("circle", wind="persistent", duration=DURATION)
-cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler", remat_chunk=100)
+cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler")
 space = GainSpace.build(C.STGains(), NAMES)       # bounds: default / 20 .. default * 20
 params = ro.default_params()
 key = jax.random.key(0)
@@ -185,7 +185,8 @@ print("start gains:", space.values(space.to_gains(theta0)))
 ## The gradient, and a check against finite differences
 
 Forward mode (`jax.jacfwd`: one tangent per tuned gain) is the tuner's default: for 4 gains it
-is cheaper than reverse mode through the long `lax.scan`. The check runs in float64 on a short
+costs what reverse mode through the long `lax.scan` does (checkpointed per control step) and
+compiles faster; reverse mode wins with more gains. The check runs in float64 on a short
 horizon, where central differences are accurate to ~1e-9 relative.
 """),
     code('''
