@@ -320,7 +320,7 @@ def substeps(params: VehicleParams, state: dynamics.State, command: Array,
         raise ValueError(f"unknown inertia model {inertia!r}; use 'full' or 'diagonal'")
     k = _Flight(params, J_, J_inv, 1.0 / params.mass,
                 params.rotor_inertia * jax.lax.rsqrt(params.thrust_coeff), decay, mean_w)
-    cmd = tuple(command[i] for i in range(4))
+    cmd = tuple(so3.components(command))
     step = _STEPPERS[integrator]
 
     def body(i, s: _State) -> tuple[_State, Vec3]:  # one step; R = R0 until `turn` is applied
@@ -332,7 +332,7 @@ def substeps(params: VehicleParams, state: dynamics.State, command: Array,
         return _State(p, v, s.R, W, rotor), turn
 
     s = _State(Vec3.of(state.p), Vec3.of(state.v), Mat3.of(state.R), Vec3.of(state.Omega),
-               tuple(state.rotor[i] for i in range(4)))
+               tuple(so3.components(state.rotor)))
     # Each step's rotation R0 -> R0 exp(turn) is applied at the start of the next one, from the
     # carried turn and its exp coefficients: XLA then reads the coefficients from memory in
     # each of the nine loops that compute an entry of R instead of recomputing their series in
