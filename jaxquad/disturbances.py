@@ -723,9 +723,9 @@ class Dryden(Disturbance):
         xi = c * px + s * py - self.airspeed * t
         amp = jnp.asarray(self.sigmas) * math.sqrt(2.0 / self.n_modes)
         uvw = amp * jnp.sum(jnp.cos(draw.omega * xi + draw.phase), axis=-1)  # (3,)
-        u, v, w = so3.components(uvw)
-        u = u + self.mean_speed
-        v = jnp.stack([c * u - s * v, s * u + c * v, w])
+        gu, gv, gw = so3.components(uvw)  # along, across the mean wind; down
+        u = gu + self.mean_speed
+        v = jnp.stack([c * u - s * gv, s * u + c * gv, gw])
         return v.astype(_dtype(t, p, v))
 
 

@@ -87,7 +87,7 @@ class RolloutConfig:
         intermediates in its backward pass instead of stacking them (~700 floats per vehicle
         per step, which then stream through memory).  Measured at 256 vehicles x 30 s: 0.85 s,
         compiled in 12.5 s, against 1.07 s and 14.3 s with chunks of 100 control steps alone.
-        Memory stays linear in the horizon, ~1 MB per simulated second per 64 vehicles; with
+        Memory stays linear in the horizon, ~1 MB per simulated second per 32 vehicles; with
         `remat_chunk` as well the two nest (memory ~ sqrt of the horizon, slower: 0.86 s,
         compiled in 18 s).  No effect on forward mode or a plain rollout.
     """
