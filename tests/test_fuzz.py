@@ -98,7 +98,7 @@ VALID_TUNE = {
     ("tune", "checkpoint_every"): st.integers(1, 1000),
     ("tune", "validate_every"): st.integers(1, 1000),
     ("tune", "patience"): st.integers(1, 1000),
-    ("tune", "gradient"): st.sampled_from(["forward", "reverse"]),
+    ("tune", "gradient"): st.sampled_from(["auto", "forward", "reverse"]),
     ("tune", "remat_chunk"): st.integers(0, 10 ** 4),
     ("tune", "remat_steps"): st.booleans(),
     ("tune", "start_scale"): _num(1e-6, 1e6),
@@ -199,7 +199,7 @@ def invalid_value(draw, section: str, key: str):
     if (section, key) in CHOICE_KEYS:
         options.append(ident.filter(lambda s: s not in ("st", "pd", "smc", "lee", "euler", "rk4",
                                                         "constant", "cosine", "exponential",
-                                                        "reverse", "forward", "mean", "cvar",
+                                                        "reverse", "forward", "auto", "mean", "cvar",
                                                         "smoothmax")))
     value = draw(st.one_of(*options))
     return value, [name]

@@ -12,7 +12,7 @@ from jaxquad import rollout as ro
 from jaxquad import scenarios as scn
 from jaxquad.cli import main
 from tuning import config as tc
-from tuning.loop import run
+from tuning.loop import Tuner, run
 from tuning.objective import CostWeights, GainSpace, aggregate, make_objective
 
 from jaxpr_util import primitive_counts
@@ -20,6 +20,21 @@ from jaxpr_util import primitive_counts
 QUICK = {"scenario": "sim-wind", "duration": 3.0, "iterations": 4,
          "draws": {"train": 2, "validation": 3, "seed": 7},
          "tune": {"checkpoint_every": 2, "validate_every": 2, "start_scale": 0.3}}
+
+
+@pytest.mark.parametrize("tune, mode, remat", [
+    ({}, "forward", (0, False)),
+    ({"gains": ["k_n", "H_n", "k_a", "H_a", "sharp_n", "sharp_a"]}, "reverse", (0, True)),
+    ({"gradient": "reverse", "remat_chunk": 50, "remat_steps": False}, "reverse", (50, False)),
+    ({"gradient": "forward", "gains": ["k_n", "H_n", "k_a", "H_a", "sharp_n"]}, "forward",
+     (0, False)),
+])
+def test_gradient_mode_auto_and_checkpointing(tune, mode, remat):
+    """tune.gradient = "auto" takes forward mode up to 4 gains and reverse mode above; the
+    checkpointing keys act in reverse mode only."""
+    tuner = Tuner(tc.from_dict({"scenario": "sim-wind", "duration": 1.0, "tune": tune}))
+    assert tuner.gradient == mode
+    assert (tuner.rollout_cfg.remat_chunk, tuner.rollout_cfg.remat_steps) == remat
 
 
 def test_reverse_mode_gradient_has_no_index_slice_transposes():
