@@ -18,8 +18,9 @@ with it 10 and 4.  Measured, interleaved in one process (median of 9-11 runs, 2 
 batch 4096 RK4 18.8 -> 21.0 M steps/s, Euler 33.4 -> 34.4 M (best 36.4 -> 41.1 M); batch 1
 RK4 0.37 -> 0.41 M; the forward-mode gradient 533 -> 432 ms at 256 x 10 s (see
 BENCHMARKS.md).  It changes buffer assignment only, not the arithmetic (a test compares the
-shipped settings with XLA's defaults, below).  Set only for jaxlib >= 0.5, where the flag is known to exist (an unknown flag in
-XLA_FLAGS aborts XLA), and only when XLA_FLAGS does not set it already.
+shipped settings with XLA's defaults, below).  Set only for jaxlib >= 0.5, where the flag is
+known to exist (an unknown flag in XLA_FLAGS aborts XLA), and only when XLA_FLAGS does not set
+it already.
 
 And it raises the size limit of XLA:CPU's small-while-loop pass to 10 MB
 (`--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=10000000`; the default
@@ -34,10 +35,11 @@ much the same at run time, but the reverse-mode gradient then compiles in 70-92 
 which carry the stacked residuals, are hoisted too, into kernels that LLVM is slow to
 compile).  (Those figures predate `so3.components`, after which the reverse-mode gradient at
 10 MB runs in 0.95-0.99 s and compiles in 14.9-15.2 s.)  Set only for jaxlib >= 0.7.1 (the
-thunk runtime with this pass), and only when XLA_FLAGS passes no backend options of its own.  `JAXQUAD_SMALL_LOOP_BYTES` sets another limit
-(0: leave XLA's default).  The price is compile time for reverse-mode gradients of small
-batches: 16 -> 35 s for each float64 2-draw, 2 s gradient of `tests/test_tuning.py` (measured
-with `so3.components`; before it, 41 -> 123 s).  The test suite, which is compile-bound,
+thunk runtime with this pass), and only when XLA_FLAGS passes no backend options of its own.
+`JAXQUAD_SMALL_LOOP_BYTES` sets another limit (0: leave XLA's default).  The price is compile
+time for reverse-mode gradients of small batches: each float64 2-draw, 2 s gradient test of
+`tests/test_tuning.py` takes 16 -> 35 s, mostly compiling (measured with `so3.components`;
+before it, their compile alone took 41 -> 123 s).  The test suite, which is compile-bound,
 therefore runs with XLA's defaults for both options and checks in a subprocess that the shipped
 settings give the same runs.
 """

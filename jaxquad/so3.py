@@ -73,8 +73,8 @@ def entries(A: Array) -> list[list[Array]]:
     return [components(r) for r in components(A)]
 
 
-def _v(*components: Array) -> Array:
-    return jnp.stack(jnp.broadcast_arrays(*components))
+def _v(*parts: Array) -> Array:
+    return jnp.stack(jnp.broadcast_arrays(*parts))
 
 
 # --- vectors ---------------------------------------------------------------------------------

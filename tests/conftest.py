@@ -16,12 +16,13 @@ os.environ.setdefault("JAXQUAD_CPU_DEVICES", "1")
 # XLA's own small-while-loop limit for the suite, likewise inherited by the CLI subprocesses:
 # `use_cpu_cores` raises it so that a rollout's loops compile into single kernels (2-8x faster
 # runs), but the suite is dominated by compiles, and the small float64 reverse-mode gradients
-# it checks compile ~3x slower that way (the suite: 15.6 min against the CI's 15).  The shipped
+# it checks compile ~2x slower that way (each test 16 -> 35 s; session 6, before
+# `so3.components`, ~3x and the suite 15.6 min against the CI's 15).  The shipped
 # setting is tested in a subprocess (test_sharding: the same runs and gradients, hoisted).
 os.environ.setdefault("JAXQUAD_SMALL_LOOP_BYTES", "0")
 # Likewise XLA's own copy insertion: the region analysis that `use_cpu_cores` turns on makes
-# those gradients compile ~1.8x slower again (25.7 -> 46.6 s for the float64 one of
-# test_tuning; the suite took 14.6 min with it).  Tested shipped in the same subprocess.
+# those gradients compile ~1.8x slower again (session 6: 25.7 -> 46.6 s for the float64 one
+# of test_tuning; the suite took 14.6 min with it).  Tested shipped in the same subprocess.
 if _REGION_FLAG not in os.environ.get("XLA_FLAGS", "") and _jaxlib_at_least(0, 5):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_REGION_FLAG}=false").strip()
 N_DEVICES = use_cpu_cores()
