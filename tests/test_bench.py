@@ -42,3 +42,15 @@ def test_bench_bad_arguments(tmp_path, capsys, argv, word):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and word in err
     assert not (tmp_path / "x.json").exists()
+
+
+def test_timed_rounds_interleaves_the_programs():
+    """The gradient's ratio to a rollout compares calls made in the same round."""
+    from jaxquad.bench import _timed_rounds
+
+    calls = []
+    times = _timed_rounds({"a": lambda: calls.append("a") or 0,
+                           "b": lambda: calls.append("b") or 0}, repeats=3)
+    assert calls == ["a", "b"] * 4  # one warm-up round, then three timed ones
+    assert {k: len(v) for k, v in times.items()} == {"a": 3, "b": 3}
+    assert all(t >= 0 for v in times.values() for t in v)

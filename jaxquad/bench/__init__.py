@@ -44,6 +44,22 @@ def _timed(fn: Callable[[], Any], repeats: int) -> float:
     return statistics.median(times)
 
 
+def _timed_rounds(fns: dict[str, Callable[[], Any]], repeats: int) -> dict[str, list[float]]:
+    """Wall times of each fn() (blocking on its result) over `repeats` rounds after a warm-up,
+    each round calling every fn once in turn."""
+    import jax
+
+    for fn in fns.values():
+        jax.block_until_ready(fn())
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn())
+            times[k].append(time.perf_counter() - t)
+    return times
+
+
 def _setup(duration: float, integrator: str, batch: int, *, remat_chunk: int = 0,
            remat_steps: bool = False, unroll: bool = False, seed: int = 0):
     import jax
@@ -135,7 +151,10 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
                   modes=("forward", "reverse"), remat_chunk: int = 0, remat_steps: bool = True,
                   repeats: int = 3, progress=None) -> dict:
     """One gradient of the tuner's objective (4 ST gains) against one forward rollout; reverse
-    mode checkpointed as the tuner's defaults do (every control step, no chunks)."""
+    mode checkpointed as the tuner's defaults do (every control step, no chunks).
+
+    Times are medians over `repeats` rounds (each calls the rollout and every gradient once);
+    a `{mode}_ratio` is the median of its per-round ratios to the rollout."""
     import jax
 
     from tuning.objective import (CostWeights, GainSpace, make_objective,
@@ -151,20 +170,27 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
     theta = space.to_theta(gains)
     fwd = jax.jit(lambda th, d: obj(th, d)[0])
     t = time.perf_counter()
-    fwd_c = fwd.lower(theta, draws).compile()
+    compiled = {"rollout": fwd.lower(theta, draws).compile()}
     out = {"batch": batch, "duration_s": duration, "integrator": integrator,
            "rollout_compile_s": time.perf_counter() - t}
-    out["rollout_s"] = _timed(lambda: fwd_c(theta, draws), repeats)
-    if progress:
-        progress(f"rollout batch {batch} x {duration:g} s: {out['rollout_s']:.2f} s")
     for mode in modes:
         f = (value_and_grad_forward(lambda th, d: obj(th, d)[0]) if mode == "forward"
              else jax.value_and_grad(lambda th, d: obj_remat(th, d)[0]))
         t = time.perf_counter()
-        g_c = jax.jit(f).lower(theta, draws).compile()
+        compiled[mode] = jax.jit(f).lower(theta, draws).compile()
         out[f"{mode}_compile_s"] = time.perf_counter() - t
-        out[f"{mode}_s"] = _timed(lambda: g_c(theta, draws), repeats)
-        out[f"{mode}_ratio"] = out[f"{mode}_s"] / out["rollout_s"]
+    # Timed in rounds, the rollout and each gradient once per round, so that every ratio
+    # compares calls made moments apart: on a shared host the same program's time can shift
+    # by 2x between minutes (measured 0.11 / 0.20 s for this rollout in one process).
+    times = _timed_rounds({k: (lambda c=c: c(theta, draws)) for k, c in compiled.items()},
+                          repeats)
+    out["rollout_s"] = statistics.median(times["rollout"])
+    if progress:
+        progress(f"rollout batch {batch} x {duration:g} s: {out['rollout_s']:.2f} s")
+    for mode in modes:
+        out[f"{mode}_s"] = statistics.median(times[mode])
+        out[f"{mode}_ratio"] = statistics.median(
+            [a / b for a, b in zip(times[mode], times["rollout"])])
         if progress:
             progress(f"{mode} gradient: {out[f'{mode}_s']:.2f} s = {out[f'{mode}_ratio']:.1f}x "
                      f"a rollout (compile {out[f'{mode}_compile_s']:.1f} s)")
@@ -288,7 +314,7 @@ def run(batches=DEFAULT_BATCHES, integrators=("euler", "rk4"), duration: float =
                     ours[(r["batch"], "euler")] / r["steps_per_s"])
     if "gradient" not in skip:
         res["gradient"] = gradient_cost(grad_batch, grad_duration, progress=progress,
-                                        repeats=max(1, min(repeats, 3)))
+                                        repeats=max(1, min(repeats, 5)))
     if "memory" not in skip:
         res["gradient_memory"] = gradient_memory(memory_horizons, memory_batch,
                                                  progress=progress)
