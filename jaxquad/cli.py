@@ -181,8 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output folder")
     s.set_defaults(func=cmd_simulate)
 
-    s = sub.add_parser("compare", help="the paper's controller comparison (Figs. 6-8): ST, PD, "
-                       "SMC, Lee under no disturbance, gusts, persistent wind")
+    s = sub.add_parser("compare", help="the paper's controller comparison (Figs. 6-8): ST, PD "
+                       "(and PD with the classic ZN PD rule), SMC, Lee under no disturbance, "
+                       "gusts, persistent wind")
     s.add_argument("--duration", type=float, default=None)
     s.add_argument("--integrator", default="rk4", choices=["rk4", "euler"])
     s.add_argument("--out", default=None)

@@ -7,39 +7,57 @@ from typing import Any
 import numpy as np
 
 from .rollout import simulate
+from .ziegler_nichols import CLASSIC_PD_NAV
 
-__all__ = ["run_comparison", "comparison_table", "CASES", "CONTROLLER_NAMES"]
+__all__ = ["run_comparison", "comparison_table", "CASES", "CONTROLLER_NAMES", "ENTRIES"]
 
 CASES = (("sim-nominal", "no disturbance"), ("sim-gust", "Gaussian gust"),
          ("sim-wind", "persistent wind"))
+# The table's rows per case: key -> (controller, gains or None for its defaults).  The PD
+# defaults come from the cascade ZN procedure (Ku-only rules); "pd-classic" is the same PD
+# with the classic ZN PD rule's position gains (`ziegler_nichols.CLASSIC_PD_NAV`), shown so
+# that the table records what that rule does to this vehicle.
+ENTRIES = {"st": ("st", None), "pd": ("pd", None), "pd-classic": ("pd", CLASSIC_PD_NAV),
+           "smc": ("smc", None), "lee": ("lee", None)}
 CONTROLLER_NAMES = {"st": "super-twisting", "pd": "PD", "smc": "conventional SMC",
-                    "lee": "Lee SE(3)"}
+                    "lee": "Lee SE(3)",
+                    "pd-classic": "PD, classic ZN PD rule (kp_n {kp_n}, kd_n {kd_n})".format(
+                        **CLASSIC_PD_NAV)}
 
 
 def run_comparison(duration: float | None = None, integrator: str = "rk4",
-                   controllers=("st", "pd", "smc", "lee")) -> list[dict[str, Any]]:
-    """Run every controller (default gains) on every case; one dict per (case, controller)."""
+                   controllers=tuple(ENTRIES)) -> list[dict[str, Any]]:
+    """Run every entry of `ENTRIES` (or those named) on every case; one dict per
+    (case, entry), with the entry's key as "controller"."""
+    from .scenarios import get
+
     rows = []
     for scenario, label in CASES:
-        for c in controllers:
-            from .scenarios import get
-
-            m = simulate(get(scenario, duration=duration), c, integrator=integrator).metrics
-            rows.append({"scenario": scenario, "disturbance": label, "controller": c,
+        for key in controllers:
+            con, gains = ENTRIES[key]
+            m = simulate(get(scenario, duration=duration), con, gains=gains,
+                         integrator=integrator).metrics
+            rows.append({"scenario": scenario, "disturbance": label, "controller": key,
                          "rmse_m": float(m.rmse_m),
                          "max_error_m": float(np.max(np.asarray(m.max_abs_error_m))),
                          "chattering_index": float(m.chattering_index),
-                         "failed": bool(m.failed)})
+                         "failed": bool(m.failed),
+                         "fail_time_s": float(m.fail_time) if bool(m.failed) else None})
     return rows
 
 
 def comparison_table(rows: list[dict[str, Any]]) -> str:
-    """A Markdown table: RMSE, max error (cm) and chattering (N/s) per disturbance."""
+    """A Markdown table: RMSE, max error (cm) and chattering (N/s) per disturbance; a failed
+    run shows when it failed instead (its figures would cover only the flight before it)."""
     lines = ["| disturbance | controller | RMSE (cm) | max error (cm) | chattering (N/s) |",
              "|---|---|---:|---:|---:|"]
     for r in rows:
-        fail = " (failed)" if r["failed"] else ""
-        lines.append(f"| {r['disturbance']} | {CONTROLLER_NAMES.get(r['controller'], r['controller'])}"
-                     f"{fail} | {r['rmse_m'] * 100:.2f} | {r['max_error_m'] * 100:.2f} | "
-                     f"{r['chattering_index']:.2f} |")
+        name = CONTROLLER_NAMES.get(r["controller"], r["controller"])
+        if r["failed"]:
+            when = r.get("fail_time_s")
+            figures = ["failed" + (f" at {when:.2f} s" if when is not None else ""), "–", "–"]
+        else:
+            figures = [f"{r['rmse_m'] * 100:.2f}", f"{r['max_error_m'] * 100:.2f}",
+                       f"{r['chattering_index']:.2f}"]
+        lines.append(f"| {r['disturbance']} | {name} | " + " | ".join(figures) + " |")
     return "\n".join(lines)

@@ -110,12 +110,17 @@ from .trajectories import Reference
 
 __all__ = ["ZNResult", "tune", "tune_attitude", "tune_navigation", "oscillation_growth",
            "ZN_P_RULE", "ZN_VEL_RULE", "loop_sims", "flight_sims", "relay_position",
-           "classic_pd_from_cascade"]
+           "classic_pd_from_cascade", "CLASSIC_RELAY_AMPLITUDE", "CLASSIC_PD_NAV"]
 
 ZN_P_RULE = 0.5  # classic Ziegler-Nichols P rule: K = 0.5 Ku (attitude loops)
 ZN_VEL_RULE = 0.2  # Ziegler-Nichols "no overshoot" proportional gain K = 0.2 Ku (velocity loop)
 NAV_SCENARIO = "sim-nominal"  # the flight whose start is the navigation loops' experiment
 NAV_DURATION = 4.0  # s of it
+# The classic ZN PD rule on the position loop, from the relay experiment at the flight's own
+# speed: relay_position(CLASSIC_RELAY_AMPLITUDE) -> classic_pd_from_cascade(K_vel, Ku, Tu), as
+# measured (a test reproduces them).  It loses the vehicle: `jaxquad compare` shows it.
+CLASSIC_RELAY_AMPLITUDE = 0.3  # m/s
+CLASSIC_PD_NAV = {"kp_n": 71.2, "kd_n": 11.0}
 
 
 STEPS = (0.002, 0.002, 0.005, 0.005)

@@ -81,7 +81,7 @@ def test_zn_pd_flies_sim_wind():
 def test_relay_experiment_and_why_the_classic_pd_rule_is_not_used():
     # the relay finds a limit cycle, but its Ku depends on the amplitude: a nonlinear loop
     Ku_small, Tu_small = Z.relay_position(0.02)
-    Ku_flight, Tu_flight = Z.relay_position(0.3)
+    Ku_flight, Tu_flight = Z.relay_position(Z.CLASSIC_RELAY_AMPLITUDE)
     assert 0.2 < Tu_small < Tu_flight < 1.0
     assert Ku_small > 2.0 * Ku_flight > 20.0
     kp, kd = Z.classic_pd_from_cascade(2.0, 10.0, 0.4)
@@ -89,6 +89,8 @@ def test_relay_experiment_and_why_the_classic_pd_rule_is_not_used():
     # the classic PD rule at the flight's speed loses the vehicle where the defaults fly
     kp_n, kd_n = Z.classic_pd_from_cascade(PDGains().kd_n, Ku_flight, Tu_flight)
     assert kp_n > 50.0
+    # the values `jaxquad compare` flies as its classic-rule row
+    assert (round(kp_n, 1), round(kd_n, 1)) == (Z.CLASSIC_PD_NAV["kp_n"], Z.CLASSIC_PD_NAV["kd_n"])
     m = simulate("sim-wind", "pd", gains=PDGains(kp_n=kp_n, kd_n=kd_n), duration=5.0,
                  integrator="euler", log=False).metrics
     assert bool(m.failed)

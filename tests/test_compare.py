@@ -1,0 +1,35 @@
+"""`jaxquad compare`: the paper's comparison (Figs. 6-8) and the claims the README makes of it."""
+import json
+
+from jaxquad.cli import main
+from jaxquad.compare import CASES, ENTRIES, comparison_table
+
+
+def test_comparison_table_shows_a_failure_instead_of_its_figures():
+    rows = [{"disturbance": "no disturbance", "controller": "st", "rmse_m": 0.0123,
+             "max_error_m": 0.0456, "chattering_index": 0.0789, "failed": False,
+             "fail_time_s": None},
+            {"disturbance": "no disturbance", "controller": "pd-classic", "rmse_m": 0.0,
+             "max_error_m": 0.0, "chattering_index": 0.0, "failed": True, "fail_time_s": 0.555}]
+    lines = comparison_table(rows).splitlines()
+    assert lines[2] == "| no disturbance | super-twisting | 1.23 | 4.56 | 0.08 |"
+    assert lines[3].startswith("| no disturbance | PD, classic ZN PD rule (kp_n 71.2, kd_n 11.0)")
+    assert lines[3].endswith("| failed at 0.56 s | – | – |")  # not a 0.00 cm RMSE
+
+
+def test_compare_command_reproduces_the_papers_ordering(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    assert main(["compare", "--integrator", "euler", "--out", str(out)]) == 0
+    rows = json.loads((out / "comparison.json").read_text())
+    assert len(rows) == len(CASES) * len(ENTRIES)
+    assert (out / "comparison.md").read_text().strip() == capsys.readouterr().out.strip()
+    by = {(r["scenario"], r["controller"]): r for r in rows}
+    for scenario, _ in CASES:
+        st, pd, smc = (by[scenario, c] for c in ("st", "pd", "smc"))
+        assert not (st["failed"] or pd["failed"] or smc["failed"] or by[scenario, "lee"]["failed"])
+        assert st["rmse_m"] < pd["rmse_m"]  # ST beats the ZN-tuned PD ...
+        # ... and chatters less than the conventional SMC at no worse RMSE
+        assert st["chattering_index"] < smc["chattering_index"] and st["rmse_m"] <= smc["rmse_m"]
+        # the classic ZN PD rule loses the vehicle within the first second
+        classic = by[scenario, "pd-classic"]
+        assert classic["failed"] and 0.0 < classic["fail_time_s"] < 1.0
