@@ -42,6 +42,17 @@ time for reverse-mode gradients of small batches: each float64 2-draw, 2 s gradi
 before it, their compile alone took 41 -> 123 s).  The test suite, which is compile-bound,
 therefore runs with XLA's defaults for both options and checks in a subprocess that the shipped
 settings give the same runs.
+
+On a CPU with AVX-512 it also asks XLA:CPU for 512-bit vectors (`--xla_cpu_prefer_vector_width
+=512`; XLA's default is 256 bits even where the CPU has wider ones).  Every loop of a rollout
+is elementwise over a block of vehicles, so the wider vectors do half the iterations.  Measured
+in one process (the same programs compiled both ways, timed in alternating rounds, median of
+7-11; 2 devices, Xeon with AVX-512): batch 4096 Euler 64.6 -> 78.7 M steps/s (67.3 -> 77.7 M
+in a second run), RK4 34.4 -> 46.2 M; batch 1 Euler 2.2 -> 3.3 M, RK4 1.8 -> 2.4 M; at
+256 x 30 s the tuner's objective 0.119 -> 0.098 s, its forward-mode gradient 0.822 -> 0.675
+s, its reverse-mode gradient 0.863 -> 0.841 s; compile times unchanged.  Results change in the
+last float32 bits only (the same arithmetic, vectorized differently).  Not set when XLA_FLAGS
+sets it already, nor on a CPU without AVX-512 (where it would only be split into halves).
 """
 
 from __future__ import annotations
@@ -57,6 +68,7 @@ _FLAG = "--xla_force_host_platform_device_count"
 _REGION_FLAG = "--xla_cpu_copy_insertion_use_region_analysis"
 _BACKEND_FLAG = "--xla_backend_extra_options"
 _HOIST_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+_VECTOR_FLAG = "--xla_cpu_prefer_vector_width"
 SMALL_LOOP_BYTES = 10_000_000  # default of $JAXQUAD_SMALL_LOOP_BYTES
 
 
@@ -74,8 +86,8 @@ def use_cpu_cores(n: int | None = None) -> int:
 
     A count already in $XLA_FLAGS is left as it is; so is a JAX whose backends already started
     (it then keeps the devices it has, and their count is returned).  Also adds XLA:CPU's
-    region-analysis copy insertion and a larger small-while-loop limit to $XLA_FLAGS unless
-    it sets them itself (module docstring).
+    region-analysis copy insertion, a larger small-while-loop limit and, on an AVX-512 CPU,
+    512-bit vectors to $XLA_FLAGS unless it sets them itself (module docstring).
     """
     env = os.environ.get("JAXQUAD_CPU_DEVICES")
     if n is None and env:
@@ -98,6 +110,9 @@ def use_cpu_cores(n: int | None = None) -> int:
         os.environ["XLA_FLAGS"] = flags
     if hoist and _BACKEND_FLAG not in flags and _jaxlib_at_least(0, 7, 1):
         flags = (flags + f" {_BACKEND_FLAG}={_HOIST_OPTION}={hoist}").strip()
+        os.environ["XLA_FLAGS"] = flags
+    if _VECTOR_FLAG not in flags and _has_avx512() and _jaxlib_at_least(0, 5):
+        flags = (flags + f" {_VECTOR_FLAG}=512").strip()
         os.environ["XLA_FLAGS"] = flags
     if _FLAG in flags:
         for tok in flags.split():
@@ -124,6 +139,19 @@ def _small_loop_bytes() -> int:
     if value < 0:
         raise JaxquadError(f"JAXQUAD_SMALL_LOOP_BYTES must be >= 0 (got {value})")
     return value
+
+
+def _has_avx512() -> bool:
+    """Whether this CPU has AVX-512 (its foundation set, per /proc/cpuinfo; False where the OS
+    does not say)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return "avx512f" in line.split()
+    except OSError:
+        pass
+    return False
 
 
 def _jaxlib_at_least(*release: int) -> bool:

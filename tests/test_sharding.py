@@ -112,6 +112,8 @@ def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
     plain = _shipped_run({"JAXQUAD_SMALL_LOOP_BYTES": "0"})
     assert "xla_cpu_small_while_loop_byte_threshold=10000000" in shipped["flags"]
     assert "small_while_loop" not in plain["flags"]
+    # 512-bit vectors exactly where the CPU has them
+    assert ("prefer_vector_width=512" in shipped["flags"]) == devices._has_avx512()
     assert "use_region_analysis=true" in shipped["flags"] and "use_region_analysis" in (
         plain["flags"])
     # the shipped setting compiles more of the rollouts' loops into single kernels (XLA's
@@ -126,32 +128,43 @@ def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
 def test_use_cpu_cores_reads_and_validates_its_setting(monkeypatch):
     monkeypatch.setattr(devices, "_backends_started", lambda: False)
     monkeypatch.setattr(devices, "_jaxlib_at_least", lambda *release: True)
+    monkeypatch.setattr(devices, "_has_avx512", lambda: True)
     monkeypatch.delenv("JAXQUAD_SMALL_LOOP_BYTES", raising=False)  # the default
     region = "--xla_cpu_copy_insertion_use_region_analysis=true"
     hoist = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=10000000"
+    vector = "--xla_cpu_prefer_vector_width=512"
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo=1")
     monkeypatch.setenv("JAXQUAD_CPU_DEVICES", "3")
     assert devices.use_cpu_cores() == 3
-    assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_foo=1", region, hoist,
+    assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_foo=1", region, hoist, vector,
                                                "--xla_force_host_platform_device_count=3"]
-    # a count the user already gave wins, and so do their copy insertion and backend options
+    # a count the user already gave wins, and so do their copy insertion, backend options and
+    # vector width
     mine = ("--xla_force_host_platform_device_count=5 "
             "--xla_cpu_copy_insertion_use_region_analysis=false "
-            "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0")
+            "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0 "
+            "--xla_cpu_prefer_vector_width=256")
     monkeypatch.setenv("XLA_FLAGS", mine)
     assert devices.use_cpu_cores() == 5
     assert os.environ["XLA_FLAGS"] == mine
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("JAXQUAD_CPU_DEVICES", "1")
+    assert devices.use_cpu_cores() == 1
+    assert os.environ["XLA_FLAGS"] == f"{region} {hoist} {vector}"
+    # a CPU without AVX-512 keeps XLA's vector width
+    monkeypatch.setattr(devices, "_has_avx512", lambda: False)
+    monkeypatch.setenv("XLA_FLAGS", "")
     assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == f"{region} {hoist}"
+    monkeypatch.setattr(devices, "_has_avx512", lambda: True)
     # another limit, or none (XLA's own)
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("JAXQUAD_SMALL_LOOP_BYTES", "5000")
     assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == (
-        f"{region} --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=5000")
+        f"{region} --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=5000 "
+        f"{vector}")
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("JAXQUAD_SMALL_LOOP_BYTES", "0")
-    assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == region
+    assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == f"{region} {vector}"
     for bad, msg in [("lots", "whole number"), ("-1", ">= 0")]:
         monkeypatch.setenv("JAXQUAD_SMALL_LOOP_BYTES", bad)
         with pytest.raises(JaxquadError, match=f"JAXQUAD_SMALL_LOOP_BYTES must be.*{msg}"):
