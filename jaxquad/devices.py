@@ -43,9 +43,10 @@ before it, their compile alone took 41 -> 123 s).  The test suite, which is comp
 therefore runs with XLA's defaults for both options and checks in a subprocess that the shipped
 settings give the same runs.
 
-On a CPU with AVX-512 it also asks XLA:CPU for 512-bit vectors (`--xla_cpu_prefer_vector_width
-=512`; XLA's default is 256 bits even where the CPU has wider ones).  Every loop of a rollout
-is elementwise over a block of vehicles, so the wider vectors do half the iterations.  Measured
+On a CPU with AVX-512 it also asks XLA:CPU for 512-bit vectors
+(`--xla_cpu_prefer_vector_width=512`; XLA's default is 256 bits even where the CPU has wider
+ones).  Every loop of a rollout is elementwise over a block of vehicles, so the wider vectors
+do half the iterations.  Measured
 in one process (the same programs compiled both ways, timed in alternating rounds, median of
 7-11; 2 devices, Xeon with AVX-512): batch 4096 Euler 64.6 -> 78.7 M steps/s (67.3 -> 77.7 M
 in a second run), RK4 34.4 -> 46.2 M; batch 1 Euler 2.2 -> 3.3 M, RK4 1.8 -> 2.4 M; at
