@@ -32,7 +32,7 @@ def read_toml(path) -> dict:
         raise JaxquadError(f"config path is a folder, not a file: {path}")
     except tomllib.TOMLDecodeError as e:
         raise JaxquadError(f"cannot parse {path}: {e}".splitlines()[0])
-    except (OSError, UnicodeDecodeError) as e:
+    except (OSError, ValueError) as e:  # ValueError: bad UTF-8, or a NUL in the name
         raise JaxquadError(f"cannot read config {path}: {e}".splitlines()[0])
 
 

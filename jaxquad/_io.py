@@ -102,11 +102,30 @@ def save_figure(fig, path, **kwargs: Any) -> None:
     atomic_write(path, lambda f: fig.savefig(f, format=fmt, **kwargs))
 
 
+def read_json_object(path: str | os.PathLike, what: str = "gains") -> dict:
+    """Read a JSON object from `path`; a missing, unreadable or malformed file, or one that holds
+    something other than an object, is a one-line `JaxquadError` naming `what` and the path."""
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise JaxquadError(f"{what} file not found: {path}")
+    except IsADirectoryError:
+        raise JaxquadError(f"{what} path is a folder, not a file: {path}")
+    except (OSError, ValueError) as e:  # ValueError: a NUL in the name, bad UTF-8, bad JSON
+        raise JaxquadError(f"cannot read {what} file {path}: {e}".splitlines()[0])
+    if not isinstance(data, dict):
+        raise JaxquadError(f"{what} file {path} must hold a JSON object")
+    return data
+
+
 def check_out_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
     """Refuse an output folder that cannot be written *before* a long run starts (nothing is
     created here): an existing non-folder, an empty name, or a folder without write access."""
     if str(path).strip() == "":
         raise JaxquadError(f"{flag} must name a folder (got an empty string)")
+    if "\x00" in str(path):  # os calls refuse it with ValueError, not OSError
+        raise JaxquadError(f"{flag} {str(path)!r} contains a NUL character")
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise JaxquadError(f"{flag} {out} exists and is not a folder")

@@ -7,7 +7,6 @@ and exits with status 2; outputs are written atomically (temporary file, then re
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -44,18 +43,9 @@ def enable_compilation_cache() -> None:
 
 
 def _read_gains(path: str | None) -> dict | None:
-    if path is None:
-        return None
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except FileNotFoundError:
-        raise JaxquadError(f"gains file not found: {path}")
-    except (OSError, json.JSONDecodeError) as e:
-        raise JaxquadError(f"cannot read gains file {path}: {e}")
-    if not isinstance(data, dict):
-        raise JaxquadError(f"gains file {path} must hold a JSON object")
-    return data
+    from . import _io
+
+    return None if path is None else _io.read_json_object(path, "gains")
 
 
 def _positive(name: str, value: float | None) -> None:

@@ -194,19 +194,6 @@ class Study:
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _read_gains(path: Path) -> dict:
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except FileNotFoundError:
-        raise JaxquadError(f"gains file not found: {path}")
-    except IsADirectoryError:
-        raise JaxquadError(f"gains path is a folder, not a file: {path}")
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise JaxquadError(f"cannot read gains file {path}: {e}".splitlines()[0])
-    if not isinstance(data, dict):
-        raise JaxquadError(f"gains file {path} must hold a JSON object")
-    return data
 
 
 def _controllers(value: list, base_dir: Path | None) -> tuple[ControllerSpec, ...]:
@@ -240,7 +227,7 @@ def _controllers(value: list, base_dir: Path | None) -> tuple[ControllerSpec, ..
             p = Path(gpath)
             if not p.is_absolute() and not p.exists() and base_dir is not None:
                 p = base_dir / p  # relative to the config file's folder as a fallback
-            gains = _read_gains(p)
+            gains = _io.read_json_object(p, "gains")
             ctl.gains_from_dict(ctl.make(name), gains)  # validate names and values now
             gpath = str(p)
         specs.append(ControllerSpec(name, label, gpath, gains))

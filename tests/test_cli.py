@@ -34,6 +34,12 @@ def test_simulate_accepts_tuner_gains_file(tmp_path):
     (["simulate", "circle", "--wind", "tornado", "--out", "X"], "invalid choice"),
     (["simulate", "circle", "--duration", "-1", "--out", "X"], "duration"),
     (["simulate", "circle", "--gains", "missing.json", "--out", "X"], "not found"),
+    # reachable only from Python (an OS argv cannot hold a NUL): open() raises ValueError
+    (["simulate", "circle", "--gains", "g\x00.json", "--out", "X"], "cannot read gains file"),
+    (["simulate", "circle", "--gains", ".", "--out", "X"], "is a folder"),
+    (["simulate", "circle", "--out", "X\x00"], "NUL"),
+    (["tune", "c\x00.toml", "--out", "X"], "cannot read config"),
+    (["montecarlo", "c\x00.toml", "--out", "X"], "cannot read config"),
     (["simulate", "circle"], "--out"),
     (["frobnicate"], "invalid choice"),
 ])
@@ -47,9 +53,10 @@ def test_bad_input_one_line_exit_2(tmp_path, capsys, argv, word):
 
 def test_bad_gains_file_content(tmp_path, capsys):
     gf = tmp_path / "g.json"
-    for text, word in [("{not json", "cannot read"), ('{"k_x": 1}', "unknown gain"),
+    for text, word in [("{not json", "cannot read"), (b"{\xff}", "cannot read"),
+                       ("[1, 2]", "must hold a JSON object"), ('{"k_x": 1}', "unknown gain"),
                        ('{"k_n": -1}', "k_n"), ('{"k_n": "fast"}', "k_n")]:
-        gf.write_text(text)
+        gf.write_bytes(text if isinstance(text, bytes) else text.encode())
         assert main(["simulate", "circle", "--gains", str(gf), "--out",
                      str(tmp_path / "never")]) == 2
         err = capsys.readouterr().err.strip()
