@@ -353,6 +353,15 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
     devs = _devices(devices)
     if len(devs) > 1 and n >= len(devs):
         return _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n)
+    if state0 is None:
+        # Initial states batched up front, so that vmap batches the scan's body once: from an
+        # unbatched carry (one initial state for all) it batches the body, finds the carry
+        # batched after one step, and batches it again.  Tracing a batch-4096 RK4 rollout:
+        # 1.0 -> 0.7 s of its ~5.5 s first-call compile (measured on a 2-core AMD EPYC).
+        dtype = jnp.zeros(()).dtype
+        state0 = jax.vmap(lambda p: initial_state(cfg.scenario, p, dtype), in_axes=(p_ax,),
+                          axis_size=n)(params)
+        s_ax = 0
     run = jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0, s_ax))
     c = BATCH_CHUNK if chunk is None else int(chunk)
     if cfg.physics == "auto":  # the width of one vmapped block decides
