@@ -25,6 +25,7 @@ from . import dynamics, metrics, so3, soa
 from . import scenarios as scn
 from .errors import JaxquadError
 from .params import VehicleParams, ardrone2
+from ._pytree import tie_to
 from .trajectories import Reference
 
 __all__ = ["RolloutConfig", "Log", "Result", "rollout", "initial_state", "simulate",
@@ -209,7 +210,9 @@ def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
     dtype = jnp.zeros(()).dtype
     x0 = initial_state(cfg.scenario, params, dtype) if state0 is None else state0
     c0 = cfg.controller.init(gains, params, x0, cfg.scenario.trajectory(jnp.zeros((), dtype)))
-    return x0, c0, metrics.init(x0.rotor)
+    # tangents nonzero from the start: one differentiation of the scan body, not two
+    return tie_to((gains, params), (x0, c0, metrics.init(x0.rotor)))
+
 
 
 def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import dynamics, so3
+from ._pytree import tie_to
 from .params import VehicleParams
 
 __all__ = ["Vec3", "Mat3", "substeps", "exp_small"]
@@ -343,6 +344,7 @@ def substeps(params: VehicleParams, state: dynamics.State, command: Array,
 
     z = jnp.zeros_like(s.p.x)
     c = _Carry(s, Vec3(z, z, z), (z + 1.0, z + 0.5))  # exp of a zero turn: I exactly
+    c = tie_to((state, command), c)  # tangents nonzero from the start (`tie_to`)
     if unroll:
         for i in range(n):
             c = deferred(i, c)

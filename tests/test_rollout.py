@@ -133,3 +133,22 @@ def test_blocked_batch_matches_one_vmap():
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7)
     # per-run gains really differ run by run (so the block order is tested)
     assert float(jnp.std(one.rmse_m)) > 0
+
+
+def test_tie_to_keeps_values_exact_and_compiles_away():
+    """`tie_to` (the rollout's initial carry, the soa substeps' carry) changes no value, even
+    for a non-finite input, leaves integer leaves alone, has an exactly zero derivative, and
+    XLA removes it."""
+    from jaxquad._pytree import tie_to
+
+    tree = (jnp.array([1.0, -2.0, 3.0]), jnp.arange(2), jnp.float32(0.5))
+    for g in (1.5, jnp.inf, jnp.nan):
+        out = tie_to({"k": jnp.float32(g), "n": 3}, tree)
+        for a, b in zip(out, tree):
+            assert a.dtype == b.dtype and np.array_equal(np.asarray(a), np.asarray(b))
+    _, tangents = jax.jvp(lambda g: tie_to(g, tree[0]), (jnp.float32(2.0),),
+                          (jnp.float32(1.0),))
+    assert np.array_equal(np.asarray(tangents), np.zeros(3))
+    hlo = jax.jit(lambda g, x: tie_to(g, x)).lower(1.0, tree[0]).compile().as_text()
+    assert "select" not in hlo and "reduce" not in hlo
+    assert tie_to(jnp.arange(3), tree) is tree  # no float input: nothing to tie to
