@@ -199,8 +199,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         enable_compilation_cache()
         return int(args.func(args) or 0)
     except JaxquadError as e:
-        # one line even when the message quotes a user's value with a line break in it
-        msg = str(e).replace("\r", "\\r").replace("\n", "\\n")
+        # one line even when the message quotes a user's value with a line break (or a NUL) in it
+        msg = str(e).replace("\r", "\\r").replace("\n", "\\n").replace("\x00", "\\x00")
         print(f"jaxquad: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -194,8 +194,6 @@ class Study:
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
 
 
-
-
 def _controllers(value: list, base_dir: Path | None) -> tuple[ControllerSpec, ...]:
     if not value:
         raise JaxquadError("config key controllers must list at least one controller")

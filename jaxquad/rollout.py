@@ -214,7 +214,6 @@ def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
     return tie_to((gains, params), (x0, c0, metrics.init(x0.rotor)))
 
 
-
 def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
     """One control period: reference, control law, mixer, then `substeps` physics steps.
 

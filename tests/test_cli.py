@@ -48,6 +48,7 @@ def test_bad_input_one_line_exit_2(tmp_path, capsys, argv, word):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("jaxquad: error:") and len(err.splitlines()) == 1 and word in err
+    assert "\x00" not in err  # a NUL in the user's path is shown escaped
     assert not (tmp_path / "never").exists()
 
 
