@@ -210,8 +210,7 @@ def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
     dtype = jnp.zeros(()).dtype
     x0 = initial_state(cfg.scenario, params, dtype) if state0 is None else state0
     c0 = cfg.controller.init(gains, params, x0, cfg.scenario.trajectory(jnp.zeros((), dtype)))
-    # tangents nonzero from the start: one differentiation of the scan body, not two
-    return tie_to((gains, params), (x0, c0, metrics.init(x0.rotor)))
+    return x0, c0, metrics.init(x0.rotor)
 
 
 def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
@@ -305,7 +304,11 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
     if cfg.inertia == "diagonal" and dynamics._off_diagonal(params):
         raise JaxquadError("inertia='diagonal' ignores this vehicle's products of inertia; use "
                            "inertia='full'")
-    carry0 = _initial_carry(cfg, gains, params, state0)
+    # Tied to every input (`tie_to`): under jax.jvp / grad the carry's tangents, and under a
+    # vmap over draws its batch axis, are there from the first step, so the scan body is
+    # differentiated and batched once, not twice (batch-4096 RK4 rollout traced in 0.7 s, was
+    # 1.0 s; the tuner's gradient 2.0 s, was 3.5 s; measured on a 2-core AMD EPYC).
+    carry0 = tie_to((gains, params, draw), _initial_carry(cfg, gains, params, state0))
     step = functools.partial(_control_step, cfg, (gains, params, draw))
     if cfg.remat_steps:
         # prevent_cse=False: under lax.scan, CSE cannot merge the recomputation away
@@ -355,15 +358,6 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
     devs = _devices(devices)
     if len(devs) > 1 and n >= len(devs):
         return _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n)
-    if state0 is None:
-        # Initial states batched up front, so that vmap batches the scan's body once: from an
-        # unbatched carry (one initial state for all) it batches the body, finds the carry
-        # batched after one step, and batches it again.  Tracing a batch-4096 RK4 rollout:
-        # 1.0 -> 0.7 s of its ~5.5 s first-call compile (measured on a 2-core AMD EPYC).
-        dtype = jnp.zeros(()).dtype
-        state0 = jax.vmap(lambda p: initial_state(cfg.scenario, p, dtype), in_axes=(p_ax,),
-                          axis_size=n)(params)
-        s_ax = 0
     run = jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0, s_ax))
     c = BATCH_CHUNK if chunk is None else int(chunk)
     if cfg.physics == "auto":  # the width of one vmapped block decides
