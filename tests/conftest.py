@@ -10,8 +10,10 @@ from jaxquad.devices import _REGION_FLAG, _jaxlib_at_least, use_cpu_cores
 # One JAX CPU device for the suite, in-process and in the CLI subprocesses tests start (they
 # inherit JAXQUAD_CPU_DEVICES), so that both see the same devices (results are bit-reproducible
 # per device count).  One, not one per core: the suite's many small compilations run faster
-# (measured: the tuner's resume test 40 s against 75 s on 2 devices).  The sharded path is
-# tested explicitly in subprocesses with 2 devices (test_sharding, test_montecarlo).
+# (measured: the tuner's resume test 40 s against 75 s on 2 devices).  The cores go to
+# pytest-xdist instead: one worker per core (`addopts` in pyproject.toml), one device each.
+# The sharded path is tested explicitly in subprocesses with 2 devices (test_sharding,
+# test_montecarlo).
 os.environ.setdefault("JAXQUAD_CPU_DEVICES", "1")
 # XLA's own small-while-loop limit for the suite, likewise inherited by the CLI subprocesses:
 # `use_cpu_cores` raises it so that a rollout's loops compile into single kernels (2-8x faster
