@@ -183,6 +183,22 @@ def _load_checkpoint(out: Path, tuner: Tuner):
         raise JaxquadError(f"cannot resume from {npz}: {e}".splitlines()[0])
 
 
+_TUNERS: dict[str, Tuner] = {}
+
+
+def _tuner(cfg: TuneConfig) -> Tuner:
+    """The `Tuner` of an equal config built earlier in this process, else a new one: a second
+    run (a resume, a notebook cell run again) then reuses its jitted programs instead of
+    tracing and compiling them again.  A Tuner holds no state of a run."""
+    key = json.dumps([cfg.as_dict(), bool(jax.config.jax_enable_x64), len(jax.devices())],
+                     sort_keys=True, default=str)
+    if key not in _TUNERS:
+        if len(_TUNERS) >= 4:  # each holds compiled programs and its draws
+            _TUNERS.pop(next(iter(_TUNERS)))
+        _TUNERS[key] = Tuner(cfg)
+    return _TUNERS[key]
+
+
 def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
         progress: bool = True, stop_after: int | None = None) -> dict[str, Any] | None:
     """Tune, validate and (if `out`) write gains.json, history.csv, report.png and checkpoints.
@@ -190,7 +206,7 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
     Returns the gains.json content.  `stop_after` (testing an interrupted run) stops after that
     many iterations of this call, right after a checkpoint, and returns None.
     """
-    tuner = Tuner(cfg)
+    tuner = _tuner(cfg)
     top, t = cfg[""], cfg["tune"]
     out = Path(out) if out is not None else None
     theta, opt_state = tuner.theta0, tuner.tx.init(tuner.theta0)
