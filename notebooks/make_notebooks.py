@@ -255,8 +255,9 @@ print(f"held-out RMSE: start {np.asarray(m0.rmse_m).mean() * 100:.3f} cm -> "
       f"tuned {np.asarray(m1.rmse_m).mean() * 100:.3f} cm  (cost {float(c0):.3e} -> {float(c1):.3e})")
 assert float(c1) < float(c0)
 
-before = ro.simulate(sc, "st", space.to_gains(theta0), key=jax.random.key(123))
-after = ro.simulate(sc, "st", tuned, key=jax.random.key(123))
+# the integrator the gains were tuned with (one program for both flights)
+before = ro.simulate(sc, "st", space.to_gains(theta0), key=jax.random.key(123), integrator="euler")
+after = ro.simulate(sc, "st", tuned, key=jax.random.key(123), integrator="euler")
 fig, ax = plt.subplots(figsize=(8, 3.2))
 for lab, r in (("start gains", before), ("tuned gains", after)):
     e = np.linalg.norm(np.asarray(r.log.p - r.log.ref.p), axis=-1) * 100
