@@ -1,5 +1,6 @@
+import atexit
 import os
-
+import shutil
 import tempfile
 
 import jax
@@ -27,6 +28,14 @@ os.environ.setdefault("JAXQUAD_SMALL_LOOP_BYTES", "0")
 # of test_tuning; the suite took 14.6 min with it).  Tested shipped in the same subprocess.
 if _REGION_FLAG not in os.environ.get("XLA_FLAGS", "") and _jaxlib_at_least(0, 5):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_REGION_FLAG}=false").strip()
+# And LLVM's optimization level: the suite checks values, not speed (`jaxquad bench` measures
+# that), and spends ~2/3 of its time compiling.  At level 0 the kernels run slower but compile
+# faster: 5 of the heaviest test files took 244 s against 310 s (session 11), all passing.  The
+# shipped level is tested against this one in test_sharding's subprocess (the same runs and
+# gradient to float32 rounding).
+_OPT_FLAG = "--xla_backend_optimization_level"
+if _OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_OPT_FLAG}=0").strip()
 N_DEVICES = use_cpu_cores()
 
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -44,6 +53,10 @@ def x64():
 
 # One persistent compilation cache for the session: the many rollouts built from equal
 # configurations (fresh closures each) then compile once.
-jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="jaxquad-test-xla-"))
+# One per process (each xdist worker its own: JAX writes cache entries non-atomically, so a
+# worker could read another's half-written entry and warn), removed when the process ends.
+_CACHE_DIR = tempfile.mkdtemp(prefix="jaxquad-test-xla-")
+atexit.register(shutil.rmtree, _CACHE_DIR, ignore_errors=True)
+jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

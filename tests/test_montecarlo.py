@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from subprocess_util import xla_flags_with_devices
 
 from jaxquad import controllers as C
 from jaxquad import montecarlo as mc
@@ -203,8 +204,7 @@ def test_another_device_count_same_summary(good_run):
     gives the same summary."""
     _, s = good_run
     n = 1 if len(jax.devices()) > 1 else 2
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}",
-               JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=xla_flags_with_devices(n), JAX_PLATFORMS="cpu")
     study = json.dumps(dict(GOOD, envelope_draws=12))
     r = subprocess.run([sys.executable, "-c", _SHARD.format(n=n), study], capture_output=True,
                        text=True, env=env, cwd=ROOT, timeout=300)

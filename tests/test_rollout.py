@@ -121,18 +121,23 @@ def test_blocked_batch_matches_one_vmap():
     g, p = con.default_gains(), ro.default_params()
     draws = ro.sample_draws(sc.disturbance, jax.random.key(3), 37)
     scale = jnp.linspace(0.5, 2.0, 37)  # every gain of run i times scale[i]
-    gb = jax.tree_util.tree_map(lambda x: scale * jnp.broadcast_to(x, (37,)), g)
-    for gains, axes in ((g, (None, None)), (gb, (0, None))):
-        one = jax.jit(lambda gg, d: ro.rollout_batch(cfg, gg, p, d, axes, chunk=0).metrics)(
-            gains, draws)
-        blocked = jax.jit(lambda gg, d: ro.rollout_batch(cfg, gg, p, d, axes, chunk=8).metrics)(
-            gains, draws)
-        for a, b in zip(one, blocked):
+
+    def per_run(s):
+        return jax.tree_util.tree_map(lambda x: s * jnp.broadcast_to(x, (37,)), g)
+
+    def batch(chunk, axes):
+        return jax.jit(lambda gg, d: ro.rollout_batch(cfg, gg, p, d, axes, chunk=chunk).metrics)
+
+    one = batch(0, (0, None))  # one vmap, per-run gains: the reference for both blocked runs
+    for gains, axes, ref in ((g, (None, None), per_run(jnp.ones(37))),
+                             (per_run(scale), (0, None), per_run(scale))):
+        want, blocked = one(ref, draws), batch(8, axes)(gains, draws)
+        for a, b in zip(want, blocked):
             assert a.shape == b.shape and a.shape[0] == 37
             # float32: different batch shapes compile to differently vectorized code
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7)
     # per-run gains really differ run by run (so the block order is tested)
-    assert float(jnp.std(one.rmse_m)) > 0
+    assert float(jnp.std(want.rmse_m)) > 0
 
 
 def test_tie_to_keeps_values_exact_and_compiles_away():

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from subprocess_util import xla_flags_with_devices
 
 from jaxquad import controllers as C
 from jaxquad import devices, dynamics
@@ -23,9 +24,12 @@ from jaxquad.params import ardrone2
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# Runs in a fresh process with 2 host devices: values and gradients of the batch's mean RMSE
-# with the batch split over both devices and on one (devices=None), float64, an odd batch (the
-# sharded path pads it), per-run gains and shared gains.
+# Runs in a fresh process with 2 host devices: the batch's RMSEs and the gradient of their
+# mean with respect to every run's own gains, with the batch split over both devices and on one
+# (devices=None), float64, an odd batch (the sharded path pads it) in blocks of 2.  Per-run gains
+# make each run's RMSE and gradient depend on where its row lands, so the shard order is tested
+# by the same program that tests the gradient (one program per setting: the test is
+# compile-bound).
 _TWO = r"""
 import json, jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
@@ -37,43 +41,44 @@ cfg = ro.RolloutConfig(sc, con, integrator="euler", log=False, aerodynamics="dra
 p = ro.default_params()
 draws = ro.sample_draws(sc.disturbance, jax.random.key(1), 7)
 g = con.default_gains()
+gb = jax.tree_util.tree_map(lambda x: jnp.linspace(0.6, 1.4, 7) * x, g)
 out = {}
 for dev in ("all", None):
     def loss(gg):
-        return jnp.mean(ro.rollout_batch(cfg, gg, p, draws, chunk=2, devices=dev).metrics.rmse_m)
-    v, gr = jax.jit(jax.value_and_grad(loss))(g)
-    gb = jax.tree_util.tree_map(lambda x: jnp.linspace(0.6, 1.4, 7) * x, g)
-    per = jax.jit(lambda gg: ro.rollout_batch(cfg, gg, p, draws, (0, None), devices=dev)
-                  .metrics.rmse_m)(gb)
-    out[str(dev)] = [float(v), [float(x) for x in jax.tree_util.tree_leaves(gr)],
-                     [float(x) for x in per]]
+        rmse = ro.rollout_batch(cfg, gg, p, draws, (0, None), chunk=2, devices=dev).metrics.rmse_m
+        return jnp.mean(rmse), rmse
+    (v, per), gr = jax.jit(jax.value_and_grad(loss, has_aux=True))(gb)
+    grads = {f: getattr(gr, f).tolist() for f in vars(gr) if getattr(gr, f) is not None}
+    out[str(dev)] = [float(v), grads, [float(x) for x in per]]
 print("OUT" + json.dumps(out))
 """
 
 
 def test_two_devices_same_runs_and_gradients():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=xla_flags_with_devices(2), JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-c", _TWO], capture_output=True, text=True, env=env,
                        cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.split("OUT", 1)[1])
     (v2, g2, per2), (v1, g1, per1) = out["all"], out["None"]
     assert v2 == pytest.approx(v1, rel=1e-12)
-    np.testing.assert_allclose(g2, g1, rtol=1e-10, atol=1e-16)
     np.testing.assert_allclose(per2, per1, rtol=1e-12)
+    assert set(g1) == set(g2) >= {"k_n", "H_n", "k_a", "H_a"}
+    for name in g1:  # the gradient with respect to each run's own gain
+        np.testing.assert_allclose(g2[name], g1[name], rtol=1e-10, atol=1e-16, err_msg=name)
     assert np.std(per1) > 0  # per-run gains really differ (so the shard order is tested)
-    assert any(abs(x) > 0 for x in g1)
+    # every run's own gain moves the mean, by an amount that differs run by run
+    k_n = np.asarray(g1["k_n"])
+    assert k_n.shape == (7,) and np.all(k_n != 0) and np.std(k_n) > 0
 
 
 # The shipped XLA settings (`jaxquad.devices.use_cpu_cores` with nothing set: region-analysis
 # copy insertion, loops up to 10 MB compiled into single kernels) in a fresh process, against
-# the suite's own (XLA's small-loop limit): the same runs and forward-mode gradient, on the soa
-# physics (a block of 128) and the reference (one vehicle, RK4).
-_SHIPPED = r"""
-import json, os, sys
-from jaxquad.devices import use_cpu_cores
-use_cpu_cores()
+# the suite's own (XLA's small-loop limit, no region analysis: tests/conftest.py) in this one:
+# the same runs and forward-mode gradient, on the soa physics (a block of 128) and the reference
+# (one vehicle, RK4).
+_PROGRAMS = r"""
+import json, os
 import jax, jax.numpy as jnp
 from jaxquad import controllers as C, dynamics, rollout as ro, scenarios as scn
 from tuning.objective import CostWeights, GainSpace, make_objective, value_and_grad_forward
@@ -92,30 +97,32 @@ obj = make_objective(cfg, space, p, CostWeights())
 v, g = jax.jit(value_and_grad_forward(lambda th, d: obj(th, d)[0]))(
     space.to_theta(C.STGains()), ro.sample_draws(sc.disturbance, jax.random.key(4), 4))
 out["grad"] = [float(v)] + [float(x) for x in g]
-print("OUT" + json.dumps(out))
 """
-
-
-def _shipped_run(env_changes: dict) -> dict:
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("XLA_FLAGS", "JAXQUAD_SMALL_LOOP_BYTES")}
-    env.update(env_changes, JAX_PLATFORMS="cpu", JAXQUAD_CPU_DEVICES="1")
-    r = subprocess.run([sys.executable, "-c", _SHIPPED], capture_output=True, text=True,
-                       env=env, cwd=ROOT, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    return json.loads(r.stdout.split("OUT", 1)[1])
+_SHIPPED = ("from jaxquad.devices import use_cpu_cores\nuse_cpu_cores()\n" + _PROGRAMS
+            + 'print("OUT" + json.dumps(out))\n')
 
 
 @pytest.mark.skipif(not devices._jaxlib_at_least(0, 7, 1), reason="jaxlib without the pass")
 def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
-    shipped = _shipped_run({})
-    plain = _shipped_run({"JAXQUAD_SMALL_LOOP_BYTES": "0"})
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", "JAXQUAD_SMALL_LOOP_BYTES")}
+    env.update(JAX_PLATFORMS="cpu", JAXQUAD_CPU_DEVICES="1")
+    r = subprocess.run([sys.executable, "-c", _SHIPPED], capture_output=True, text=True,
+                       env=env, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    shipped = json.loads(r.stdout.split("OUT", 1)[1])
+    plain: dict = {}
+    exec(_PROGRAMS, plain)  # the same programs here, under the suite's settings
+    plain = plain["out"]
     assert "xla_cpu_small_while_loop_byte_threshold=10000000" in shipped["flags"]
     assert "small_while_loop" not in plain["flags"]
     # 512-bit vectors exactly where the CPU has them
     assert ("prefer_vector_width=512" in shipped["flags"]) == devices._has_avx512()
-    assert "use_region_analysis=true" in shipped["flags"] and "use_region_analysis" in (
-        plain["flags"])
+    assert "use_region_analysis=true" in shipped["flags"]
+    assert "use_region_analysis=false" in plain["flags"]
+    # LLVM at its shipped level there, at the suite's level 0 here (tests/conftest.py)
+    assert "optimization_level" not in shipped["flags"]
+    assert "--xla_backend_optimization_level=0" in plain["flags"]
     # the shipped setting compiles more of the rollouts' loops into single kernels (XLA's
     # 1 kB limit already takes the one-vehicle RK4 stage loop)
     assert shipped["euler_hoisted"] > plain["euler_hoisted"], (shipped, plain)
