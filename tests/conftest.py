@@ -23,19 +23,26 @@ os.environ.setdefault("JAXQUAD_CPU_DEVICES", "1")
 # `so3.components`, ~3x and the suite 15.6 min against the CI's 15).  The shipped
 # setting is tested in a subprocess (test_sharding: the same runs and gradients, hoisted).
 os.environ.setdefault("JAXQUAD_SMALL_LOOP_BYTES", "0")
+
+
+def _default_xla_flag(flag: str, value: str) -> None:
+    """Append `flag=value` to XLA_FLAGS unless the user's XLA_FLAGS already set `flag`."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if flag not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {flag}={value}".strip()
+
+
 # Likewise XLA's own copy insertion: the region analysis that `use_cpu_cores` turns on makes
 # those gradients compile ~1.8x slower again (session 6: 25.7 -> 46.6 s for the float64 one
 # of test_tuning; the suite took 14.6 min with it).  Tested shipped in the same subprocess.
-if _REGION_FLAG not in os.environ.get("XLA_FLAGS", "") and _jaxlib_at_least(0, 5):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_REGION_FLAG}=false").strip()
+if _jaxlib_at_least(0, 5):
+    _default_xla_flag(_REGION_FLAG, "false")
 # And LLVM's optimization level: the suite checks values, not speed (`jaxquad bench` measures
-# that), and spends ~2/3 of its time compiling.  At level 0 the kernels run slower but compile
-# faster: 5 of the heaviest test files took 244 s against 310 s (session 11), all passing.  The
-# shipped level is tested against this one in test_sharding's subprocess (the same runs and
-# gradient to float32 rounding).
-_OPT_FLAG = "--xla_backend_optimization_level"
-if _OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_OPT_FLAG}=0").strip()
+# that), and spends more than half its time compiling.  At level 0 the kernels run slower but
+# compile faster: 5 of the heaviest test files took 244 s against 310 s (session 11), all
+# passing.  The shipped level is tested against this one in test_sharding's subprocess (the
+# same runs and gradient to float32 rounding).
+_default_xla_flag("--xla_backend_optimization_level", "0")
 N_DEVICES = use_cpu_cores()
 
 os.environ.setdefault("MPLBACKEND", "Agg")

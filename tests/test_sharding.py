@@ -105,9 +105,9 @@ def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
                        env=env, cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     shipped = json.loads(r.stdout.split("OUT", 1)[1])
-    plain: dict = {}
-    exec(_PROGRAMS, plain)  # the same programs here, under the suite's settings
-    plain = plain["out"]
+    here: dict = {}
+    exec(_PROGRAMS, here)  # the same programs in this process, under the suite's settings
+    plain = here["out"]
     assert "xla_cpu_small_while_loop_byte_threshold=10000000" in shipped["flags"]
     assert "small_while_loop" not in plain["flags"]
     # 512-bit vectors exactly where the CPU has them

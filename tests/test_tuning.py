@@ -37,6 +37,19 @@ def test_gradient_mode_auto_and_checkpointing(tune, mode, remat):
     assert (tuner.rollout_cfg.remat_chunk, tuner.rollout_cfg.remat_steps) == remat
 
 
+def test_an_equal_config_reuses_its_tuner_and_another_does_not():
+    """run() reuses the Tuner (its jitted programs) of an equal config within a process, and
+    builds another for any other config, x64 mode included."""
+    from tuning import loop
+
+    doc = {"scenario": "sim-wind", "duration": 1.0, "draws": {"train": 2, "validation": 2}}
+    first = loop._tuner(tc.from_dict(doc))
+    assert loop._tuner(tc.from_dict(doc)) is first
+    assert loop._tuner(tc.from_dict({**doc, "iterations": 7})) is not first
+    with jax.enable_x64(True):
+        assert loop._tuner(tc.from_dict(doc)) is not first
+
+
 def test_reverse_mode_gradient_has_no_index_slice_transposes():
     """The objective's reverse-mode graph: each index slice of a vector or matrix transposes into
     a pad and an add (566-682 of them in one control step before `so3.components`, and ~40x
