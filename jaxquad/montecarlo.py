@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _config, _io
+from ._cache import BoundedCache
 from . import controllers as ctl
 from . import rollout as ro
 from . import scenarios as scn
@@ -561,21 +562,18 @@ def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding, envelope: bool)
     return fn, _t_series(study)
 
 
-_FN_CACHE: dict = {}
+_FN_CACHE: BoundedCache = BoundedCache(16)
 
 
 def _chunk_fn(study: Study, j: int, sharding, envelope: bool):
     """`_make_chunk_fn`, cached per (study structure, controller, sharding): a rerun (a resume,
     a notebook changing a fraction or the seed) reuses the compiled function."""
-    key = (_structure(study), j, sharding, envelope)
-    if key not in _FN_CACHE:
-        if len(_FN_CACHE) >= 16:
-            _FN_CACHE.pop(next(iter(_FN_CACHE)))
-        _FN_CACHE[key] = _make_chunk_fn(study, study.controllers[j], sharding, envelope)
-    return _FN_CACHE[key]
+    return _FN_CACHE.get_or_make((_structure(study), j, sharding, envelope),
+                                 lambda: _make_chunk_fn(study, study.controllers[j], sharding,
+                                                        envelope))
 
 
-_EXE_CACHE: dict = {}
+_EXE_CACHE: BoundedCache = BoundedCache(16)
 
 
 def _compile(study: Study, sharding, kinds, nums, idx) -> dict:
@@ -598,8 +596,6 @@ def _compile(study: Study, sharding, kinds, nums, idx) -> dict:
             futures = {k: pool.submit(low.compile) for k, low in jobs.items()}
             for (jk, key), fut in futures.items():
                 out[jk] = _EXE_CACHE[key] = fut.result()
-        while len(_EXE_CACHE) > 16:
-            _EXE_CACHE.pop(next(iter(_EXE_CACHE)))
     return out
 
 

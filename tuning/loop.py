@@ -24,6 +24,7 @@ import numpy as np
 import optax
 
 from jaxquad import _io
+from jaxquad._cache import BoundedCache
 from jaxquad import controllers as ctl
 from jaxquad import dynamics
 from jaxquad import rollout as ro
@@ -183,7 +184,7 @@ def _load_checkpoint(out: Path, tuner: Tuner):
         raise JaxquadError(f"cannot resume from {npz}: {e}".splitlines()[0])
 
 
-_TUNERS: dict[str, Tuner] = {}
+_TUNERS: BoundedCache[Tuner] = BoundedCache(4)  # each holds compiled programs and its draws
 
 
 def _tuner(cfg: TuneConfig) -> Tuner:
@@ -192,11 +193,7 @@ def _tuner(cfg: TuneConfig) -> Tuner:
     tracing and compiling them again.  A Tuner holds no state of a run."""
     key = json.dumps([cfg.as_dict(), bool(jax.config.jax_enable_x64), len(jax.devices())],
                      sort_keys=True, default=str)
-    if key not in _TUNERS:
-        if len(_TUNERS) >= 4:  # each holds compiled programs and its draws
-            _TUNERS.pop(next(iter(_TUNERS)))
-        _TUNERS[key] = Tuner(cfg)
-    return _TUNERS[key]
+    return _TUNERS.get_or_make(key, lambda: Tuner(cfg))
 
 
 def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
