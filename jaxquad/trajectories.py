@@ -229,8 +229,42 @@ def _omega(period: float, clockwise: bool) -> float:
     return -w if clockwise else w
 
 
+class _Orbit(Trajectory):
+    """What `Circle` and `Helix` share: their horizontal motion, its checks and its rate."""
+
+    radius: float
+    period: float  # type: ignore[assignment]
+    altitude: float
+    center: tuple[float, float]
+    phase: float
+    clockwise: bool
+
+    def _check_orbit(self, kind: str) -> None:
+        _set(self, "radius", _float(f"{kind} radius", self.radius, positive=True))
+        _set(self, "period", _float(f"{kind} period", self.period, positive=True))
+        _set(self, "altitude", _float(f"{kind} altitude", self.altitude))
+        _set(self, "center", _vec(f"{kind} center", self.center, 2))
+        _set(self, "phase", _float(f"{kind} phase", self.phase))
+        _set(self, "clockwise", bool(self.clockwise))
+        _set(self, "yaw", _float(f"{kind} yaw", self.yaw))
+
+    @property
+    def omega(self) -> float:
+        """Signed angular rate, rad/s."""
+        return _omega(self.period, self.clockwise)
+
+    @property
+    def duration_hint(self) -> float:
+        return self.period
+
+    def _xy(self, t: Array) -> tuple[Array, Array]:
+        th = self.omega * t + self.phase
+        return (self.center[0] + self.radius * jnp.cos(th),
+                self.center[1] + self.radius * jnp.sin(th))
+
+
 @dataclasses.dataclass(frozen=True)
-class Circle(Trajectory):
+class Circle(_Orbit):
     """Horizontal circle at constant speed and altitude (paper §4.1; DESIGN §4).
 
     x = cx + r cos(w t + phase), y = cy + r sin(w t + phase), z = -altitude, w = +-2 pi / period.
@@ -255,34 +289,16 @@ class Circle(Trajectory):
     yaw: float = 0.0
 
     def __post_init__(self) -> None:
-        _set(self, "radius", _float("Circle radius", self.radius, positive=True))
-        _set(self, "period", _float("Circle period", self.period, positive=True))
-        _set(self, "altitude", _float("Circle altitude", self.altitude))
-        _set(self, "center", _vec("Circle center", self.center, 2))
-        _set(self, "phase", _float("Circle phase", self.phase))
-        _set(self, "clockwise", bool(self.clockwise))
-        _set(self, "yaw", _float("Circle yaw", self.yaw))
-
-    @property
-    def omega(self) -> float:
-        """Signed angular rate, rad/s."""
-        return _omega(self.period, self.clockwise)
+        self._check_orbit("Circle")
 
     @property
     def speed(self) -> float:
         """Path speed 2 pi r / T, m/s."""
         return 2.0 * math.pi * self.radius / self.period
 
-    @property
-    def duration_hint(self) -> float:
-        return self.period
-
     def position(self, t: Array) -> Array:
         t = _as_time(t)
-        th = self.omega * t + self.phase
-        return jnp.stack([self.center[0] + self.radius * jnp.cos(th),
-                          self.center[1] + self.radius * jnp.sin(th),
-                          _const_like(t, -self.altitude)])
+        return jnp.stack([*self._xy(t), _const_like(t, -self.altitude)])
 
     def __call__(self, t: Array) -> Reference:
         # Closed form (cheaper than nested jvp inside the rollout); tests compare with autodiff.
@@ -296,7 +312,7 @@ class Circle(Trajectory):
 
 
 @dataclasses.dataclass(frozen=True)
-class Helix(Trajectory):
+class Helix(_Orbit):
     """Circle whose altitude grows linearly in time (z decreasing, NED).
 
     x, y as in `Circle`; z = -(altitude + climb_rate t).
@@ -322,30 +338,12 @@ class Helix(Trajectory):
     yaw: float = 0.0
 
     def __post_init__(self) -> None:
-        _set(self, "radius", _float("Helix radius", self.radius, positive=True))
-        _set(self, "period", _float("Helix period", self.period, positive=True))
+        self._check_orbit("Helix")
         _set(self, "climb_rate", _float("Helix climb_rate", self.climb_rate))
-        _set(self, "altitude", _float("Helix altitude", self.altitude))
-        _set(self, "center", _vec("Helix center", self.center, 2))
-        _set(self, "phase", _float("Helix phase", self.phase))
-        _set(self, "clockwise", bool(self.clockwise))
-        _set(self, "yaw", _float("Helix yaw", self.yaw))
-
-    @property
-    def omega(self) -> float:
-        """Signed angular rate, rad/s."""
-        return _omega(self.period, self.clockwise)
-
-    @property
-    def duration_hint(self) -> float:
-        return self.period
 
     def position(self, t: Array) -> Array:
         t = _as_time(t)
-        th = self.omega * t + self.phase
-        return jnp.stack([self.center[0] + self.radius * jnp.cos(th),
-                          self.center[1] + self.radius * jnp.sin(th),
-                          -(self.altitude + self.climb_rate * t)])
+        return jnp.stack([*self._xy(t), -(self.altitude + self.climb_rate * t)])
 
     def __call__(self, t: Array) -> Reference:
         t = _as_time(t)
