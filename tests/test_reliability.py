@@ -409,7 +409,23 @@ def _mc_checkpoint_count(folder: Path) -> int:
     return len(list(ck.glob("chunk_*.npz"))) if ck.exists() else 0
 
 
-KILL_LOG: list[str] = []
+def _kill_then_resume(s: dict, command: str, out: Path, rng: random.Random, progress,
+                      wait: float) -> tuple[list[str], dict]:
+    """Run `jaxquad COMMAND cfg --out OUT` under each of KILL_MODES (each restart with
+    --resume), checking after every kill that every output file parses; then finish it with
+    --resume.  Returns the kill events and what `assert_outputs_parse` saw at the end."""
+    args = (command, str(s["cfg"]), "--out", str(out), "--quiet")
+    events = []
+    for i, mode in enumerate(KILL_MODES):
+        events.append(_start_and_kill(args + (("--resume",) if i else ()), s["env"], rng,
+                                      progress, mode, wait))
+        if out.exists():
+            assert_outputs_parse(out)
+    r = subprocess.run(_cli(*args, "--resume"), env=s["env"], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert sum(e.startswith("killed") for e in events) >= len(KILL_MODES) - 1, events
+    return events, assert_outputs_parse(out)
 
 
 @pytest.mark.parametrize("chain", range(3 if FULL else 1))
@@ -419,21 +435,9 @@ def test_tune_sigkill_then_resume_matches_uninterrupted(tune_setup, chain):
     and history.csv, byte for byte (the reference ran in another process: this is also the
     cross-process determinism check); after every kill every output file parses."""
     s = tune_setup
-    rng = random.Random(1000 + chain)
     out = s["base"] / f"killed-{chain}"
-    args = ("tune", str(s["cfg"]), "--out", str(out), "--quiet")
-    events = []
-    for i, mode in enumerate(KILL_MODES):
-        events.append(_start_and_kill(args + (("--resume",) if i else ()), s["env"], rng,
-                                      lambda: _tune_checkpoint_time(out), mode, 1.5))
-        if out.exists():
-            assert_outputs_parse(out)
-    r = subprocess.run(_cli(*args, "--resume"), env=s["env"], capture_output=True, text=True,
-                       timeout=600)
-    assert r.returncode == 0, r.stderr
-    KILL_LOG.extend(events)
-    assert sum(e.startswith("killed") for e in events) >= len(KILL_MODES) - 1, events
-    seen = assert_outputs_parse(out)
+    events, seen = _kill_then_resume(s, "tune", out, random.Random(1000 + chain),
+                                     lambda: _tune_checkpoint_time(out), 1.5)
     assert seen["tmp"] == 0, "a resumed run removes the temporaries of killed writes"
     ref = json.loads((s["ref"] / "gains.json").read_text())
     got = json.loads((out / "gains.json").read_text())
@@ -525,21 +529,9 @@ def _same_npz(a: Path, b: Path) -> None:
 @pytest.mark.parametrize("chain", range(2 if FULL else 1))
 def test_montecarlo_sigkill_then_resume_matches_uninterrupted(mc_setup, chain):
     s = mc_setup
-    rng = random.Random(2000 + chain)
     out = s["base"] / f"killed-{chain}"
-    args = ("montecarlo", str(s["cfg"]), "--out", str(out), "--quiet")
-    events = []
-    for i, mode in enumerate(KILL_MODES):
-        events.append(_start_and_kill(args + (("--resume",) if i else ()), s["env"], rng,
-                                      lambda: _mc_checkpoint_count(out), mode, 0.5))
-        if out.exists():
-            assert_outputs_parse(out)
-    r = subprocess.run(_cli(*args, "--resume"), env=s["env"], capture_output=True, text=True,
-                       timeout=600)
-    assert r.returncode == 0, r.stderr
-    KILL_LOG.extend("mc-" + e for e in events)
-    assert sum(e.startswith("killed") for e in events) >= len(KILL_MODES) - 1, events
-    assert_outputs_parse(out)
+    _kill_then_resume(s, "montecarlo", out, random.Random(2000 + chain),
+                      lambda: _mc_checkpoint_count(out), 0.5)
     assert ((out / "summary.json").read_bytes() == (s["ref"] / "summary.json").read_bytes())
     _same_npz(out / "draws.npz", s["ref"] / "draws.npz")
     assert (out / "draws.npz").read_bytes() == (s["ref"] / "draws.npz").read_bytes()
