@@ -10,13 +10,15 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 
 from . import so3
+from .errors import JaxquadError
 
 __all__ = ["Accumulator", "Metrics", "init", "accumulate", "summarize", "attitude_error",
-           "FAILURE_ERROR_M"]
+           "FAILURE_ERROR_M", "SOURCES", "sums_for", "settle"]
 
 FAILURE_ERROR_M = 5.0  # a position error beyond this (m) counts as a failed run
 
@@ -68,16 +70,50 @@ class Metrics(NamedTuple):
     fail_time: Array
 
 
+# The sums of the `Accumulator` each metric is made from.  The sample count, the failure flag
+# and its time are always kept (a failed run must be counted whatever is measured).
+SOURCES = {"rmse_m": ("sq_err",), "mse_m2": ("sq_err",), "max_abs_error_m": ("max_err",),
+           "attitude_error_mean": ("att_err",), "effort": ("effort",),
+           "chattering_index": ("tv", "prev_f"), "saturation_fraction": ("sat",),
+           "saturation_excess": ("sat_excess",), "heading_error_max_deg": ("heading_err",),
+           "failed": (), "fail_time": ()}
+_ALWAYS = ("n", "failed", "fail_time")
+_PIECEWISE_CONSTANT = ("n", "sat", "fail_time")  # zero derivative in the gains
+
+
+def sums_for(names) -> frozenset[str] | None:
+    """The `Accumulator` sums that the metrics `names` (`Metrics` field names) are made from;
+    None (all) for None.  Unknown names are a `JaxquadError`."""
+    if names is None:
+        return None
+    if isinstance(names, str):
+        names = (names,)
+    unknown = sorted(set(names) - set(SOURCES))
+    if unknown:
+        raise JaxquadError(f"unknown metric(s) {', '.join(unknown)}; choose from "
+                           f"{', '.join(Metrics._fields)}")
+    return frozenset(_ALWAYS).union(*(SOURCES[n] for n in names))
+
+
+def settle(acc: "Accumulator", sums: frozenset[str] | None) -> "Accumulator":
+    """`acc` with the derivative of each sum that has none (piecewise constant) or is not
+    computed stopped: the values are unchanged, and a derivative of the rollout carries no
+    tangent for them through its steps."""
+    return acc._replace(**{f: jax.lax.stop_gradient(getattr(acc, f)) for f in acc._fields
+                           if f in _PIECEWISE_CONSTANT or (sums is not None and f not in sums)})
+
+
 def attitude_error(R: Array, R_d: Array) -> Array:
     """The paper's distance on SO(3), eq. (25): 1/2 tr(I - R R_d^T), in [0, 2]."""
     return 0.5 * (3.0 - so3.trace(so3.matmulT(R, R_d)))
 
 
-def init(f0: Array) -> Accumulator:
-    """An empty accumulator; f0 (4,) the rotor command before the first step."""
+def init(f0: Array, sums: frozenset[str] | None = None) -> Accumulator:
+    """An empty accumulator; f0 (4,) the rotor command before the first step; sums: those
+    that `accumulate` will compute (`sums_for`; None: all)."""
     z = jnp.zeros((), f0.dtype)
-    return Accumulator(z, z, jnp.zeros(3, f0.dtype), z, z, z, z, z, z, f0,
-                       jnp.zeros((), bool), jnp.full((), jnp.inf, f0.dtype))
+    return settle(Accumulator(z, z, jnp.zeros(3, f0.dtype), z, z, z, z, z, z, f0,
+                               jnp.zeros((), bool), jnp.full((), jnp.inf, f0.dtype)), sums)
 
 
 def _wrap(a: Array) -> Array:
@@ -85,7 +121,7 @@ def _wrap(a: Array) -> Array:
 
 
 def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_sat,
-               saturated, finite) -> Accumulator:
+               saturated, finite, sums: frozenset[str] | None = None) -> Accumulator:
     """Add one control step.
 
     Args:
@@ -95,7 +131,15 @@ def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_s
       R, R_d: (3, 3) attitude and desired attitude.
       f_cmd, f_sat: (4,) rotor command before and after clipping, N.
       saturated: bool, any saturation this step.  finite: bool, the state is finite.
+      sums: the sums to compute (`sums_for`; None: all); the others are carried unchanged.
+        Why: XLA does not drop an unused sum from the rollout's loop, and a derivative of the
+        rollout carries its tangents through every step too (the tuner's objective, which uses
+        the MSE alone, measured at 256 draws x 10 s: forward mode 1.25 -> 1.07 s, reverse
+        mode 1.51 -> 1.01 s).
     """
+    def want(f):
+        return sums is None or f in sums
+
     e = p - p_d
     Rc = so3.entries(R)
     tilted = Rc[2][2] < 0.0  # body down axis pointing up: tilt beyond 90 deg
@@ -105,39 +149,45 @@ def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_s
     w = jnp.where(counting & ~failed, 1.0, 0.0).astype(acc.n.dtype)
     # Double where: values from a failed (possibly non-finite) step never enter a sum.
     safe = ~failed
-    e = jnp.where(safe, e, 0.0)
-    err2 = jnp.where(safe, err2, 0.0)
+    new = {"n": acc.n + w, "failed": failed,
+           "fail_time": jnp.where(fail_now & ~acc.failed, t, acc.fail_time)}
+    if want("sq_err"):
+        new["sq_err"] = acc.sq_err + w * jnp.where(safe, err2, 0.0)
+    if want("max_err"):
+        new["max_err"] = jnp.maximum(acc.max_err, w * jnp.abs(jnp.where(safe, e, 0.0)))
+    if want("att_err"):
+        new["att_err"] = acc.att_err + w * jnp.where(safe, attitude_error(R, R_d), 0.0)
     f_sat_s = jnp.where(safe, f_sat, acc.prev_f)
-    f_cmd_s = jnp.where(safe, f_cmd, acc.prev_f)
-    yaw = jnp.arctan2(Rc[1][0], Rc[0][0])
-    vdx, vdy, _ = so3.components(v_d)
-    speed_xy = jnp.sqrt(vdx ** 2 + vdy ** 2 + 1e-12)
-    yaw_t = jnp.arctan2(vdy, vdx)
-    herr = jnp.where(safe & counting & (speed_xy > 0.1), jnp.abs(_wrap(yaw - yaw_t)), 0.0)
-    att = jnp.where(safe, attitude_error(R, R_d), 0.0)
-    return Accumulator(
-        n=acc.n + w,
-        sq_err=acc.sq_err + w * err2,
-        max_err=jnp.maximum(acc.max_err, w * jnp.abs(e)),
-        att_err=acc.att_err + w * att,
-        effort=acc.effort + w * jnp.sum(f_sat_s ** 2),
-        tv=acc.tv + w * jnp.sum(jnp.abs(f_sat_s - acc.prev_f)),
-        sat=acc.sat + w * saturated.astype(acc.n.dtype),
-        sat_excess=acc.sat_excess + w * jnp.sum((f_cmd_s - f_sat_s) ** 2),
-        heading_err=jnp.maximum(acc.heading_err, herr),
-        prev_f=f_sat_s,
-        failed=failed,
-        fail_time=jnp.where(fail_now & ~acc.failed, t, acc.fail_time),
-    )
+    if want("effort"):
+        new["effort"] = acc.effort + w * jnp.sum(f_sat_s ** 2)
+    if want("tv"):
+        new["tv"] = acc.tv + w * jnp.sum(jnp.abs(f_sat_s - acc.prev_f))
+    if want("prev_f"):
+        new["prev_f"] = f_sat_s
+    if want("sat"):
+        new["sat"] = acc.sat + w * saturated.astype(acc.n.dtype)
+    if want("sat_excess"):
+        f_cmd_s = jnp.where(safe, f_cmd, acc.prev_f)
+        new["sat_excess"] = acc.sat_excess + w * jnp.sum((f_cmd_s - f_sat_s) ** 2)
+    if want("heading_err"):
+        yaw = jnp.arctan2(Rc[1][0], Rc[0][0])
+        vdx, vdy, _ = so3.components(v_d)
+        speed_xy = jnp.sqrt(vdx ** 2 + vdy ** 2 + 1e-12)
+        yaw_t = jnp.arctan2(vdy, vdx)
+        herr = jnp.where(safe & counting & (speed_xy > 0.1), jnp.abs(_wrap(yaw - yaw_t)), 0.0)
+        new["heading_err"] = jnp.maximum(acc.heading_err, herr)
+    return settle(acc._replace(**new), sums)
 
 
-def summarize(acc: Accumulator, control_dt: float) -> Metrics:
-    """Metrics from an accumulator (control_dt in s, for per-second rates)."""
+def summarize(acc: Accumulator, control_dt: float,
+              sums: frozenset[str] | None = None) -> Metrics:
+    """Metrics from an accumulator (control_dt in s, for per-second rates); those made from a
+    sum that was not computed (`sums`, as given to `accumulate`) are NaN."""
     n = jnp.maximum(acc.n, 1.0)
     mse = acc.sq_err / n
     # double where: sqrt(0) has an infinite gradient (a perfect run)
     rmse = jnp.where(mse > 0, jnp.sqrt(jnp.where(mse > 0, mse, 1.0)), 0.0)
-    return Metrics(
+    out = Metrics(
         rmse_m=rmse,
         mse_m2=mse,
         max_abs_error_m=acc.max_err,
@@ -150,3 +200,7 @@ def summarize(acc: Accumulator, control_dt: float) -> Metrics:
         failed=acc.failed,
         fail_time=acc.fail_time,
     )
+    if sums is None:
+        return out
+    return out._replace(**{k: jnp.full_like(getattr(out, k), jnp.nan) for k, src in
+                           SOURCES.items() if not sums.issuperset(src)})

@@ -91,6 +91,10 @@ class RolloutConfig:
         Memory stays linear in the horizon, ~1 MB per simulated second per 32 vehicles; with
         `remat_chunk` as well the two nest (memory ~ sqrt of the horizon, slower: 0.86 s,
         compiled in 18 s).  No effect on forward mode or a plain rollout.
+      measure: the metrics a run computes (`Metrics` field names); the others come out NaN.
+        None (default): all.  The tuner's gradient measures only its objective's terms:
+        XLA keeps every sum in the rollout's loop whether used or not, and a derivative
+        carries each one's tangents through every step (`metrics.accumulate`).
     """
 
     scenario: Any
@@ -106,6 +110,7 @@ class RolloutConfig:
     aerodynamics: str = "full"
     inertia: str = "full"
     physics: str = "auto"
+    measure: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0 and self.control_dt > 0):
@@ -131,6 +136,15 @@ class RolloutConfig:
                                "soa substeps run in a loop (written out they are ~25x slower)")
         if self.total_time <= 0:
             raise JaxquadError("duration must be > 0")
+        if self.measure is not None:
+            m = (self.measure,) if isinstance(self.measure, str) else tuple(self.measure)
+            metrics.sums_for(m)  # names checked here
+            object.__setattr__(self, "measure", m)
+
+    @property
+    def sums(self) -> frozenset[str] | None:
+        """The metric sums a run accumulates (`metrics.sums_for(measure)`)."""
+        return metrics.sums_for(self.measure)
 
     @property
     def total_time(self) -> float:
@@ -210,7 +224,7 @@ def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
     dtype = jnp.zeros(()).dtype
     x0 = initial_state(cfg.scenario, params, dtype) if state0 is None else state0
     c0 = cfg.controller.init(gains, params, x0, cfg.scenario.trajectory(jnp.zeros((), dtype)))
-    return x0, c0, metrics.init(x0.rotor)
+    return x0, c0, metrics.init(x0.rotor, cfg.sums)
 
 
 def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
@@ -263,7 +277,8 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
                                <= so3.EXP_SMALL_MAX ** 2)
     acc = metrics.accumulate(acc, t=t, counting=t >= sc.transient, p=x.p, p_d=ref.p,
                              v_d=ref.v, R=x.R, R_d=out.R_d, f_cmd=f_cmd, f_sat=f_sat,
-                             saturated=sat_rotor | out.un_saturated, finite=finite)
+                             saturated=sat_rotor | out.un_saturated, finite=finite,
+                             sums=cfg.sums)
     # A failed run is frozen at its last finite state (no NaN/Inf reaches the gradient).
     x_next = jax.tree_util.tree_map(lambda a, b: jnp.where(acc.failed, a, b), x, x_new)
     ys = None
@@ -308,7 +323,9 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
     # vmap over draws its batch axis, are there from the first step, so the scan body is
     # differentiated and batched once, not twice (batch-4096 RK4 rollout traced in 0.7 s, was
     # 1.0 s; the tuner's gradient 2.0 s, was 3.5 s; measured on a 2-core AMD EPYC).
-    carry0 = tie_to((gains, params, draw), _initial_carry(cfg, gains, params, state0))
+    x0, c0, acc0 = tie_to((gains, params, draw), _initial_carry(cfg, gains, params, state0))
+    # re-settled after the tie: sums without a derivative start without a tangent (and batched)
+    carry0 = (x0, c0, metrics.settle(acc0, cfg.sums))
     step = functools.partial(_control_step, cfg, (gains, params, draw))
     if cfg.remat_steps:
         # prevent_cse=False: under lax.scan, CSE cannot merge the recomputation away
@@ -322,7 +339,7 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
         (_, _, acc), log = jax.lax.scan(chunk, carry0, jnp.arange(n).reshape(n // c, c))
     else:
         (_, _, acc), log = jax.lax.scan(step, carry0, jnp.arange(n))
-    return Result(log, metrics.summarize(acc, cfg.control_dt))
+    return Result(log, metrics.summarize(acc, cfg.control_dt, cfg.sums))
 
 
 BATCH_CHUNK = 256  # vehicles per vmapped block in rollout_batch

@@ -175,6 +175,9 @@ key = jax.random.key(0)
 train = ro.sample_draws(sc.disturbance, jax.random.fold_in(key, 0), DRAWS)
 val = ro.sample_draws(sc.disturbance, jax.random.fold_in(key, 1), VALIDATION)
 objective = make_objective(cfg, space, params, CostWeights())   # (theta, draws) -> (cost, metrics)
+# the same cost, its rollouts measuring only its own terms (the other metrics come out NaN):
+# what the tuner differentiates, since every metric a rollout carries costs tangents too
+cost_only = make_objective(cfg, space, params, CostWeights(), measure="cost")
 
 d = C.STGains()
 start = C.STGains(**{n: getattr(d, n) * START_SCALE for n in NAMES})
@@ -215,8 +218,8 @@ One jitted function returns the cost and its gradient over the training draws; o
 gradient into an update of θ. The gains stay inside their bounds whatever θ does.
 """),
     code('''
-value_and_grad = jax.jit(lambda th, dr: (objective(th, dr)[0],
-                                         jax.jacfwd(lambda x: objective(x, dr)[0])(th)))
+value_and_grad = jax.jit(lambda th, dr: (cost_only(th, dr)[0],
+                                         jax.jacfwd(lambda x: cost_only(x, dr)[0])(th)))
 evaluate = jax.jit(objective)
 tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(0.1))
 theta, opt_state = theta0, tx.init(theta0)

@@ -84,12 +84,35 @@ def test_gradient_through_rollout_is_finite():
 
 def test_config_validation():
     sc = scn.get("circle")
-    for kw in [dict(dt=0.0), dict(control_dt=0.0015), dict(integrator="verlet")]:
+    for kw in [dict(dt=0.0), dict(control_dt=0.0015), dict(integrator="verlet"),
+               dict(measure=("rmse_m", "rms"))]:
         try:
             ro.RolloutConfig(sc, C.super_twisting(), **kw)
         except JaxquadError:
             continue
         raise AssertionError(kw)
+
+
+def test_a_run_measuring_some_metrics_gives_their_values_and_nan_for_the_rest():
+    """RolloutConfig.measure: the measured metrics (and the failure flag and time, always)
+    equal a full run's, on a run that fails mid-flight; the others are NaN."""
+    sc = scn.get("hover-fan", wind="none", duration=3.0).replace(
+        initial_attitude_error=(1.0, 0.0, 0.0), transient=0.0)
+    con, p, draw = C.super_twisting(surface="paper"), ro.default_params(), sc.disturbance.nominal()
+    measured = ("mse_m2", "chattering_index")
+
+    def run(measure):
+        cfg = ro.RolloutConfig(sc, con, log=False, integrator="euler", measure=measure)
+        return jax.jit(lambda g: ro.rollout(cfg, g, p, draw).metrics)(C.STGains())
+
+    full, part = run(None), run(measured)
+    assert bool(full.failed) and 0.0 < float(full.fail_time) < 3.0
+    for name in M.Metrics._fields:
+        a, b = np.asarray(getattr(full, name)), np.asarray(getattr(part, name))
+        if name in measured + ("rmse_m", "failed", "fail_time"):  # rmse: the MSE's sum
+            np.testing.assert_array_equal(a, b, err_msg=name)
+        else:
+            assert np.all(np.isnan(b)) and np.all(np.isfinite(a)), name
 
 
 def test_attitude_error_metric():

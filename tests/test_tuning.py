@@ -11,6 +11,7 @@ from jaxquad import controllers as C
 from jaxquad import rollout as ro
 from jaxquad import scenarios as scn
 from jaxquad.cli import main
+from jaxquad.errors import JaxquadError
 from tuning import config as tc
 from tuning.loop import Tuner, run
 from tuning.objective import CostWeights, GainSpace, aggregate, make_objective
@@ -65,17 +66,20 @@ def test_reverse_mode_gradient_has_no_index_slice_transposes():
     assert counts["pad"] <= 16, counts
 
 
-@pytest.mark.parametrize("scenario, remat", [("circle", {"remat_chunk": 50}),
-                                             ("sim-gust", {"remat_steps": True})])
-def test_gradient_matches_central_differences_float64(x64, scenario, remat):
+@pytest.mark.parametrize("scenario, remat, measure", [
+    ("circle", {"remat_chunk": 50}, "all"),
+    ("sim-gust", {"remat_steps": True}, "cost")])  # the tuner's reverse mode
+def test_gradient_matches_central_differences_float64(x64, scenario, remat, measure):
     """jax.grad of the objective vs central differences, all four ST gains, 2 s horizon, through
-    checkpointed chunks and through checkpointed control steps."""
+    checkpointed chunks and through checkpointed control steps with the rollouts measuring
+    the objective's terms only, as the tuner's are."""
     sc = scn.get(scenario, wind="persistent" if scenario == "circle" else None, duration=2.0)
     cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler", **remat)
     space = GainSpace.build(C.STGains(), ("k_n", "H_n", "k_a", "H_a"))
     params = ro.default_params(jnp.float64)
     draws = ro.sample_draws(sc.disturbance, jax.random.key(0), 2)
-    obj = make_objective(cfg, space, params, CostWeights(saturation=0.0, failure=0.0))
+    obj = make_objective(cfg, space, params, CostWeights(saturation=0.0, failure=0.0),
+                         measure=measure)
     f = jax.jit(lambda th: obj(th, draws)[0])
     theta = space.to_theta(C.STGains()) + jnp.array([0.1, -0.2, 0.15, 0.05])
     g = np.asarray(jax.jit(jax.grad(lambda th: obj(th, draws)[0]))(theta))
@@ -85,6 +89,25 @@ def test_gradient_matches_central_differences_float64(x64, scenario, remat):
     rel = np.abs(g - fd) / np.max(np.abs(fd))
     assert np.all(rel < 1e-4), (g, fd, rel)
     assert np.all(g != 0)
+
+
+def test_an_objective_measuring_its_terms_only_has_the_same_value():
+    """make_objective(measure="cost") (the tuner's gradient): every weighted term computed as in
+    the full objective; the metrics it does not use come out NaN; a bad `measure` is refused."""
+    sc = scn.get("sim-gust", duration=1.0)
+    cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler")
+    space = GainSpace.build(C.STGains(), ("k_n", "H_n", "k_a", "H_a"))
+    w = CostWeights(attitude=0.1, effort=1e-3, chattering=1e-3)  # every term weighted
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(2), 2)
+    theta = space.to_theta(C.STGains()) + 0.1
+    full, fm = jax.jit(make_objective(cfg, space, ro.default_params(), w))(theta, draws)
+    cost, cm = jax.jit(make_objective(cfg, space, ro.default_params(), w,
+                                      measure="cost"))(theta, draws)
+    assert float(cost) == float(full) > 0
+    assert np.all(np.isnan(cm.heading_error_max_deg)) and np.all(np.isnan(cm.max_abs_error_m))
+    np.testing.assert_array_equal(cm.chattering_index, fm.chattering_index)
+    with pytest.raises(JaxquadError, match="measure"):
+        make_objective(cfg, space, ro.default_params(), w, measure="some")
 
 
 def test_aggregates():

@@ -117,17 +117,20 @@ class Tuner:
                                                    "chattering", "saturation", "failure")})
         self.objective = make_objective(self.rollout_cfg, self.space, self.params, weights,
                                         c["aggregate"], c["alpha"])
+        # the gradient's rollouts compute the objective's terms only (the same value; every
+        # other metric carried through the loop would cost its tangents too)
+        cost = make_objective(self.rollout_cfg, self.space, self.params, weights,
+                              c["aggregate"], c["alpha"], measure="cost")
         steps = top["iterations"]
         self.tx = optax.apply_if_finite(optax.chain(
             optax.clip_by_global_norm(o["clip_norm"]),
             _optimizer(o["name"], _schedule(o["schedule"], o["learning_rate"], steps))),
             max_consecutive_errors=10 ** 9)
-        obj = self.objective
         if self.gradient == "reverse":
-            self._grad = jax.jit(jax.value_and_grad(lambda th, dr: obj(th, dr)[0]))
+            self._grad = jax.jit(jax.value_and_grad(lambda th, dr: cost(th, dr)[0]))
         else:  # forward mode: one tangent per tuned gain (cheaper memory, fine for few gains)
-            self._grad = jax.jit(value_and_grad_forward(lambda th, dr: obj(th, dr)[0]))
-        self._eval = jax.jit(obj)
+            self._grad = jax.jit(value_and_grad_forward(lambda th, dr: cost(th, dr)[0]))
+        self._eval = jax.jit(self.objective)
 
         @jax.jit
         def apply(theta, opt_state, grad):

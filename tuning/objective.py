@@ -96,16 +96,38 @@ def aggregate(costs, kind: str = "mean", alpha: float = 0.25, temperature: float
     raise JaxquadError(f"unknown aggregate {kind!r}; choose one of {', '.join(AGGREGATES)}")
 
 
+# The `Metrics` field each weight of `CostWeights` multiplies.
+_TERMS = {"position": "mse_m2", "attitude": "attitude_error_mean", "effort": "effort",
+          "chattering": "chattering_index", "saturation": "saturation_excess",
+          "failure": "failed"}
+
+
+def cost_metrics(w: CostWeights) -> tuple[str, ...]:
+    """The metrics the objective with weights `w` is made of: its terms of nonzero weight."""
+    return tuple(m for k, m in _TERMS.items() if getattr(w, k) != 0)
+
+
 def per_draw_cost(m, w: CostWeights):
-    """The scalar cost of one run's `Metrics`."""
-    return (w.position * m.mse_m2 + w.attitude * m.attitude_error_mean + w.effort * m.effort
-            + w.chattering * m.chattering_index + w.saturation * m.saturation_excess
-            + w.failure * m.failed.astype(m.mse_m2.dtype))
+    """The scalar cost of one run's `Metrics` (terms of zero weight left out, so a metric that
+    was not measured, NaN, never enters)."""
+    cost = jnp.zeros_like(m.mse_m2)
+    for k, name in _TERMS.items():
+        if getattr(w, k) != 0:
+            cost = cost + getattr(w, k) * getattr(m, name).astype(m.mse_m2.dtype)
+    return cost
 
 
 def make_objective(cfg: ro.RolloutConfig, space: GainSpace, params, weights: CostWeights,
-                   kind: str = "mean", alpha: float = 0.25):
-    """theta, draws -> (objective, per-draw metrics); pure, so jit / grad it."""
+                   kind: str = "mean", alpha: float = 0.25, measure: str = "all"):
+    """theta, draws -> (objective, per-draw metrics); pure, so jit / grad it.
+
+    measure: "all" (every metric), or "cost": the rollouts compute only the objective's terms
+    (`cost_metrics`; the other metrics come out NaN) -- the same objective, and a gradient of
+    it 15-35 % cheaper (`metrics.accumulate`).  The tuner differentiates the "cost" form."""
+    if measure not in ("all", "cost"):
+        raise JaxquadError(f"measure must be 'all' or 'cost', got {measure!r}")
+    if measure == "cost":
+        cfg = dataclasses.replace(cfg, measure=cost_metrics(weights))
 
     def objective(theta, draws):
         gains = space.to_gains(theta)

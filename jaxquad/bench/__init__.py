@@ -162,11 +162,12 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
 
     cfg, gains, params, draws = _setup(duration, integrator, batch)
     space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
-    obj = make_objective(cfg, space, params, CostWeights())
-    # reverse mode checkpointed (as the tuner runs it); forward mode without
+    # the tuner's programs: rollouts that compute the objective's terms only; reverse mode
+    # checkpointed (as the tuner runs it), forward mode without
+    obj = make_objective(cfg, space, params, CostWeights(), measure="cost")
     obj_remat = make_objective(dataclasses.replace(cfg, remat_chunk=remat_chunk,
                                                    remat_steps=remat_steps),
-                               space, params, CostWeights())
+                               space, params, CostWeights(), measure="cost")
     theta = space.to_theta(gains)
     fwd = jax.jit(lambda th, d: obj(th, d)[0])
     t = time.perf_counter()
@@ -214,7 +215,7 @@ def gradient_memory(horizons=(10.0, 30.0, 60.0), batch: int = 64, remat_chunk: i
             cfg, gains, params, draws = _setup(h, integrator, batch, remat_chunk=chunk,
                                                remat_steps=steps)
             space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
-            obj = make_objective(cfg, space, params, CostWeights())
+            obj = make_objective(cfg, space, params, CostWeights(), measure="cost")
             theta = space.to_theta(gains)
             t = time.perf_counter()
             comp = jax.jit(jax.grad(lambda th, d: obj(th, d)[0])).lower(theta, draws).compile()
