@@ -122,8 +122,9 @@ def make_objective(cfg: ro.RolloutConfig, space: GainSpace, params, weights: Cos
     """theta, draws -> (objective, per-draw metrics); pure, so jit / grad it.
 
     measure: "all" (every metric), or "cost": the rollouts compute only the objective's terms
-    (`cost_metrics`; the other metrics come out NaN) -- the same objective, and a gradient of
-    it 15-35 % cheaper (`metrics.accumulate`).  The tuner differentiates the "cost" form."""
+    (`cost_metrics`; the other metrics come out NaN) -- the same objective, whose gradient
+    carries no tangents for the unused metrics (`metrics.accumulate`).  The tuner
+    differentiates the "cost" form."""
     if measure not in ("all", "cost"):
         raise JaxquadError(f"measure must be 'all' or 'cost', got {measure!r}")
     if measure == "cost":
