@@ -228,7 +228,9 @@ t0 = time.perf_counter()
 for it in range(ITERATIONS):
     cost, g = value_and_grad(theta, train)
     updates, opt_state = tx.update(g, opt_state, theta)
-    theta = optax.apply_updates(theta, updates)
+    # a fresh host copy: the update carries the gradient's placement over the devices, and a
+    # jitted function compiles again for an argument placed otherwise than on its first call
+    theta = jnp.asarray(np.asarray(optax.apply_updates(theta, updates)))
     history.append({"iteration": it + 1, "cost": float(cost), **space.values(space.to_gains(theta))})
     print(f"{it + 1:3d}  train cost {float(cost):.3e} m^2  |grad| {float(jnp.linalg.norm(g)):.2e}  "
           + "  ".join(f"{n} {history[-1][n]:.3g}" for n in NAMES))

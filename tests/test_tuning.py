@@ -1,4 +1,8 @@
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +21,9 @@ from tuning.loop import Tuner, run
 from tuning.objective import CostWeights, GainSpace, aggregate, make_objective
 
 from jaxpr_util import primitive_counts
+from subprocess_util import xla_flags_with_devices
+
+ROOT = Path(__file__).resolve().parents[1]
 
 QUICK = {"scenario": "sim-wind", "duration": 3.0, "iterations": 4,
          "draws": {"train": 2, "validation": 3, "seed": 7},
@@ -108,6 +115,32 @@ def test_an_objective_measuring_its_terms_only_has_the_same_value():
     np.testing.assert_array_equal(cm.chattering_index, fm.chattering_index)
     with pytest.raises(JaxquadError, match="measure"):
         make_objective(cfg, space, ro.default_params(), w, measure="some")
+
+
+# A tuning run in a fresh process with 2 host devices (the CLI's layout on 2 cores; the suite's
+# process has one): its gradient and objective each compile once.
+_TUNE_TWO = r"""
+import jax
+from tuning import config as tc, loop
+assert len(jax.devices()) == 2, jax.devices()
+cfg = tc.from_dict({"scenario": "sim-wind", "duration": 1.0, "iterations": 3,
+                    "draws": {"train": 2, "validation": 2, "seed": 1},
+                    "tune": {"validate_every": 1}})
+loop.run(cfg, None, progress=False)
+t = loop._tuner(cfg)
+print("OUT", t._grad._cache_size(), t._eval._cache_size())
+"""
+
+
+def test_tuning_on_two_devices_compiles_its_programs_once():
+    """The optimizer's update carries the gradient's placement over the devices' mesh; the
+    loop hands the next iteration host-placed arrays, as on the first, so the gradient and the
+    objective are not compiled again (they were, once each: ~12 s of a ~55 s run)."""
+    env = dict(os.environ, XLA_FLAGS=xla_flags_with_devices(2), JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", _TUNE_TWO], capture_output=True, text=True,
+                       env=env, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split("OUT", 1)[1].split() == ["1", "1"], r.stdout
 
 
 def test_aggregates():

@@ -199,6 +199,11 @@ def _tuner(cfg: TuneConfig) -> Tuner:
     return _TUNERS.get_or_make(key, lambda: Tuner(cfg))
 
 
+def _on_host(tree):
+    """`tree` with every array a fresh host-placed (uncommitted) copy of the same values."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), tree)
+
+
 def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
         progress: bool = True, stop_after: int | None = None) -> dict[str, Any] | None:
     """Tune, validate and (if `out`) write gains.json, history.csv, report.png and checkpoints.
@@ -245,7 +250,11 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
     while it < n_iter and not stopped_early:
         cost, grad = tuner._grad(theta, tuner.train_draws)
         gnorm = float(jnp.linalg.norm(grad))
-        theta, opt_state = tuner._apply(theta, opt_state, grad)
+        # Back to host-placed arrays: apply's outputs carry the gradient's placement (replicated
+        # over the devices' mesh), and a jitted program is compiled again for an argument placed
+        # otherwise -- on 2 devices the gradient and the objective each compiled twice, ~12 s
+        # of a ~55 s tuning run (measured).  Four numbers and the optimizer's state: no cost.
+        theta, opt_state = _on_host(tuner._apply(theta, opt_state, grad))
         it += 1
         row = {"iteration": it, "train_cost": float(cost), "validation_cost": float("nan"),
                "grad_norm": gnorm,
