@@ -135,9 +135,8 @@ def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_s
         Why: XLA does not drop an unused sum from the rollout's loop, and a derivative of the
         rollout carries its tangents through every step too.  For the tuner's objective (the
         MSE, the saturation excess and the failure flag) XLA counts 5-7 % fewer FLOPs in its
-        gradients; measured at 256 draws x 30 s on 2 devices, 1-4 % faster on a quiet host,
-        and in a phase of the shared host's memory contention reverse mode 1.51 -> 1.06 s
-        (256 x 10 s, one device).
+        gradients; measured at 256 draws x 30 s on 2 devices, 1-4 % faster on a quiet host
+        (BENCHMARKS.md, session 12).
     """
     def want(f):
         return sums is None or f in sums
