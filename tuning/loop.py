@@ -200,8 +200,15 @@ def _tuner(cfg: TuneConfig) -> Tuner:
 
 
 def _on_host(tree):
-    """`tree` with every array a fresh host-placed (uncommitted) copy of the same values."""
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), tree)
+    """`tree` with every numeric array a fresh host-placed (uncommitted) copy of the same
+    values (other leaves, such as an optimizer's PRNG key, as they are)."""
+    def copy(x):
+        dt = getattr(x, "dtype", None)
+        if dt is None or not (jnp.issubdtype(dt, jnp.number) or jnp.issubdtype(dt, jnp.bool_)):
+            return x
+        return jnp.asarray(np.asarray(x))
+
+    return jax.tree_util.tree_map(copy, tree)
 
 
 def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
