@@ -108,12 +108,11 @@ def attitude_error(R: Array, R_d: Array) -> Array:
     return 0.5 * (3.0 - so3.trace(so3.matmulT(R, R_d)))
 
 
-def init(f0: Array, sums: frozenset[str] | None = None) -> Accumulator:
-    """An empty accumulator; f0 (4,) the rotor command before the first step; sums: those
-    that `accumulate` will compute (`sums_for`; None: all)."""
+def init(f0: Array) -> Accumulator:
+    """An empty accumulator; f0 (4,) the rotor command before the first step."""
     z = jnp.zeros((), f0.dtype)
-    return settle(Accumulator(z, z, jnp.zeros(3, f0.dtype), z, z, z, z, z, z, f0,
-                               jnp.zeros((), bool), jnp.full((), jnp.inf, f0.dtype)), sums)
+    return Accumulator(z, z, jnp.zeros(3, f0.dtype), z, z, z, z, z, z, f0,
+                       jnp.zeros((), bool), jnp.full((), jnp.inf, f0.dtype))
 
 
 def _wrap(a: Array) -> Array:

@@ -224,7 +224,7 @@ def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
     dtype = jnp.zeros(()).dtype
     x0 = initial_state(cfg.scenario, params, dtype) if state0 is None else state0
     c0 = cfg.controller.init(gains, params, x0, cfg.scenario.trajectory(jnp.zeros((), dtype)))
-    return x0, c0, metrics.init(x0.rotor, cfg.sums)
+    return x0, c0, metrics.init(x0.rotor)
 
 
 def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
@@ -324,7 +324,7 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
     # differentiated and batched once, not twice (batch-4096 RK4 rollout traced in 0.7 s, was
     # 1.0 s; the tuner's gradient 2.0 s, was 3.5 s; measured on a 2-core AMD EPYC).
     x0, c0, acc0 = tie_to((gains, params, draw), _initial_carry(cfg, gains, params, state0))
-    # re-settled after the tie: sums without a derivative start without a tangent (and batched)
+    # settled after the tie: sums without a derivative start without a tangent (and batched)
     carry0 = (x0, c0, metrics.settle(acc0, cfg.sums))
     step = functools.partial(_control_step, cfg, (gains, params, draw))
     if cfg.remat_steps:

@@ -102,18 +102,22 @@ _TERMS = {"position": "mse_m2", "attitude": "attitude_error_mean", "effort": "ef
           "failure": "failed"}
 
 
+def _weighted_terms(w: CostWeights) -> list[tuple[float, str]]:
+    """(weight, metric name) of each term of nonzero weight."""
+    return [(getattr(w, k), m) for k, m in _TERMS.items() if getattr(w, k) != 0]
+
+
 def cost_metrics(w: CostWeights) -> tuple[str, ...]:
     """The metrics the objective with weights `w` is made of: its terms of nonzero weight."""
-    return tuple(m for k, m in _TERMS.items() if getattr(w, k) != 0)
+    return tuple(m for _, m in _weighted_terms(w))
 
 
 def per_draw_cost(m, w: CostWeights):
     """The scalar cost of one run's `Metrics` (terms of zero weight left out, so a metric that
     was not measured, NaN, never enters)."""
     cost = jnp.zeros_like(m.mse_m2)
-    for k, name in _TERMS.items():
-        if getattr(w, k) != 0:
-            cost = cost + getattr(w, k) * getattr(m, name).astype(m.mse_m2.dtype)
+    for weight, name in _weighted_terms(w):
+        cost = cost + weight * getattr(m, name).astype(m.mse_m2.dtype)
     return cost
 
 
