@@ -108,14 +108,36 @@ class Mat3(_Parts):
         return Mat3(*(Vec3(r.dot(c0), r.dot(c1), r.dot(c2)) for r in (self.r0, self.r1, self.r2)))
 
 
-def _exp_coefficients(x):
-    """A = sin(t)/t and B = (1 - cos(t))/t^2 from x = t^2 by the series of `so3.exp_small`."""
+def _exp_series(x):
+    """(A, B, dA/dx, dB/dx) of `_exp_coefficients`: Horner's rule and its derivative."""
     terms = 4 if jnp.result_type(x) == jnp.float32 else 8
     a = b = jnp.ones_like(x)
+    da = db = jnp.zeros_like(x)
     for k in range(terms, 0, -1):
-        a = 1.0 - x * a / ((2 * k) * (2 * k + 1))
-        b = 1.0 - x * b / ((2 * k + 1) * (2 * k + 2))
-    return a, 0.5 * b
+        ca, cb = (2 * k) * (2 * k + 1), (2 * k + 1) * (2 * k + 2)
+        da, db = -(a + x * da) / ca, -(b + x * db) / cb
+        a, b = 1.0 - x * a / ca, 1.0 - x * b / cb
+    return a, 0.5 * b, da, 0.5 * db
+
+
+# The derivative is given, not traced: JAX's own tangent of the Horner loop is a chain through
+# every term, and XLA copies that chain into each of the ~16 loops of the substep's transpose
+# that read the coefficients' cotangents (385 FLOPs per substep against 22 for the series
+# itself), whereas dA/dx and dB/dx, computed with the series, make the tangent two products.
+# Measured (one device, 128 vehicles x 2 s, separate processes alternating): XLA's FLOPs of a
+# reverse-mode gradient 8.12 -> 7.35 M per vehicle, its time 90-99 -> 87 ms, forward mode
+# 95-97 -> 91-92 ms; the rollout unchanged (its program is the same).
+@jax.custom_jvp
+def _exp_coefficients(x):
+    """A = sin(t)/t and B = (1 - cos(t))/t^2 from x = t^2 by the series of `so3.exp_small`."""
+    return _exp_series(x)[:2]
+
+
+@_exp_coefficients.defjvp
+def _exp_coefficients_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    a, b, da, db = _exp_series(x)
+    return (a, b), (da * dx, db * dx)
 
 
 def exp_small(w: Vec3) -> Mat3:

@@ -35,6 +35,29 @@ def test_vec3_mat3_algebra_matches_so3(a, b, m):
                                np.asarray(so3.exp_small(jnp.asarray(a)))[:, 2], atol=1e-6)
 
 
+def test_exp_coefficients_and_their_given_derivative_match_the_closed_forms(x64):
+    # float64: the 8-term series; its truncation is below 1e-15 for |w| <= 1 rad
+    t = np.linspace(0.01, 1.0, 25)
+    x = jnp.asarray(t * t)
+    a, b = soa._exp_coefficients(x)
+    np.testing.assert_allclose(a, np.sin(t) / t, rtol=1e-13)
+    one_minus_cos = 2 * np.sin(t / 2) ** 2  # without the cancellation of 1 - cos(t)
+    np.testing.assert_allclose(b, one_minus_cos / t**2, rtol=1e-13)
+    da_dx = (t * np.cos(t) - np.sin(t)) / (2 * t**3)  # d/dx = d/dt / (2 t)
+    db_dx = (t * np.sin(t) - 2 * one_minus_cos) / (2 * t**4)
+    ones = jnp.ones_like(x)
+    _, (ta, tb) = jax.jvp(soa._exp_coefficients, (x,), (ones,))
+    np.testing.assert_allclose(ta, da_dx, rtol=1e-9)
+    np.testing.assert_allclose(tb, db_dx, rtol=1e-9)
+    # reverse mode transposes the given tangent
+    g = jax.grad(lambda x: jnp.sum(sum(w * c for w, c in zip((1.0, 3.0),
+                                                            soa._exp_coefficients(x)))))(x)
+    np.testing.assert_allclose(g, da_dx + 3.0 * db_dx, rtol=1e-9)
+    # and at 0 (hover, no turn) the derivatives are the series' first terms
+    _, (ta0, tb0) = jax.jvp(soa._exp_coefficients, (jnp.zeros(()),), (jnp.ones(()),))
+    np.testing.assert_allclose([ta0, tb0], [-1 / 6, -1 / 24], rtol=1e-15)
+
+
 def _vehicle(tilted_inertia: bool, motor_tau: float, lift: bool):
     kw = {"motor_tau": motor_tau}
     if tilted_inertia:  # products of inertia: the "full" path must use all of J
@@ -120,6 +143,7 @@ def test_gradient_through_the_soa_physics_matches_the_reference(x64):
     fast = jax.jacfwd(lambda s: loss(cfg, s))(ones)
     ref = jax.jacfwd(lambda s: loss(dataclasses.replace(cfg, physics="reference"), s))(ones)
     np.testing.assert_allclose(fast, ref, rtol=1e-7)
+    np.testing.assert_allclose(jax.grad(lambda s: loss(cfg, s))(ones), ref, rtol=1e-7)
     assert np.all(np.abs(np.asarray(ref)) > 0)
 
 
