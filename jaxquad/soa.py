@@ -125,8 +125,10 @@ def _exp_series(x):
 # that read the coefficients' cotangents (385 FLOPs per substep against 22 for the series
 # itself), whereas dA/dx and dB/dx, computed with the series, make the tangent two products.
 # Measured (one device, 128 vehicles x 2 s, separate processes alternating): XLA's FLOPs of a
-# reverse-mode gradient 8.12 -> 7.35 M per vehicle, its time 90-99 -> 87 ms, forward mode
-# 95-97 -> 91-92 ms; the rollout unchanged (its program is the same).
+# reverse-mode gradient 8.12 -> 7.35 M per vehicle, its time 89.8-99.1 -> 87.0-87.2 ms,
+# forward mode 95.3-96.8 -> 91.2-91.9 ms; the rollout unchanged (its program is the same).  At
+# 256 x 30 s on 2 devices (`jaxquad bench`) the ratios to a rollout moved within the noise and
+# the reverse-mode gradient compiled 3-6 s faster (BENCHMARKS.md, session 14).
 @jax.custom_jvp
 def _exp_coefficients(x):
     """A = sin(t)/t and B = (1 - cos(t))/t^2 from x = t^2 by the series of `so3.exp_small`."""

@@ -50,9 +50,11 @@ def test_exp_coefficients_and_their_given_derivative_match_the_closed_forms(x64)
     np.testing.assert_allclose(ta, da_dx, rtol=1e-9)
     np.testing.assert_allclose(tb, db_dx, rtol=1e-9)
     # reverse mode transposes the given tangent
-    g = jax.grad(lambda x: jnp.sum(sum(w * c for w, c in zip((1.0, 3.0),
-                                                            soa._exp_coefficients(x)))))(x)
-    np.testing.assert_allclose(g, da_dx + 3.0 * db_dx, rtol=1e-9)
+    def weighted(x):
+        a, b = soa._exp_coefficients(x)
+        return jnp.sum(a + 3.0 * b)
+
+    np.testing.assert_allclose(jax.grad(weighted)(x), da_dx + 3.0 * db_dx, rtol=1e-9)
     # and at 0 (hover, no turn) the derivatives are the series' first terms
     _, (ta0, tb0) = jax.jvp(soa._exp_coefficients, (jnp.zeros(()),), (jnp.ones(()),))
     np.testing.assert_allclose([ta0, tb0], [-1 / 6, -1 / 24], rtol=1e-15)
