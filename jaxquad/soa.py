@@ -121,9 +121,9 @@ def _exp_series(x):
 
 
 # The derivative is given, not traced: JAX's own tangent of the Horner loop is a chain through
-# every term, and XLA copies that chain into each of the ~16 loops of the substep's transpose
-# that read the coefficients' cotangents (385 FLOPs per substep against 22 for the series
-# itself), whereas dA/dx and dB/dx, computed with the series, make the tangent two products.
+# every term, and XLA copied that chain into 11 of the 30 loops of the substep's transpose
+# (385 FLOPs per substep against 22 for the series itself), whereas dA/dx and dB/dx,
+# computed with the series, make the tangent two products.
 # Measured (one device, 128 vehicles x 2 s, separate processes alternating): XLA's FLOPs of a
 # reverse-mode gradient 8.12 -> 7.35 M per vehicle, its time 89.8-99.1 -> 87.0-87.2 ms,
 # forward mode 95.3-96.8 -> 91.2-91.9 ms; the rollout unchanged (its program is the same).  At

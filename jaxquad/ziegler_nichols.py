@@ -91,11 +91,11 @@ with either the P-rule attitude gains above or the classic PD rule on the angle 
 it (`rates="jvp"`: failed at 0.54-0.58 s), nor a softer yaw loop (per-axis gains, yaw kp_a
 473 or 100 and kd_a 30 or 20 beside roll and pitch's 4730.6 and 100; the yaw torque is the
 first demand to saturate the rotors, and the clipped mixer then loses roll and pitch): that
-fails at 6.7-7.1 s, saturated all the time (sim-nominal and sim-wind, rk4, measured).  So the navigation gains keep the
-Ku-only rules.  (The classic PD rule on the angle loop alone, kp_a = 7568, kd_a = 147.3
-with the `PDGains` navigation gains, does fly: RMSE 1.23 / 2.84 / 3.65 cm in the three
-cases against 1.18 / 2.80 / 3.63 cm, chattering 0.34 against 0.19 N/s, measured.  The
-defaults keep one rule, the P rule, on every attitude loop.)
+fails at 6.7-7.1 s, saturated all the time (sim-nominal and sim-wind, rk4, measured).  So
+the navigation gains keep the Ku-only rules.  (The classic PD rule on the angle loop alone,
+kp_a = 7568, kd_a = 147.3 with the `PDGains` navigation gains, does fly: RMSE 1.23 / 2.84 /
+3.65 cm in the three cases against 1.18 / 2.80 / 3.63 cm, chattering 0.34 against 0.19 N/s,
+measured.  The defaults keep one rule, the P rule, on every attitude loop.)
 
 Attitude ultimate gains are found by bisection in log K on `oscillation_growth` of a small step
 response (small enough that rotors and tilt do not saturate: the attitude loops are linear in
