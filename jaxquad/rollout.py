@@ -91,6 +91,13 @@ class RolloutConfig:
         Memory stays linear in the horizon, ~1 MB per simulated second per 32 vehicles; with
         `remat_chunk` as well the two nest (memory ~ sqrt of the horizon, slower: 0.86 s,
         compiled in 18 s).  No effect on forward mode or a plain rollout.
+      adjoint: how a reverse-mode gradient differentiates the physics substeps: "jax"
+        (default: JAX's derivative, which forward mode needs too) or "hand" (the soa Euler
+        substeps with the drag model use their hand-written adjoint, `soa.substeps`; other
+        physics paths keep JAX's).  "hand" is for reverse mode only (forward mode through it
+        raises) and not for derivatives with respect to the vehicle parameters.  The tuner's
+        reverse mode and `bench` take it: measured at 128 vehicles x 2 s on one device, the
+        gradient 74-82 -> 49-55 ms (BENCHMARKS.md, session 15).
       measure: the metrics a run computes (`Metrics` field names); the others come out NaN.
         None (default): all.  The tuner's gradient measures only its objective's terms:
         XLA keeps every sum in the rollout's loop whether used or not, and a derivative
@@ -110,6 +117,7 @@ class RolloutConfig:
     aerodynamics: str = "full"
     inertia: str = "full"
     physics: str = "auto"
+    adjoint: str = "jax"
     measure: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
@@ -131,6 +139,9 @@ class RolloutConfig:
         if self.physics not in PHYSICS:
             raise JaxquadError(f"unknown physics implementation {self.physics!r}; choose one "
                                f"of {', '.join(PHYSICS)}")
+        if self.adjoint not in soa.ADJOINTS:
+            raise JaxquadError(f"unknown adjoint {self.adjoint!r}; choose one of "
+                               f"{', '.join(soa.ADJOINTS)}")
         if self.physics == "soa" and self.unroll_substeps:
             raise JaxquadError("unroll_substeps=True needs physics='reference' or 'auto': the "
                                "soa substeps run in a loop (written out they are ~25x slower)")
@@ -262,7 +273,9 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
     if cfg.physics == "soa":
         x_new = soa.substeps(params, x, f_sat, lambda ti, p: dynamics.Exogenous(
             fam.wind(draw, ti, p), fam.force(draw, ti, p), fam.torque(draw, ti, p)),
-            t, dt, nsub, cfg.integrator, cfg.aerodynamics, cfg.inertia, motor)
+            t, dt, nsub, cfg.integrator, cfg.aerodynamics, cfg.inertia, motor,
+            adjoint=(cfg.adjoint if soa.hand_adjoint_applies(cfg.integrator, cfg.aerodynamics)
+                     else "jax"))
         x_new = x_new._replace(R=so3.reorthonormalize(x_new.R))
     elif cfg.unroll_substeps:
         x_new = x

@@ -16,17 +16,26 @@ Only the hot loop lives here: the substeps of one control period with the rotor 
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from . import dynamics, so3
 from ._pytree import tie_to
 from .params import VehicleParams
 
-__all__ = ["Vec3", "Mat3", "substeps", "exp_small"]
+__all__ = ["Vec3", "Mat3", "substeps", "exp_small", "ADJOINTS", "hand_adjoint_applies"]
+
+ADJOINTS = ("jax", "hand")  # how `substeps` is differentiated in reverse mode
+
+
+def hand_adjoint_applies(integrator: str, aero: str) -> bool:
+    """Whether `substeps(..., adjoint="hand")` exists for these static models."""
+    return integrator == "euler" and aero == "drag"
 
 
 class _Parts:
@@ -306,10 +315,52 @@ def _rk4(k: _Flight, s: _State, fc: _Forcing, dt, drag_only: bool) -> tuple:
 _STEPPERS = {"euler": _euler, "rk4": _rk4}
 
 
+def _flight(params: VehicleParams, dt, inertia: str, motor: tuple | None) -> _Flight:
+    """The vehicle constants of `substeps` in component form."""
+    decay, mean_w = dynamics.motor_coefficients(params, dt) if motor is None else motor
+    J = params.inertia
+    if inertia == "diagonal":
+        Jd = [row[i] for i, row in enumerate(so3.entries(J))]
+        J_, J_inv = Vec3(*Jd), Vec3(*(1.0 / j for j in Jd))
+    elif inertia == "full":
+        J_, J_inv = Mat3.of(J), Mat3.of(so3.inverse(J))
+    else:
+        raise ValueError(f"unknown inertia model {inertia!r}; use 'full' or 'diagonal'")
+    return _Flight(params, J_, J_inv, 1.0 / params.mass,
+                   params.rotor_inertia * jax.lax.rsqrt(params.thrust_coeff), decay, mean_w)
+
+
+def _components(state: dynamics.State) -> _State:
+    return _State(Vec3.of(state.p), Vec3.of(state.v), Mat3.of(state.R), Vec3.of(state.Omega),
+                  tuple(so3.components(state.rotor)))
+
+
+def _arrays(s: _State) -> dynamics.State:
+    return dynamics.State(s.p.array(), s.v.array(), s.R.array(), s.Omega.array(),
+                          jnp.stack(s.rotor))
+
+
+def _stepper(k: _Flight, cmd: tuple, exogenous, t0, dt, integrator: str, aero: str):
+    """One physics step `body(i, s) -> (s with R unchanged, turn, exogenous terms)` with the
+    command held."""
+    step = _STEPPERS[integrator]
+
+    def body(i, s: _State) -> tuple:  # one step; R = R0 until `turn` is applied
+        exo = exogenous(t0 + i * dt, s.p.array())
+        # exact first-order motor lag (`dynamics.motor_response`): end value and step mean
+        rotor = tuple(c + (r - c) * k.decay for r, c in zip(s.rotor, cmd))
+        f = tuple(c + (r - c) * k.mean_w for r, c in zip(s.rotor, cmd))
+        p, v, turn, W = step(k, s, _forcing(k, f, exo), dt, aero == "drag")
+        return _State(p, v, s.R, W, rotor), turn, exo
+
+    return body
+
+
 def substeps(params: VehicleParams, state: dynamics.State, command: Array,
              exogenous: Callable[[Array, Array], dynamics.Exogenous], t0, dt, n: int,
              integrator: str = "euler", aero: str = "drag", inertia: str = "full",
-             motor: tuple | None = None, unroll: bool = False) -> dynamics.State:
+             motor: tuple | None = None, unroll: bool = False,
+             adjoint: str = "jax") -> dynamics.State:
     """n physics steps of one vehicle with the rotor command held (no renormalisation).
 
     The same as n calls of `dynamics.step(..., renormalize=False)`, written in components.
@@ -330,40 +381,41 @@ def substeps(params: VehicleParams, state: dynamics.State, command: Array,
         stages 2-3).  For tests only: XLA:CPU fuses the written-out steps into each other and
         duplicates their work (5 steps at batch 256: 25x slower than the loop, measured), so
         the rollout never asks for it.
+      adjoint: "jax" (JAX differentiates the loop) or "hand": the same steps with their
+        adjoint written out (`_euler_drag_adjoint`), for integrator "euler" and aero "drag"
+        only, in reverse mode only (forward mode through it raises), and not for derivatives
+        with respect to params or t0; the reverse-mode gradient is ~1/3 faster (measured).
 
     Returns:
       The `dynamics.State` after n steps.
     """
-    decay, mean_w = dynamics.motor_coefficients(params, dt) if motor is None else motor
-    J = params.inertia
-    if inertia == "diagonal":
-        Jd = [row[i] for i, row in enumerate(so3.entries(J))]
-        J_, J_inv = Vec3(*Jd), Vec3(*(1.0 / j for j in Jd))
-    elif inertia == "full":
-        J_, J_inv = Mat3.of(J), Mat3.of(so3.inverse(J))
-    else:
-        raise ValueError(f"unknown inertia model {inertia!r}; use 'full' or 'diagonal'")
-    k = _Flight(params, J_, J_inv, 1.0 / params.mass,
-                params.rotor_inertia * jax.lax.rsqrt(params.thrust_coeff), decay, mean_w)
+    if adjoint not in ADJOINTS:
+        raise ValueError(f"unknown adjoint {adjoint!r}; use 'jax' or 'hand'")
+    if adjoint == "hand":
+        if not hand_adjoint_applies(integrator, aero) or unroll:
+            raise ValueError("adjoint='hand' is written for integrator 'euler' and aero 'drag', "
+                             "in a loop")
+        exo_fn, consts = _explicit(exogenous, t0, state.p)
+        return _hand(exo_fn, float(dt), int(n), inertia, params, state, command, t0, motor,
+                     consts)
+    return _plain(params, state, command, exogenous, t0, dt, n, integrator, aero, inertia, motor,
+                  unroll)
+
+
+def _plain(params, state, command, exogenous, t0, dt, n, integrator, aero, inertia, motor,
+           unroll):
+    """`substeps` as JAX differentiates it."""
+    k = _flight(params, dt, inertia, motor)
     cmd = tuple(so3.components(command))
-    step = _STEPPERS[integrator]
+    body = _stepper(k, cmd, exogenous, t0, dt, integrator, aero)
+    s = _components(state)
 
-    def body(i, s: _State) -> tuple[_State, Vec3]:  # one step; R = R0 until `turn` is applied
-        exo = exogenous(t0 + i * dt, s.p.array())
-        # exact first-order motor lag (`dynamics.motor_response`): end value and step mean
-        rotor = tuple(c + (r - c) * k.decay for r, c in zip(s.rotor, cmd))
-        f = tuple(c + (r - c) * k.mean_w for r, c in zip(s.rotor, cmd))
-        p, v, turn, W = step(k, s, _forcing(k, f, exo), dt, aero == "drag")
-        return _State(p, v, s.R, W, rotor), turn
-
-    s = _State(Vec3.of(state.p), Vec3.of(state.v), Mat3.of(state.R), Vec3.of(state.Omega),
-               tuple(so3.components(state.rotor)))
     # Each step's rotation R0 -> R0 exp(turn) is applied at the start of the next one, from the
     # carried turn and its exp coefficients: XLA then reads the coefficients from memory in
     # each of the nine loops that compute an entry of R instead of recomputing their series in
     # each (RK4 at batch 4096: 19.5 -> 20.4 M steps/s, measured; Euler unchanged).
     def deferred(i, c: _Carry) -> _Carry:
-        s, turn = body(i, c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef)))
+        s, turn, _ = body(i, c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef)))
         return _Carry(s, turn, _exp_coefficients(turn.dot(turn)))
 
     z = jnp.zeros_like(s.p.x)
@@ -374,6 +426,220 @@ def substeps(params: VehicleParams, state: dynamics.State, command: Array,
             c = deferred(i, c)
     else:
         c = jax.lax.fori_loop(0, n, deferred, c)
-    s = c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef))
-    return dynamics.State(s.p.array(), s.v.array(), s.R.array(), s.Omega.array(),
-                          jnp.stack(s.rotor))
+    return _arrays(c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef)))
+
+
+# --- the hand-written adjoint (reverse mode) -----------------------------------------------------
+#
+# A reverse-mode gradient through `substeps` as JAX derives it linearises the loop (a scan that
+# stacks ~60 residuals per step) and transposes it.  `_hand` is the same function with its
+# adjoint written out for the semi-implicit Euler step with the drag model: its forward pass
+# stacks only the state at the start of each step, and its backward pass recomputes each step's
+# forcing from that state and runs the adjoint equations below.  Measured on one device, 128
+# vehicles x 2 s, the tuner's reverse-mode objective, alternating processes: 74-82 ms with
+# JAX's derivative against 49-55 ms (the rollout 9-13 ms in both); see BENCHMARKS.md.
+
+
+def _apply_T(M: Mat3 | Vec3, v: Vec3) -> Vec3:
+    """M^T v, for a full `Mat3` or a diagonal one given as a `Vec3`."""
+    if isinstance(M, Vec3):
+        return _apply(M, v)
+    return v.x * M.r0 + v.y * M.r1 + v.z * M.r2
+
+
+def _fence(tree, one):
+    """`tree` divided by `one`, a run-time 1: the same values, computed once.
+
+    XLA:CPU fuses a cheap value into every loop that reads it and recomputes it there; the
+    adjoint's shared terms (the recomputed forcing, the exp coefficients, the cotangents that
+    feed many outputs) were recomputed in up to a dozen loops each: 4,180 FLOPs per step
+    against ~1,070 with these fences.  A float division is one of the operations XLA never
+    copies into several loops, so dividing by 1 makes it store the value once.
+    (`lax.optimization_barrier` would say so directly, but XLA:CPU removes it before fusion.)
+    """
+    return jax.tree_util.tree_map(lambda a: a / one, tree)
+
+
+def _euler_drag_adjoint(k: _Flight, cmd: tuple, s: _State, exo: dynamics.Exogenous, dt,
+                        g: _State, one) -> tuple[_State, tuple, dynamics.Exogenous]:
+    """The adjoint of one step of `_euler` with the drag model (and its motor lag).
+
+    Args:
+      k, cmd: the flight's constants and the held rotor command (4 scalars, N).
+      s: the state at the start of the step (attitude applied).
+      exo: the step's exogenous terms.
+      g: the cotangent of the state at the end of the step.
+      one: a run-time 1 for `_fence`.
+
+    Returns:
+      (cotangent of s, of cmd, of exo); the position's cotangent through exo is the caller's.
+    """
+    P = k.params
+    zero = jnp.zeros_like(s.p.x)
+    # the step's forward quantities (as `_rates` and `_euler`)
+    f = tuple(c + (r - c) * k.mean_w for r, c in zip(s.rotor, cmd))
+    fc = _fence(_forcing(k, f, exo), one)
+    Re3 = s.R.col(2)
+    rel = s.v - fc.wind
+    sq = rel.dot(rel)
+    pos = sq > 0
+    speed = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    kD = -0.5 * P.air_density * P.drag_area
+    JW = _apply(k.J, s.Omega)
+    gyro = Vec3(-fc.momentum * s.Omega.y, fc.momentum * s.Omega.x, zero)
+    dW = _apply(k.J_inv, fc.torque - s.Omega.cross(JW) + gyro)
+    turn = _fence(dt * (s.Omega + dt * dW), one)
+    x = turn.dot(turn)
+    a, b, da, db = _fence(_exp_series(x), one)
+    E = _exp_with(turn, a, b)
+    # R' = R E:  R_ct = G E^T,  E_ct = R^T G
+    G = g.R
+    R_ct = Mat3(*(Vec3(r.dot(E.r0), r.dot(E.r1), r.dot(E.r2)) for r in (G.r0, G.r1, G.r2)))
+    Rc, Gc = (s.R.col(0), s.R.col(1), s.R.col(2)), (G.col(0), G.col(1), G.col(2))
+    Eb = _fence(Mat3(*(Vec3(r.dot(Gc[0]), r.dot(Gc[1]), r.dot(Gc[2])) for r in Rc)), one)
+    # E = I + a hat(u) + b (u u^T - x I), x = |u|^2, (a, b) = series(x)
+    sig = Vec3(Eb.r2.y - Eb.r1.z, Eb.r0.z - Eb.r2.x, Eb.r1.x - Eb.r0.y)  # <E_ct, hat(.)>
+    trE = Eb.r0.x + Eb.r1.y + Eb.r2.z
+    Eu, ETu = Eb @ turn, _apply_T(Eb, turn)
+    x_ct = turn.dot(sig) * da + (turn.dot(Eu) - x * trE) * db
+    u_ct = a * sig + b * (Eu + ETu) + (2.0 * (x_ct - b * trE)) * turn
+    # u = dt W', W' = W + dt dW, p' = p + dt v', v' = v + dt dv
+    W1_ct = _fence(g.Omega + dt * u_ct, one)
+    v1_ct = g.v + dt * g.p
+    rhs_ct = _fence(_apply_T(k.J_inv, dt * W1_ct), one)
+    dv_ct = dt * v1_ct
+    # rhs = tau - W x (J W) + gyro
+    W_ct = (W1_ct + rhs_ct.cross(JW) + _apply_T(k.J, s.Omega.cross(rhs_ct))
+            + Vec3(fc.momentum * rhs_ct.y, -fc.momentum * rhs_ct.x, zero))
+    h_ct = s.Omega.x * rhs_ct.y - s.Omega.y * rhs_ct.x
+    # dv = -(T/m) R e3 + accel + D / m,  D = kD |rel| rel,  rel = v - wind
+    ta_ct = -dv_ct.dot(Re3)
+    dv_ct, ta_ct, h_ct = _fence((dv_ct, ta_ct, h_ct), one)
+    Re3_ct = (-fc.thrust_accel) * dv_ct
+    D_ct = k.inv_mass * dv_ct
+    rel_ct = kD * (speed * D_ct + (rel.dot(D_ct) / jnp.where(pos, speed, 1.0)) * rel)
+    R_ct = Mat3(*(Vec3(r.x, r.y, r.z + e) for r, e in zip((R_ct.r0, R_ct.r1, R_ct.r2),
+                                                          (Re3_ct.x, Re3_ct.y, Re3_ct.z))))
+    # the forcing: thrust sum, rotor momentum (spins +, -, -, +) and the mixer (`_forcing`)
+    d, ctf = P.moment_arm, P.c_tf
+    f_ct = []
+    for fi, spin, (mx, my, mz) in zip(f, (1.0, -1.0, -1.0, 1.0),
+                                      ((-d, -d, -ctf), (d, -d, ctf), (-d, d, ctf), (d, d, -ctf))):
+        xp = jnp.maximum(fi, 0.0)
+        on = xp > 0
+        dsqrt = jnp.where(on, 0.5 / jnp.sqrt(jnp.where(on, xp, 1.0)), 0.0)  # of `_sqrt_pos`
+        f_ct.append(ta_ct * k.inv_mass + (h_ct * k.momentum * spin) * dsqrt
+                    + mx * rhs_ct.x + my * rhs_ct.y + mz * rhs_ct.z)
+    # the motor lag: rotor' = c + (r - c) decay, f = c + (r - c) mean_w
+    rotor_ct = tuple(k.decay * gr + k.mean_w * gf for gr, gf in zip(g.rotor, f_ct))
+    cmd_ct = tuple((1.0 - k.decay) * gr + (1.0 - k.mean_w) * gf
+                   for gr, gf in zip(g.rotor, f_ct))
+    exo_ct = dynamics.Exogenous(wind=(-rel_ct).array(), force=(k.inv_mass * dv_ct).array(),
+                                torque=rhs_ct.array())
+    return _State(g.p, v1_ct + rel_ct, R_ct, W_ct, rotor_ct), cmd_ct, exo_ct
+
+
+def _explicit(fn: Callable, *args) -> tuple[Callable, tuple]:
+    """fn with every value it closes over made an argument: (fn(*args, *consts), consts).
+
+    A custom_vjp function may not close over traced values (the disturbance's draw, batched
+    by vmap); `jax.closure_convert` hoists only those it deems differentiable."""
+    closed, shape = jax.make_jaxpr(fn, return_shape=True)(*args)
+    tree = jax.tree_util.tree_structure(shape)
+
+    def converted(*args_and_consts):
+        a, c = args_and_consts[:len(args)], args_and_consts[len(args):]
+        return jax.tree_util.tree_unflatten(tree, jax.core.eval_jaxpr(closed.jaxpr, c, *a))
+
+    return converted, tuple(closed.consts)
+
+
+def _hand_forward(exo_fn, dt, n, inertia, params, state, command, t0, motor, consts):
+    """`substeps` (Euler, drag) and the state at the start of each step, stacked."""
+    k = _flight(params, dt, inertia, motor)
+    cmd = tuple(so3.components(command))
+    body = _stepper(k, cmd, lambda ti, p: exo_fn(ti, p, *consts), t0, dt, "euler", "drag")
+
+    def deferred(c: _Carry, i):
+        s0 = c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef))
+        s, turn, _ = body(i, s0)
+        return _Carry(s, turn, _exp_coefficients(turn.dot(turn))), s0
+
+    s = _components(state)
+    z = jnp.zeros_like(s.p.x)
+    c, states = jax.lax.scan(deferred, _Carry(s, Vec3(z, z, z), (z + 1.0, z + 0.5)),
+                             jnp.arange(n))
+    return _arrays(c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef))), states
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2, 3))
+def _hand(exo_fn, dt, n, inertia, params, state, command, t0, motor, consts):
+    """`substeps` with the hand-written adjoint; exo_fn(t, p, *consts) -> `Exogenous`."""
+    return _plain(params, state, command, lambda ti, p: exo_fn(ti, p, *consts), t0, dt, n,
+                  "euler", "drag", inertia, motor, False)
+
+
+def _is_primal(x) -> bool:
+    return isinstance(x, jax.custom_derivatives.CustomVJPPrimal)
+
+
+def _hand_fwd(exo_fn, dt, n, inertia, params, state, command, t0, motor, consts):
+    def perturbed(tree) -> bool:
+        return any(x.perturbed for x in jax.tree_util.tree_leaves(tree, is_leaf=_is_primal))
+
+    if perturbed((params, t0, motor)):
+        raise ValueError("adjoint='hand' differentiates the state, the rotor command and the "
+                         "disturbance, not the vehicle parameters or the time; use 'jax'")
+    # Whether the disturbance's parameters are differentiated is static: it is kept in the
+    # residuals' tree structure, and their cotangent is computed only then.
+    wants = {"consts": None} if perturbed(consts) else {}
+    params, state, command, t0, motor, consts = jax.tree_util.tree_map(
+        lambda x: x.value, (params, state, command, t0, motor, consts), is_leaf=_is_primal)
+    out, states = _hand_forward(exo_fn, dt, n, inertia, params, state, command, t0, motor,
+                                consts)
+    return out, (params, command, t0, motor, consts, states, wants)
+
+
+def _zero_cotangent(x):
+    if jnp.issubdtype(x.dtype, jnp.inexact):
+        return jnp.zeros_like(x)
+    return np.zeros(x.shape, jax.dtypes.float0)
+
+
+def _hand_bwd(exo_fn, dt, n, inertia, res, ct):
+    params, command, t0, motor, consts, states, wants = res
+    zero_t = jax.custom_derivatives.SymbolicZero
+    ct = jax.tree_util.tree_map(lambda c: jnp.zeros(c.shape, c.dtype) if isinstance(c, zero_t)
+                                else c, ct, is_leaf=lambda c: isinstance(c, zero_t))
+    k = _flight(params, dt, inertia, motor)
+    cmd = tuple(so3.components(command))
+    g = _components(ct)
+    zero = jnp.zeros_like(g.p.x)
+    with_consts = "consts" in wants
+
+    def back(carry, xs):
+        g, cmd_ct, consts_ct = carry
+        i, s = xs
+        ti = t0 + i * dt
+        one = (i < n).astype(zero.dtype)  # 1, but not known to be 1 before run time
+        if with_consts:
+            exo, pull = jax.vjp(lambda p, cs: exo_fn(ti, p, *cs), s.p.array(), consts)
+        else:
+            exo, pull_p = jax.vjp(lambda p: exo_fn(ti, p, *consts), s.p.array())
+            pull = lambda c: (pull_p(c)[0], None)
+        g, c_ct, exo_ct = _euler_drag_adjoint(k, cmd, s, exo, dt, g, one)
+        p_exo, cs_ct = pull(exo_ct)
+        g = g._replace(p=g.p + Vec3.of(p_exo))
+        cmd_ct = tuple(a + b for a, b in zip(cmd_ct, c_ct))
+        if with_consts:  # (integer constants have float0 cotangents: nothing to add)
+            consts_ct = jax.tree_util.tree_map(
+                lambda a, b: a if a.dtype == jax.dtypes.float0 else a + b, consts_ct, cs_ct)
+        return (g, cmd_ct, consts_ct), None
+
+    consts_ct = (jax.tree_util.tree_map(_zero_cotangent, consts) if with_consts else None)
+    (g, cmd_ct, consts_ct), _ = jax.lax.scan(back, (g, (zero,) * 4, consts_ct),
+                                             (jnp.arange(n), states), reverse=True)
+    return (None, _arrays(g), jnp.stack(cmd_ct), None, None, consts_ct)
+
+
+_hand.defvjp(_hand_fwd, _hand_bwd, symbolic_zeros=True)

@@ -149,6 +149,91 @@ def test_gradient_through_the_soa_physics_matches_the_reference(x64):
     assert np.all(np.abs(np.asarray(ref)) > 0)
 
 
+def _random_state(key, dtype=jnp.float64):
+    k = jax.random.split(key, 5)
+    return dynamics.State(p=jnp.array([0.2, -0.1, -1.5]) + 0.1 * jax.random.normal(k[0], (3,)),
+                          v=jax.random.normal(k[1], (3,)),
+                          R=so3.exp(jax.random.normal(k[2], (3,))),
+                          Omega=2.0 * jax.random.normal(k[3], (3,)),
+                          rotor=1.0 + 0.2 * jax.random.normal(k[4], (4,)))
+
+
+@pytest.mark.parametrize("inertia,tau", [("diagonal", 0.0), ("full", 0.02)])
+def test_hand_adjoint_matches_jax_vjp_in_float64(x64, inertia, tau):
+    """The hand-written adjoint of the Euler substeps against JAX's derivative of the same
+    function: random states and cotangents, a disturbance that depends on time and position
+    (so the position's cotangent goes through it) and on a parameter that is differentiated."""
+    params = _vehicle(inertia == "full", tau, False).astype(jnp.float64)
+    dt, n, t0 = 1e-3, 5, 0.37
+
+    def exo_of(a):  # a scales the wind and the force: a differentiated disturbance parameter
+        return lambda t, p: jax.tree_util.tree_map(lambda x: a * x, _exogenous(t, p))
+
+    def run(adjoint, x, cmd, a):
+        return soa.substeps(params, x, cmd, exo_of(a), t0, dt, n, "euler", "drag", inertia,
+                            adjoint=adjoint)
+
+    cmd, a = jnp.array([1.2, 0.2, 1.0, 1.1]), jnp.float64(1.3)
+    for seed in range(3):
+        x = _random_state(jax.random.key(seed))
+        y_jax, pull_jax = jax.vjp(lambda *args: run("jax", *args), x, cmd, a)
+        y_hand, pull_hand = jax.vjp(lambda *args: run("hand", *args), x, cmd, a)
+        for u, w in zip(y_hand, y_jax):
+            np.testing.assert_allclose(u, w, rtol=1e-13, atol=1e-14)
+        ct = jax.tree_util.tree_map(
+            lambda l: jax.random.normal(jax.random.key(10 + seed), l.shape, l.dtype), y_jax)
+        want, got = pull_jax(ct), pull_hand(ct)
+        for u, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_allclose(u, w, rtol=1e-10, atol=1e-12)
+        assert float(jnp.max(jnp.abs(want[0].p))) > 1e-3  # the position's cotangent is live
+    # the primal of the hand form (no derivative taken) is the plain loop itself
+    for u, w in zip(run("hand", x, cmd, a), run("jax", x, cmd, a)):
+        np.testing.assert_array_equal(u, w)
+
+
+def test_hand_adjoint_refuses_what_it_does_not_differentiate(x64):
+    params = ro.default_params(jnp.float64)
+    x0 = dynamics.hover_state(params)
+    zero = lambda t, q: dynamics.Exogenous.zero(jnp.float64)  # noqa: E731
+
+    def run(mass, adjoint="hand", integrator="euler"):
+        p = dataclasses.replace(params, mass=mass)
+        return soa.substeps(p, x0, x0.rotor, zero, 0.0, 1e-3, 2, integrator, "drag",
+                            adjoint=adjoint).v[2]
+
+    with pytest.raises(ValueError, match="not the vehicle parameters"):
+        jax.grad(run)(params.mass)
+    assert np.isfinite(jax.grad(lambda m: run(m, "jax"))(params.mass))
+    with pytest.raises(ValueError, match="integrator 'euler' and aero 'drag'"):
+        run(params.mass, integrator="rk4")
+    with pytest.raises(ValueError, match="unknown adjoint"):
+        run(params.mass, adjoint="manual")
+    with pytest.raises(JaxquadError, match="unknown adjoint"):
+        ro.RolloutConfig(scn.get("circle"), C.make("st"), adjoint="manual")
+
+
+def test_rollout_gradient_with_the_hand_adjoint_matches_jax(x64):
+    """The tuner's reverse-mode gradient (every control step checkpointed) with the physics'
+    hand-written adjoint, against JAX's derivative of the same rollout, all four gains."""
+    sc = scn.get("circle-fan", duration=0.3)  # the fan's gust depends on the position
+    p = ro.default_params(jnp.float64)
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(5), 2)
+    g0 = C.STGains()
+    cfg = ro.RolloutConfig(sc, C.make("st"), integrator="euler", log=False, physics="soa",
+                           remat_steps=True, **dynamics.exact_models(p))
+
+    def loss(cfg, s):
+        g = dataclasses.replace(g0, k_n=g0.k_n * s[0], k_a=g0.k_a * s[1], H_n=g0.H_n * s[2],
+                                H_a=g0.H_a * s[3])
+        return jnp.mean(ro.rollout_batch(cfg, g, p, draws).metrics.mse_m2)
+
+    ones = jnp.ones(4)
+    hand = jax.grad(lambda s: loss(dataclasses.replace(cfg, adjoint="hand"), s))(ones)
+    ref = jax.grad(lambda s: loss(cfg, s))(ones)
+    np.testing.assert_allclose(hand, ref, rtol=1e-9)
+    assert np.all(np.abs(np.asarray(ref)) > 0)
+
+
 def test_inertia_model_choice_and_its_guard():
     assert dynamics.inertia_model(ardrone2()) == "diagonal"
     tilted = _vehicle(True, 0.0, False).astype(jnp.float32)

@@ -109,7 +109,11 @@ class Tuner:
                                             remat_chunk=(t["remat_chunk"]
                                                          if self.gradient == "reverse" else 0),
                                             remat_steps=(t["remat_steps"]
-                                                         and self.gradient == "reverse"))
+                                                         and self.gradient == "reverse"),
+                                            # the physics' hand-written adjoint (reverse
+                                            # mode only; `RolloutConfig.adjoint`)
+                                            adjoint=("hand" if self.gradient == "reverse"
+                                                     else "jax"))
         key = jax.random.key(d["seed"])
         fam = self.scenario.disturbance
         self.train_draws = ro.sample_draws(fam, jax.random.fold_in(key, 0), d["train"])

@@ -61,7 +61,8 @@ def _timed_rounds(fns: dict[str, Callable[[], Any]], repeats: int) -> dict[str, 
 
 
 def _setup(duration: float, integrator: str, batch: int, *, remat_chunk: int = 0,
-           remat_steps: bool = False, unroll: bool = False, seed: int = 0):
+           remat_steps: bool = False, unroll: bool = False, seed: int = 0,
+           adjoint: str = "jax"):
     import jax
 
     from .. import controllers as ctl
@@ -74,7 +75,7 @@ def _setup(duration: float, integrator: str, batch: int, *, remat_chunk: int = 0
     params = ro.default_params()
     cfg = ro.RolloutConfig(sc, con, None, 1e-3, 5e-3, integrator, log=False,
                            unroll_substeps=unroll, remat_chunk=remat_chunk,
-                           remat_steps=remat_steps,
+                           remat_steps=remat_steps, adjoint=adjoint,
                            **dynamics.exact_models(params))
     draws = ro.sample_draws(sc.disturbance, jax.random.key(seed), batch)
     return cfg, con.default_gains(), params, draws
@@ -149,9 +150,10 @@ def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
 
 def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "euler",
                   modes=("forward", "reverse"), remat_chunk: int = 0, remat_steps: bool = True,
-                  repeats: int = 3, progress=None) -> dict:
+                  repeats: int = 3, adjoint: str = "hand", progress=None) -> dict:
     """One gradient of the tuner's objective (4 ST gains) against one forward rollout; reverse
-    mode checkpointed as the tuner's defaults do (every control step, no chunks).
+    mode checkpointed as the tuner's defaults do (every control step, no chunks) and with the
+    tuner's `RolloutConfig.adjoint`.
 
     Times are medians over `repeats` rounds (each calls the rollout and every gradient once);
     a `{mode}_ratio` is the median of its per-round ratios to the rollout."""
@@ -168,13 +170,13 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
     obj_fwd = make_objective(cfg, space, params, CostWeights(), measure="cost",
                              chunk=FORWARD_CHUNK)
     obj_remat = make_objective(dataclasses.replace(cfg, remat_chunk=remat_chunk,
-                                                   remat_steps=remat_steps),
+                                                   remat_steps=remat_steps, adjoint=adjoint),
                                space, params, CostWeights(), measure="cost")
     theta = space.to_theta(gains)
     fwd = jax.jit(lambda th, d: obj(th, d)[0])
     t = time.perf_counter()
     compiled = {"rollout": fwd.lower(theta, draws).compile()}
-    out = {"batch": batch, "duration_s": duration, "integrator": integrator,
+    out = {"batch": batch, "duration_s": duration, "integrator": integrator, "adjoint": adjoint,
            "rollout_compile_s": time.perf_counter() - t}
     for mode in modes:
         f = (value_and_grad_forward(lambda th, d: obj_fwd(th, d)[0]) if mode == "forward"
@@ -201,9 +203,12 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
 
 
 def gradient_memory(horizons=(10.0, 30.0, 60.0), batch: int = 64, remat_chunk: int = 100,
-                    integrator: str = "euler", progress=None) -> list[dict]:
+                    integrator: str = "euler", adjoint: str = "hand",
+                    progress=None) -> list[dict]:
     """Peak memory of one reverse-mode gradient: without checkpointing, with checkpointed
-    chunks of `remat_chunk` control steps, and with every control step checkpointed.
+    chunks of `remat_chunk` control steps, and with every control step checkpointed (the
+    tuner's `RolloutConfig.adjoint`; at 64 draws a block runs the reference physics, for which
+    it changes nothing).
 
     Read from XLA's memory analysis of the compiled gradient (arguments + outputs + temporaries;
     nothing is run), in MB."""
@@ -215,7 +220,7 @@ def gradient_memory(horizons=(10.0, 30.0, 60.0), batch: int = 64, remat_chunk: i
     for h in horizons:
         for chunk, steps in ((0, False), (remat_chunk, False), (0, True)):
             cfg, gains, params, draws = _setup(h, integrator, batch, remat_chunk=chunk,
-                                               remat_steps=steps)
+                                               remat_steps=steps, adjoint=adjoint)
             space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
             obj = make_objective(cfg, space, params, CostWeights(), measure="cost")
             theta = space.to_theta(gains)
