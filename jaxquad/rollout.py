@@ -96,8 +96,8 @@ class RolloutConfig:
         substeps with the drag model use their hand-written adjoint, `soa.substeps`; other
         physics paths keep JAX's).  "hand" is for reverse mode only (forward mode through it
         raises) and not for derivatives with respect to the vehicle parameters.  The tuner's
-        reverse mode and `bench` take it: measured at 128 vehicles x 2 s on one device, the
-        gradient 74-82 -> 49-55 ms (BENCHMARKS.md, session 15).
+        reverse mode and `bench` take it: measured at 256 vehicles x 30 s, the gradient
+        0.91-1.01 -> 0.87 s, compiled in 15.3-15.7 -> 14.0-14.5 s (BENCHMARKS.md, session 15).
       measure: the metrics a run computes (`Metrics` field names); the others come out NaN.
         None (default): all.  The tuner's gradient measures only its objective's terms:
         XLA keeps every sum in the rollout's loop whether used or not, and a derivative

@@ -384,7 +384,7 @@ def substeps(params: VehicleParams, state: dynamics.State, command: Array,
       adjoint: "jax" (JAX differentiates the loop) or "hand": the same steps with their
         adjoint written out (`_euler_drag_adjoint`), for integrator "euler" and aero "drag"
         only, in reverse mode only (forward mode through it raises), and not for derivatives
-        with respect to params or t0; the reverse-mode gradient is ~1/3 faster (measured).
+        with respect to params or t0; the reverse-mode gradient is 5-10 % faster (measured).
 
     Returns:
       The `dynamics.State` after n steps.
@@ -435,9 +435,11 @@ def _plain(params, state, command, exogenous, t0, dt, n, integrator, aero, inert
 # stacks ~60 residuals per step) and transposes it.  `_hand` is the same function with its
 # adjoint written out for the semi-implicit Euler step with the drag model: its forward pass
 # stacks only the state at the start of each step, and its backward pass recomputes each step's
-# forcing from that state and runs the adjoint equations below.  Measured on one device, 128
-# vehicles x 2 s, the tuner's reverse-mode objective, alternating processes: 74-82 ms with
-# JAX's derivative against 49-55 ms (the rollout 9-13 ms in both); see BENCHMARKS.md.
+# forcing from that state and runs the adjoint equations below.  Measured (the tuner's
+# reverse-mode objective, every control step checkpointed): one device, 128 vehicles x 2 s, in
+# one process, alternating, median of 25: 48.9 against 52.3 ms with JAX's derivative (FLOPs
+# 6.63 against 7.35 M per vehicle); `bench.gradient_cost` at 256 x 30 s on 2 devices: 0.87 s
+# against 0.91-1.01 s, compiled in 14.0-14.5 against 15.3-15.7 s (BENCHMARKS.md, session 15).
 
 
 def _apply_T(M: Mat3 | Vec3, v: Vec3) -> Vec3:
