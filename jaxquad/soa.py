@@ -383,8 +383,9 @@ def substeps(params: VehicleParams, state: dynamics.State, command: Array,
         the rollout never asks for it.
       adjoint: "jax" (JAX differentiates the loop) or "hand": the same steps with their
         adjoint written out (`_euler_drag_adjoint`), for integrator "euler" and aero "drag"
-        only, in reverse mode only (forward mode through it raises), and not for derivatives
-        with respect to params or t0; the reverse-mode gradient is 5-10 % faster (measured).
+        only, with dt a Python number, in reverse mode only (forward mode through it raises),
+        and not for derivatives with respect to params or t0; the reverse-mode gradient is
+        5-10 % faster (measured).
 
     Returns:
       The `dynamics.State` after n steps.
