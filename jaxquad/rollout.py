@@ -36,7 +36,8 @@ __all__ = ["RolloutConfig", "Log", "Result", "rollout", "initial_state", "simula
 # has at least SOA_MIN_BATCH vehicles, else "reference" (its fewer, wider loops cost less per
 # vehicle in small batches).  Measured, Euler at batch 64 / 256 / 512 on 2 devices: reference
 # 16.8 / 29.0 / 32.5 M steps/s, soa 11.0 / 28.0 / 34.3 M; RK4 at 64 / 256: 6.0 / 12.4 against
-# 5.4 / 16.2 M; one vehicle: 1.0 against 0.36 M (Euler).
+# 5.4 / 16.2 M; one vehicle: 1.0 against 0.36 M (Euler).  That is a plain rollout's choice: a
+# gradient runs faster on the soa physics at any width (`tuning.objective.gradient_config`).
 PHYSICS = ("auto", "soa", "reference")
 SOA_MIN_BATCH = 128
 

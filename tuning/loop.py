@@ -32,8 +32,8 @@ from jaxquad import scenarios as scn
 from jaxquad.errors import JaxquadError
 
 from .config import TuneConfig
-from .objective import (FORWARD_CHUNK, CostWeights, GainSpace, make_objective,
-                        value_and_grad_forward)
+from .objective import (FORWARD_CHUNK, CostWeights, GainSpace, gradient_config,
+                        make_objective, value_and_grad_forward)
 
 __all__ = ["PRIMARY_GAINS", "Tuner", "run"]
 
@@ -124,10 +124,12 @@ class Tuner:
                                         c["aggregate"], c["alpha"])
         # the gradient's rollouts compute the objective's terms only (the same value; every
         # other metric carried through the loop would cost its tangents too), and in forward
-        # mode run in narrower blocks (every value carries its tangents: `FORWARD_CHUNK`)
+        # mode run in narrower blocks (every value carries its tangents: `FORWARD_CHUNK`),
+        # on the soa physics whatever the block width (`gradient_config`)
         self.grad_chunk = FORWARD_CHUNK if self.gradient == "forward" else None
-        cost = make_objective(self.rollout_cfg, self.space, self.params, weights,
-                              c["aggregate"], c["alpha"], measure="cost", chunk=self.grad_chunk)
+        cost = make_objective(gradient_config(self.rollout_cfg), self.space, self.params,
+                              weights, c["aggregate"], c["alpha"], measure="cost",
+                              chunk=self.grad_chunk)
         steps = top["iterations"]
         self.tx = optax.apply_if_finite(optax.chain(
             optax.clip_by_global_norm(o["clip_norm"]),

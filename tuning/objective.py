@@ -21,7 +21,8 @@ import numpy as np
 from jaxquad import rollout as ro
 from jaxquad.errors import JaxquadError
 
-__all__ = ["CostWeights", "GainSpace", "aggregate", "make_objective", "AGGREGATES"]
+__all__ = ["CostWeights", "GainSpace", "aggregate", "make_objective", "gradient_config",
+           "AGGREGATES"]
 
 AGGREGATES = ("mean", "cvar", "smoothmax")
 
@@ -129,6 +130,20 @@ def per_draw_cost(m, w: CostWeights):
 # 9.7-10.7 s: the blocks' loop); reverse mode 0.58 against 0.65 s, so it keeps 256.  On 2
 # devices the tuner's 32 draws and bench's 256 are within one block either way.
 FORWARD_CHUNK = 128
+
+
+def gradient_config(cfg: ro.RolloutConfig) -> ro.RolloutConfig:
+    """The rollout configuration a gradient's objective runs: the soa physics where `cfg`
+    leaves the choice to the block width (`physics="auto"`).
+
+    "auto" picks the reference physics for blocks under `rollout.SOA_MIN_BATCH` vehicles
+    because a plain rollout of a narrow block runs faster with it; a gradient does not.
+    Measured at the tuner's 32 draws x 30 s (16 per device), 4 gains, one process,
+    alternating rounds, medians: Euler forward mode 380 -> 225 ms, reverse mode 340 -> 203
+    ms; RK4 936 -> 394 and 975 -> 400 ms (compiled in 19.8 -> 16.4 and 51.6 -> 33.8 s)."""
+    if cfg.physics == "auto" and not cfg.unroll_substeps:
+        return dataclasses.replace(cfg, physics="soa")
+    return cfg
 
 
 def make_objective(cfg: ro.RolloutConfig, space: GainSpace, params, weights: CostWeights,

@@ -159,17 +159,18 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
     a `{mode}_ratio` is the median of its per-round ratios to the rollout."""
     import jax
 
-    from tuning.objective import (FORWARD_CHUNK, CostWeights, GainSpace, make_objective,
-                                  value_and_grad_forward)
+    from tuning.objective import (FORWARD_CHUNK, CostWeights, GainSpace, gradient_config,
+                                  make_objective, value_and_grad_forward)
 
     cfg, gains, params, draws = _setup(duration, integrator, batch)
     space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
     # the tuner's programs: rollouts that compute the objective's terms only; reverse mode
     # checkpointed (as the tuner runs it), forward mode without, in its narrower blocks
     obj = make_objective(cfg, space, params, CostWeights(), measure="cost")
-    obj_fwd = make_objective(cfg, space, params, CostWeights(), measure="cost",
+    grad_cfg = gradient_config(cfg)  # the soa physics at any batch, as the tuner's gradients
+    obj_fwd = make_objective(grad_cfg, space, params, CostWeights(), measure="cost",
                              chunk=FORWARD_CHUNK)
-    obj_remat = make_objective(dataclasses.replace(cfg, remat_chunk=remat_chunk,
+    obj_remat = make_objective(dataclasses.replace(grad_cfg, remat_chunk=remat_chunk,
                                                    remat_steps=remat_steps, adjoint=adjoint),
                                space, params, CostWeights(), measure="cost")
     theta = space.to_theta(gains)
@@ -207,14 +208,13 @@ def gradient_memory(horizons=(10.0, 30.0, 60.0), batch: int = 64, remat_chunk: i
                     progress=None) -> list[dict]:
     """Peak memory of one reverse-mode gradient: without checkpointing, with checkpointed
     chunks of `remat_chunk` control steps, and with every control step checkpointed (the
-    tuner's `RolloutConfig.adjoint`; at 64 draws a block runs the reference physics, for which
-    it changes nothing).
+    tuner's gradient programs: `gradient_config`, the hand adjoint).
 
     Read from XLA's memory analysis of the compiled gradient (arguments + outputs + temporaries;
     nothing is run), in MB."""
     import jax
 
-    from tuning.objective import CostWeights, GainSpace, make_objective
+    from tuning.objective import CostWeights, GainSpace, gradient_config, make_objective
 
     rows = []
     for h in horizons:
@@ -222,7 +222,8 @@ def gradient_memory(horizons=(10.0, 30.0, 60.0), batch: int = 64, remat_chunk: i
             cfg, gains, params, draws = _setup(h, integrator, batch, remat_chunk=chunk,
                                                remat_steps=steps, adjoint=adjoint)
             space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
-            obj = make_objective(cfg, space, params, CostWeights(), measure="cost")
+            obj = make_objective(gradient_config(cfg), space, params, CostWeights(),
+                                 measure="cost")
             theta = space.to_theta(gains)
             t = time.perf_counter()
             comp = jax.jit(jax.grad(lambda th, d: obj(th, d)[0])).lower(theta, draws).compile()
