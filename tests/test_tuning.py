@@ -19,7 +19,7 @@ from jaxquad.errors import JaxquadError
 from tuning import config as tc
 from tuning.loop import Tuner, run
 from tuning.objective import (FORWARD_CHUNK, CostWeights, GainSpace, aggregate,
-                              make_objective, value_and_grad_forward)
+                              gradient_config, make_objective, value_and_grad_forward)
 
 from jaxpr_util import primitive_counts
 from subprocess_util import xla_flags_with_devices
@@ -98,13 +98,17 @@ def test_reverse_mode_gradient_has_no_index_slice_transposes():
 
 @pytest.mark.parametrize("scenario, remat, measure", [
     ("circle", {"remat_chunk": 50}, "all"),
-    ("sim-gust", {"remat_steps": True}, "cost")])  # the tuner's reverse mode
+    ("sim-gust", {"remat_steps": True, "adjoint": "hand"}, "cost")])  # the tuner's reverse mode
 def test_gradient_matches_central_differences_float64(x64, scenario, remat, measure):
     """jax.grad of the objective vs central differences, all four ST gains, 2 s horizon, through
-    checkpointed chunks and through checkpointed control steps with the rollouts measuring
-    the objective's terms only, as the tuner's are."""
+    checkpointed chunks, and as the tuner's reverse mode runs it: checkpointed control steps,
+    the soa physics with its hand-written adjoint (`gradient_config`), the rollouts measuring
+    the objective's terms only."""
     sc = scn.get(scenario, wind="persistent" if scenario == "circle" else None, duration=2.0)
     cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler", **remat)
+    if cfg.adjoint == "hand":
+        cfg = gradient_config(cfg)
+        assert cfg.physics == "soa"
     space = GainSpace.build(C.STGains(), ("k_n", "H_n", "k_a", "H_a"))
     params = ro.default_params(jnp.float64)
     draws = ro.sample_draws(sc.disturbance, jax.random.key(0), 2)
