@@ -403,31 +403,42 @@ def substeps(params: VehicleParams, state: dynamics.State, command: Array,
                   unroll)
 
 
+# Each step's rotation R0 -> R0 exp(turn) is applied at the start of the next one, from the
+# carried turn and its exp coefficients: XLA then reads the coefficients from memory in each of
+# the nine loops that compute an entry of R instead of recomputing their series in each (RK4
+# at batch 4096: 19.5 -> 20.4 M steps/s, measured; Euler unchanged).
+def _first_carry(s: _State) -> _Carry:
+    """The loop's carry at the start: state s, no rotation pending."""
+    z = jnp.zeros_like(s.p.x)
+    return _Carry(s, Vec3(z, z, z), (z + 1.0, z + 0.5))  # exp of a zero turn: I exactly
+
+
+def _applied(c: _Carry) -> _State:
+    """The carried state with its pending rotation applied."""
+    return c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef))
+
+
+def _advance(body: Callable, i, c: _Carry) -> tuple[_Carry, _State]:
+    """Step i of the loop: (the next carry, the state this step started from)."""
+    s0 = _applied(c)
+    s, turn, _ = body(i, s0)
+    return _Carry(s, turn, _exp_coefficients(turn.dot(turn))), s0
+
+
 def _plain(params, state, command, exogenous, t0, dt, n, integrator, aero, inertia, motor,
            unroll):
     """`substeps` as JAX differentiates it."""
     k = _flight(params, dt, inertia, motor)
     cmd = tuple(so3.components(command))
     body = _stepper(k, cmd, exogenous, t0, dt, integrator, aero)
-    s = _components(state)
-
-    # Each step's rotation R0 -> R0 exp(turn) is applied at the start of the next one, from the
-    # carried turn and its exp coefficients: XLA then reads the coefficients from memory in
-    # each of the nine loops that compute an entry of R instead of recomputing their series in
-    # each (RK4 at batch 4096: 19.5 -> 20.4 M steps/s, measured; Euler unchanged).
-    def deferred(i, c: _Carry) -> _Carry:
-        s, turn, _ = body(i, c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef)))
-        return _Carry(s, turn, _exp_coefficients(turn.dot(turn)))
-
-    z = jnp.zeros_like(s.p.x)
-    c = _Carry(s, Vec3(z, z, z), (z + 1.0, z + 0.5))  # exp of a zero turn: I exactly
+    c = _first_carry(_components(state))
     c = tie_to((state, command), c)  # tangents nonzero from the start (`tie_to`)
     if unroll:
         for i in range(n):
-            c = deferred(i, c)
+            c = _advance(body, i, c)[0]
     else:
-        c = jax.lax.fori_loop(0, n, deferred, c)
-    return _arrays(c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef)))
+        c = jax.lax.fori_loop(0, n, lambda i, c: _advance(body, i, c)[0], c)
+    return _arrays(_applied(c))
 
 
 # --- the hand-written adjoint (reverse mode) -----------------------------------------------------
@@ -562,17 +573,9 @@ def _hand_forward(exo_fn, dt, n, inertia, params, state, command, t0, motor, con
     k = _flight(params, dt, inertia, motor)
     cmd = tuple(so3.components(command))
     body = _stepper(k, cmd, lambda ti, p: exo_fn(ti, p, *consts), t0, dt, "euler", "drag")
-
-    def deferred(c: _Carry, i):
-        s0 = c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef))
-        s, turn, _ = body(i, s0)
-        return _Carry(s, turn, _exp_coefficients(turn.dot(turn))), s0
-
-    s = _components(state)
-    z = jnp.zeros_like(s.p.x)
-    c, states = jax.lax.scan(deferred, _Carry(s, Vec3(z, z, z), (z + 1.0, z + 0.5)),
-                             jnp.arange(n))
-    return _arrays(c.state._replace(R=c.state.R @ _exp_with(c.turn, *c.coef))), states
+    c, states = jax.lax.scan(lambda c, i: _advance(body, i, c),
+                             _first_carry(_components(state)), jnp.arange(n))
+    return _arrays(_applied(c)), states
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2, 3))
