@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import os
 import subprocess
@@ -12,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxquad import controllers as C
+from jaxquad import dynamics, soa
 from jaxquad import rollout as ro
 from jaxquad import scenarios as scn
 from jaxquad.cli import main
@@ -105,12 +107,15 @@ def test_gradient_matches_central_differences_float64(x64, scenario, remat, meas
     the soa physics with its hand-written adjoint (`gradient_config`), the rollouts measuring
     the objective's terms only."""
     sc = scn.get(scenario, wind="persistent" if scenario == "circle" else None, duration=2.0)
+    params = ro.default_params(jnp.float64)
     cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler", **remat)
     if cfg.adjoint == "hand":
-        cfg = gradient_config(cfg)
-        assert cfg.physics == "soa"
+        # the tuner's models (`Tuner`: exact_models, gradient_config); with the default
+        # aerodynamics="full" the rollout would fall back to JAX's adjoint
+        cfg = gradient_config(dataclasses.replace(cfg, **dynamics.exact_models(params)))
+        assert cfg.physics == "soa" and soa.hand_adjoint_applies(cfg.integrator,
+                                                                 cfg.aerodynamics)
     space = GainSpace.build(C.STGains(), ("k_n", "H_n", "k_a", "H_a"))
-    params = ro.default_params(jnp.float64)
     draws = ro.sample_draws(sc.disturbance, jax.random.key(0), 2)
     obj = make_objective(cfg, space, params, CostWeights(saturation=0.0, failure=0.0),
                          measure=measure)
