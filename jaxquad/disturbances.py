@@ -340,7 +340,10 @@ class GaussianGusts(Disturbance):
     Attributes:
       amplitude: A per NED axis (x, y, z), m/s (paper: 2.5, 2.5, 1.5).
       n_gusts: number of pulses per axis (overlapping pulses add up).
-      t_window: (low, high) s; sampled centres are uniform in it.
+      t_window: (low, high) s; sampled centres are uniform in it.  The default (7, 13) s puts
+        every gust, to two of its widest sigmas, after the presets' 5 s metric transient and
+        before the end of the shortest (20 s) preset, so the metrics see all of it (the
+        paper does not say when its gust came).
       width: (low, high) s, > 0; sampled sigmas are uniform in it.
       random_sign: sampled signs are +-1 with equal probability (else +1).
       independent_axes: False (default): each gust hits all axes at the same time with the same
@@ -352,7 +355,7 @@ class GaussianGusts(Disturbance):
 
     amplitude: tuple[float, float, float] = (2.5, 2.5, 1.5)
     n_gusts: int = 1
-    t_window: tuple[float, float] = (2.0, 8.0)
+    t_window: tuple[float, float] = (7.0, 13.0)
     width: tuple[float, float] = (0.3, 1.0)
     random_sign: bool = True
     independent_axes: bool = False
@@ -442,7 +445,10 @@ class FanJet(Disturbance):
     flight area (circle of radius 1.5 m around the origin, 3.6 m from the fan) -- equals v_max =
     6 m/s ("gusts up to 6 m/s"): U_e = 6.33 m/s.  Mean on-axis speeds across the flight area are
     then 6.0 m/s (near edge, y = 1.5), 4.78 m/s (centre, hover point) and 3.62 m/s (far edge,
-    y = -1.5); turbulent peaks at the centre reach about 6 m/s (+1.7 rms).  The jet std there is
+    y = -1.5).  The turbulence rides on that mean: over 60 s the speed peaks at 9.0 m/s at the
+    near edge and 7.2 m/s at the centre (nominal draw; medians of 64 draws' peaks 8.5 and 6.8
+    m/s), so "up to 6 m/s" is read as the mean jet where it enters the flight area, not as
+    the instantaneous peak (the paper does not say which it measured).  The jet std there is
     0.47-0.71 m, so the circle's sides (1.5 m off the axis) see < 1 m/s: a vehicle on the circle
     crosses the jet as gusts, mostly along Y, as in the paper's Fig. 16.
 

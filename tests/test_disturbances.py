@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxquad import disturbances as D
+from jaxquad import scenarios as scn
 from jaxquad import so3
 from jaxquad.errors import JaxquadError
 
@@ -127,15 +128,15 @@ def test_persistent_sample_is_bounded_and_phases_in_range(t, seed):
 def test_gust_nominal_peaks_equal_the_amplitudes():
     fam = D.GaussianGusts()
     d = fam.nominal()
-    np.testing.assert_array_equal(np.asarray(d.t0), [[5.0, 5.0, 5.0]])
-    t = np.concatenate([np.linspace(0.0, 10.0, 2001), [1e4]])  # includes t = 5.0 exactly
+    np.testing.assert_array_equal(np.asarray(d.t0), [[10.0, 10.0, 10.0]])
+    t = np.concatenate([np.linspace(0.0, 20.0, 4001), [1e4]])  # includes t = 10.0 exactly
     w = np.asarray(_grid(fam)(d, t, jnp.zeros((1, 3))))[:, 0]
-    peak = w[t == 5.0][0]
+    peak = w[t == 10.0][0]
     np.testing.assert_allclose(peak, [2.5, 2.5, 1.5], rtol=1e-6)
     np.testing.assert_allclose(w.max(axis=0), [2.5, 2.5, 1.5], rtol=1e-6)
-    assert np.all(t[w.argmax(axis=0)] == 5.0)
+    assert np.all(t[w.argmax(axis=0)] == 10.0)
     # Far from the centre (> 7 widths; the nominal sigma is 0.65 s) the gust is ~0.
-    far = np.abs(t - 5.0) > 7 * 0.65
+    far = np.abs(t - 10.0) > 7 * 0.65
     assert np.all(np.abs(w[far]) < 1e-9) and np.all(w[-1] == 0.0)
 
 
@@ -145,7 +146,7 @@ def test_gust_samples_respect_window_width_sign_and_amplitude(seed):
     fam = D.GaussianGusts()
     d = _one_gust_sample(jax.random.PRNGKey(seed))
     t0, sig, sgn = (np.asarray(x) for x in d)
-    assert np.all((t0 >= 2.0) & (t0 <= 8.0)) and np.all((sig >= 0.3) & (sig <= 1.0))
+    assert np.all((t0 >= 7.0) & (t0 <= 13.0)) and np.all((sig >= 0.3) & (sig <= 1.0))
     assert set(np.unique(sgn)) <= {-1.0, 1.0}
     # One event: all axes share centre and width; the peak is +-amplitude exactly.
     assert np.all(t0 == t0[0, 0]) and np.all(sig == sig[0, 0])
@@ -156,6 +157,17 @@ def test_gust_samples_respect_window_width_sign_and_amplitude(seed):
 _one_gust_sample = jax.jit(D.GaussianGusts().sample)
 
 
+@pytest.mark.parametrize("name", scn.names())
+def test_default_gusts_fall_inside_every_presets_measured_window(name):
+    """`--wind gust` on any preset: every sampled gust (centre +- 2 of the widest sigmas) lies
+    after the scenario's metric transient and before its end, so the metrics measure it."""
+    sc = scn.get(name, wind="gust")
+    fam = sc.disturbance
+    (t_lo, t_hi), w_hi = fam.t_window, fam.width[1]
+    assert t_lo - 2 * w_hi >= sc.transient, (t_lo, sc.transient)
+    assert t_hi + 2 * w_hi <= sc.duration, (t_hi, sc.duration)
+
+
 def test_gust_options():
     fam = D.GaussianGusts(n_gusts=4, random_sign=False, independent_axes=True)
     d = jax.jit(jax.vmap(fam.sample))(_keys(64))
@@ -164,7 +176,7 @@ def test_gust_options():
     # Independent axes: centres differ between axes.
     assert np.any(np.asarray(d.t0[:, :, 0]) != np.asarray(d.t0[:, :, 1]))
     nom = fam.nominal()
-    np.testing.assert_allclose(np.asarray(nom.t0[:, 0]), [2.75, 4.25, 5.75, 7.25], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(nom.t0[:, 0]), [7.75, 9.25, 10.75, 12.25], rtol=1e-6)
 
 
 # --- draws: purity, batching, jit, gradients ----------------------------------------------------
@@ -446,21 +458,21 @@ def test_registry_and_make():
         D.make("gust", amplitud=(1, 1, 1))
 
 
-@pytest.mark.parametrize("build", [
-    lambda: D.GaussianGusts(width=(0.0, 1.0)),
-    lambda: D.GaussianGusts(t_window=(8.0, 2.0)),
-    lambda: D.GaussianGusts(n_gusts=0),
-    lambda: D.GaussianGusts(amplitude=(1.0, 2.0)),
-    lambda: D.PersistentWind(scale=float("nan")),
-    lambda: D.FanJet(direction=(0.0, 0.0, 0.0)),
-    lambda: D.FanJet(position=(0.0, 0.0, -1.0)),
-    lambda: D.FanJet(gusting=1.5),
-    lambda: D.FanJet(core_radius=0.0),
-    lambda: D.Dryden(intensity="hurricane"),
-    lambda: D.Dryden(airspeed=0.0),
-    lambda: D.ConstantWind(velocity="fast"),
-    lambda: D.Combined((D.NoWind(), "wind")),
+@pytest.mark.parametrize("build, match", [
+    (lambda: D.GaussianGusts(width=(0.0, 1.0)), r"GaussianGusts\.width .*low > 0"),
+    (lambda: D.GaussianGusts(t_window=(8.0, 2.0)), r"GaussianGusts\.t_window .*low <= high"),
+    (lambda: D.GaussianGusts(n_gusts=0), r"GaussianGusts\.n_gusts .*>= 1"),
+    (lambda: D.GaussianGusts(amplitude=(1.0, 2.0)), r"GaussianGusts\.amplitude .*3 entries"),
+    (lambda: D.PersistentWind(scale=float("nan")), r"PersistentWind\.scale .*finite"),
+    (lambda: D.FanJet(direction=(0.0, 0.0, 0.0)), r"FanJet\.direction .*nonzero"),
+    (lambda: D.FanJet(position=(0.0, 0.0, -1.0)), r"FanJet: .*vertical axis"),
+    (lambda: D.FanJet(gusting=1.5), r"FanJet\.gusting .*\[0, 1\]"),
+    (lambda: D.FanJet(core_radius=0.0), r"FanJet\.core_radius .*> 0"),
+    (lambda: D.Dryden(intensity="hurricane"), r"Dryden\.intensity .*light, moderate"),
+    (lambda: D.Dryden(airspeed=0.0), r"Dryden\.airspeed .*> 0"),
+    (lambda: D.ConstantWind(velocity="fast"), r"ConstantWind\.velocity .*numbers"),
+    (lambda: D.Combined((D.NoWind(), "wind")), r"Combined\.parts .*'wind'"),
 ])
-def test_invalid_configurations_raise(build):
-    with pytest.raises(JaxquadError):
+def test_invalid_configurations_raise(build, match):
+    with pytest.raises(JaxquadError, match=match):
         build()
