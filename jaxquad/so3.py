@@ -226,8 +226,9 @@ def skew_vee(A: Array) -> Array:
 
 # --- exponential and logarithm ----------------------------------------------------------------
 
-# Below these squared angles the Taylor series replace the closed forms; chosen so that the
-# dropped terms are below float64 rounding of the kept ones (theta^6/5040 vs 1 at theta^2 = 1e-3).
+# Below this squared angle the Taylor series replace the closed forms, each cut so that its
+# first dropped term is below float64 rounding at theta^2 = 1e-3 (exp's A: theta^8/9! ~ 3e-18;
+# log's theta/sin(theta): 73 theta^10/3421440 ~ 2e-20).
 _SMALL_SQ = 1e-3
 
 
@@ -294,7 +295,11 @@ def log(R: Array) -> Array:
     near_pi = c < -0.99
     safe_s = jnp.where(small | near_pi, 1.0, s)
     safe_t = jnp.where(small | near_pi, 1.0, theta)
-    factor = jnp.where(small, 1.0 + t_sq / 6.0 + 7.0 * t_sq * t_sq / 360.0, safe_t / safe_s)
+    # theta / sin(theta) = 1 + x/6 + 7x^2/360 + 31x^3/15120 + 127x^4/604800 + ..., x = theta^2
+    x = t_sq
+    series = 1.0 + x * (1.0 / 6.0 + x * (7.0 / 360.0 + x * (31.0 / 15120.0
+                                                             + x * 127.0 / 604800.0)))
+    factor = jnp.where(small, series, safe_t / safe_s)
     w_regular = factor * s_vec
     # Regime 2 (theta near pi): R + R^T - 2c I = 2(1 - c) a a^T; take the largest diagonal column.
     B = 0.5 * (R + transpose(R)) - c * eye(R.dtype)

@@ -115,6 +115,21 @@ def test_value_and_gradient_finite_at_zero_and_near_pi(x64):
                                np.eye(3), atol=1e-9)
 
 
+def test_exp_and_log_series_are_exact_across_their_switch(x64):
+    """Either side of the small-angle switch (theta^2 = 1e-3) exp and log keep float64
+    accuracy: log(exp(w)) = w to a few ulps of |w|, exp against its matrix series."""
+    rng = np.random.default_rng(0)
+    for th in [1e-6, 1e-3, 0.0316, 0.031623, 0.0317, 0.05]:
+        for _ in range(10):
+            a = rng.normal(size=3)
+            w = th * a / np.linalg.norm(a)
+            R = so3.exp(jnp.array(w))
+            W = np.array(so3.hat(jnp.array(w)))
+            series = sum(np.linalg.matrix_power(W, k) / math.factorial(k) for k in range(12))
+            np.testing.assert_allclose(R, series, rtol=0, atol=4e-16)
+            np.testing.assert_allclose(so3.log(R), w, rtol=0, atol=2e-15 * th)
+
+
 def test_log_near_pi_is_accurate(x64):
     axis = np.array([1.0, 2.0, -2.0]) / 3.0
     for th in [np.pi - 1e-2, np.pi - 1e-5, np.pi]:
