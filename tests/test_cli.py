@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,10 +24,19 @@ def test_simulate_writes_outputs(tmp_path):
 
 
 def test_simulate_accepts_tuner_gains_file(tmp_path):
-    gf = tmp_path / "gains.json"
-    gf.write_text(json.dumps({"initial": {"k_n": 2.0}, "tuned": {"k_n": 3.0, "H_n": 5.0}}))
-    assert main(["simulate", "circle", "--duration", "3", "--gains", str(gf),
-                 "--out", str(tmp_path / "o")]) == 0
+    """A tuner's gains.json flies its "tuned" gains: the same run as those gains given plainly,
+    not the "initial" ones nor the defaults."""
+    files = {"tuner": {"initial": {"k_n": 2.0}, "tuned": {"k_n": 3.0, "H_n": 5.0}},
+             "plain": {"k_n": 3.0, "H_n": 5.0}, "initial": {"k_n": 2.0}}
+    rmse = {}
+    for name, gains in files.items():
+        gf = tmp_path / f"{name}.json"
+        gf.write_text(json.dumps(gains))
+        assert main(["simulate", "circle", "--duration", "3", "--wind", "persistent",
+                     "--gains", str(gf), "--out", str(tmp_path / name)]) == 0
+        rmse[name] = json.loads((tmp_path / name / "metrics.json").read_text())["rmse_m"]
+    assert rmse["tuner"] == rmse["plain"], rmse
+    assert rmse["tuner"] != rmse["initial"], rmse
 
 
 @pytest.mark.parametrize("argv, word", [
@@ -66,8 +76,10 @@ def test_bad_gains_file_content(tmp_path, capsys):
 
 
 def test_console_script_scenarios():
-    r = subprocess.run([sys.executable, "-m", "jaxquad.cli", "scenarios"], capture_output=True,
-                       text=True, timeout=120)
+    """The `jaxquad` console script that `pip install` puts next to the interpreter."""
+    script = Path(sys.executable).with_name("jaxquad")
+    assert script.is_file(), f"{script} missing: install the project (pip install -e .)"
+    r = subprocess.run([str(script), "scenarios"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0
     for name in ["sim-nominal", "sim-gust", "sim-wind", "circle", "circle-fan", "lemniscate",
                  "hover-fan"]:

@@ -13,8 +13,11 @@ from jaxquad.rollout import simulate
 
 
 def test_gain_validation():
-    for kw in [dict(k_n=-1.0), dict(H_a=float("nan")), dict(k_a=0.0), dict(k_n=[1.0, 2.0])]:
-        with pytest.raises(JaxquadError):
+    for kw, match in [(dict(k_n=-1.0), r"gain k_n must be > 0"),
+                      (dict(H_a=float("nan")), r"gain H_a must be finite"),
+                      (dict(k_a=0.0), r"gain k_a must be > 0"),
+                      (dict(k_n=[1.0, 2.0]), r"gain k_n must be a scalar or 3 per-axis")]:
+        with pytest.raises(JaxquadError, match=match):
             C.STGains(**kw)
     g = C.STGains(k_n=[1.0, 2.0, 3.0], c_n=2.0)
     c_n, b_n, c_a, b_a = g.coefficients()
@@ -31,10 +34,17 @@ def test_gain_validation():
 def test_st_term_smooth_with_finite_gradient():
     g = jax.grad(lambda s: C.st_term(s, 0.0, 2.0, 20.0))(0.0)
     assert np.isfinite(g) and g == 0.0
-    # near zero the action is ~ -c k |s|^(3/2) sgn(s): continuous
-    s = jnp.array([-1e-3, 1e-3])
-    np.testing.assert_allclose(C.st_term(s, 0.0, 2.0, 20.0),
-                               -2.0 * np.sqrt(1e-3) * np.tanh(20 * s), rtol=1e-6)
+    # near zero the action is ~ -c k |s|^(3/2) sgn(s) (continuous, C^1); far from it, the
+    # paper's -c |s|^(1/2) sgn(s); and the integral state w adds
+    s = np.array([-1e-5, -1e-6, 1e-6, 1e-5])
+    np.testing.assert_allclose(C.st_term(jnp.asarray(s), 0.0, 2.0, 20.0),
+                               -2.0 * 20.0 * np.abs(s) ** 1.5 * np.sign(s), rtol=1e-5)
+    s = np.array([-4.0, -1.0, 1.0, 4.0])
+    np.testing.assert_allclose(C.st_term(jnp.asarray(s), 0.5, 2.0, 20.0),
+                               -2.0 * np.sqrt(np.abs(s)) * np.sign(s) + 0.5, rtol=1e-6)
+    # the derivative -c k (3/2) |s|^(1/2) near zero: it vanishes at 0 continuously
+    ds = jax.vmap(jax.grad(lambda s: C.st_term(s, 0.0, 2.0, 20.0)))(jnp.array([-1e-6, 1e-6]))
+    np.testing.assert_allclose(ds, -2.0 * 20.0 * 1.5 * np.sqrt(1e-6), rtol=1e-4)
 
 
 def test_attitude_errors_match_lee(x64):

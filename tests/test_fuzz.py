@@ -23,6 +23,7 @@ import io
 import json
 import math
 import os
+import re
 import string
 import subprocess
 import sys
@@ -574,20 +575,25 @@ def test_fuzz_cli_argv(stubs, data):
 # keys as they land.
 
 def _mc_invalid_value(section, key):
+    """(value, strict): a wrong value for the key; strict ones must be refused naming the key,
+    the others (a negative number, a table) may be valid for some keys."""
     import jaxquad.montecarlo as mc
 
     typ = mc.SCHEMA[section][key][0]
     typs = typ if isinstance(typ, tuple) else (typ,)
-    opts = []
+    strict, loose = [], []
     if float in typs or int in typs:
-        opts += [text, st.booleans(), nonfinite, st.just(-1), st.just(-1e9)]
+        strict += [text, st.booleans(), nonfinite]
+        loose += [st.just(-1), st.just(-1e9)]
     if str in typs:
-        opts += [st.integers(), st.lists(ident, max_size=2)]
+        strict += [st.integers(), st.lists(ident, max_size=2)]
     if list in typs:
-        opts += [st.integers(), st.lists(st.integers(), min_size=1, max_size=2), st.just([])]
+        strict += [st.integers(), st.lists(st.integers(), min_size=1, max_size=2),
+                   st.just([[]])]
     if dict in typs:
-        opts += [st.dictionaries(ident, st.integers(), min_size=1, max_size=2)]
-    return st.one_of(*opts)
+        loose += [st.dictionaries(ident, st.integers(), min_size=1, max_size=2)]
+    return st.one_of(*([s.map(lambda v: (v, True)) for s in strict]
+                       + [s.map(lambda v: (v, False)) for s in loose]))
 
 
 @st.composite
@@ -608,11 +614,9 @@ def mc_case(draw):
         return doc, None
     if kind == "value":
         section, key = draw(st.sampled_from([(s, k) for s in mc.SCHEMA for k in mc.SCHEMA[s]]))
-        value = draw(_mc_invalid_value(section, key))
-        if value == []:
-            value = [[]]
+        value, strict = draw(_mc_invalid_value(section, key))
         _set(doc, section, key, value)
-        return doc, "maybe"  # some of these may be accepted (e.g. -1 where >= -1 is fine)
+        return doc, [_key_name(section, key)] if strict else "maybe"
     if kind == "unknown":
         section = draw(st.sampled_from(list(mc.SCHEMA)))
         known = set(mc.SCHEMA[section]) | (set(mc.SCHEMA) if not section else set())
@@ -748,11 +752,69 @@ def figures_or_bench_argv(draw, base: Path):
     return argv, None
 
 
+_NEG_NUMBER = re.compile(r"^-\d+$|^-\d*\.\d+$")  # what argparse takes as a value, not a flag
+
+# (type, upper bound) of bench's numeric options; each must lie in (0, bound]
+_BENCH_NUMBERS = {"--batch": (int, 2 ** 20), "--duration": (float, 3600.0),
+                  "--repeats": (int, 1000), "--grad-batch": (int, 2 ** 20),
+                  "--grad-duration": (float, 3600.0), "--memory-horizons": (float, 3600.0),
+                  "--memory-batch": (int, 2 ** 20)}
+
+
+def _parses(typ, text_value):
+    try:
+        return typ(text_value)
+    except ValueError:
+        return None
+
+
+def _figures_bench_expected(argv, base: Path):
+    """True if `argv` (figures or bench, options in pairs) is valid, False if not, None where
+    argparse's reading of a value that starts with "-" decides (written independently of the
+    command's code, from its documented rules)."""
+    import jaxquad.figures as jf
+
+    cmd, pairs = argv[0], list(zip(argv[1::2], argv[2::2]))
+    if any(v.startswith("-") and not _NEG_NUMBER.match(v) for _, v in pairs):
+        return None
+    last = dict(pairs)
+    if "--bogus" in last:
+        return False
+    if cmd == "figures":
+        for opt, v in pairs:  # argparse converts and checks choices at every occurrence
+            if (opt == "--duration" and _parses(float, v) is None
+                    or opt == "--dpi" and _parses(int, v) is None
+                    or opt == "--integrator" and v not in ("rk4", "euler")):
+                return False
+            if opt == "--only":
+                for part in (x.strip() for x in v.split(",")):
+                    if part and not any(part in (n, n.split("-")[0]) for n in jf.names()):
+                        return False
+        if last.get("--out") != str(base / "figs"):
+            return False
+        if "--duration" in last and not (0 < float(last["--duration"]) < math.inf):
+            return False
+        if "--dpi" in last and not 10 <= int(last["--dpi"]) <= 600:
+            return False
+        formats = [f.strip() for f in last.get("--formats", "png").split(",") if f.strip()]
+        return bool(formats) and set(formats) <= {"png", "pdf", "svg"}
+    for opt, v in pairs:
+        if opt in _BENCH_NUMBERS and _parses(_BENCH_NUMBERS[opt][0], v) is None:
+            return False
+        if (opt == "--integrator" and v not in ("rk4", "euler")
+                or opt == "--skip" and v == "everything"):
+            return False
+    for opt, (typ, hi) in _BENCH_NUMBERS.items():
+        if opt in last and not 0 < typ(last[opt]) <= hi:  # nan fails both comparisons
+            return False
+    return last.get("--json", str(base / "bench.json")) == str(base / "bench.json")
+
+
 @fuzz(N_FIG_BENCH)
 @given(st.data())
 def test_fuzz_figures_and_bench_argv(monkeypatch, data):
     """figures and bench validate every argument before any simulation: exit 0 (accepted, the
-    work stubbed) or 2 with one line; nothing written."""
+    work stubbed) exactly for the valid arguments, else 2 with one line; nothing written."""
     import jaxquad.bench
     import jaxquad.figures
 
@@ -762,8 +824,12 @@ def test_fuzz_figures_and_bench_argv(monkeypatch, data):
         base = Path(d)
         (base / "afile").write_text("not a folder")
         argv, out = data.draw(figures_or_bench_argv(base))
+        valid = _figures_bench_expected(argv, base)
+        event(f"{argv[0]} valid={valid}")
         rc, _, err = run_cli(argv)
         assert rc in (0, 2), (argv, rc, err)
+        if valid is not None:
+            assert rc == (0 if valid else 2), (argv, rc, err)
         if rc == 2:
             assert err.startswith("jaxquad: error: ") and _one_line(err), repr(err)
         else:

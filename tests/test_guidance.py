@@ -10,6 +10,7 @@ from jaxquad.params import ardrone2
 
 P = ardrone2()
 LIM = limits(P)
+LIM32 = limits(P.astype(jnp.float32))
 G = P.gravity
 big = st.floats(-1e3, 1e3, allow_nan=False)
 small = st.floats(-3.0, 3.0, allow_nan=False)
@@ -18,13 +19,18 @@ small = st.floats(-3.0, 3.0, allow_nan=False)
 @settings(max_examples=300, deadline=None)
 @given(big, big, big, small, small, st.floats(-np.pi, np.pi))
 def test_guidance_frame_is_a_rotation_for_every_admitted_u_n(ux, uy, uz, vx, vy, yaw):
+    # float32, the bound: orthonormal with det 1 within 1e-6
+    u32, _ = saturate_un(jnp.array([ux, uy, uz], jnp.float32), jnp.float32(G), LIM32)
+    h32 = heading_vector(jnp.array([vx, vy, 0.0], jnp.float32), jnp.float32(yaw))
+    err, det = so3.orthogonality_error(guidance_frame(u32, jnp.float32(G), h32))
+    assert err < 1e-6 and det < 1e-6, (err, det)
     with jax.enable_x64(True):
         u, _ = saturate_un(jnp.array([ux, uy, uz]), G, LIM)
         F = G * jnp.array([0.0, 0.0, 1.0]) - u
         h = heading_vector(jnp.array([vx, vy, 0.0]), jnp.asarray(yaw))
         R_d = guidance_frame(u, G, h)
         err, det = so3.orthogonality_error(R_d)
-        assert err < 1e-6 and det < 1e-6
+        assert err < 1e-12 and det < 1e-12, (err, det)  # float64: rounding only
         n_g = R_d[:, 2]
         assert float(so3.dot(n_g, F)) > 0  # Theorem 1: n_g along g e3 - u_n, never zero
         # tilt and thrust limits hold

@@ -18,7 +18,7 @@ from jaxquad.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
-NB_TIMEOUT_S = 120  # the budget per notebook here
+NB_TIMEOUT_S = 120  # the budget per notebook here (nbclient also applies it per cell)
 
 
 def test_notebooks_are_stored_without_outputs():
@@ -50,7 +50,7 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
               if o.get("output_type") == "error"]
     assert not errors, errors
     print(f"{path.name}: {elapsed:.1f} s")
-    assert elapsed < 2 * NB_TIMEOUT_S, f"{path.name} took {elapsed:.0f} s"
+    assert elapsed < NB_TIMEOUT_S, f"{path.name} took {elapsed:.0f} s"
 
 
 def test_figures_only_writes_png_and_pdf(tmp_path, capsys):

@@ -15,6 +15,7 @@ import json
 import math
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -185,7 +186,6 @@ def _saturated_case(dirn, dz, scale):
 def _guard_holds(u_sat, sat, F, n_g, dz):
     assert np.all(np.isfinite(np.asarray(u_sat)))
     assert F[2] >= float(LIM.f_vertical_min) * (1 - 1e-5)  # vertical thrust floor
-    assert float(n_g @ F) > 0.0                               # Theorem 1's assumption
     assert float(np.degrees(np.arccos(np.clip(n_g[2], -1, 1)))) <= np.degrees(0.5) + 1e-3
     if -dz > 0.02 * 9.81:
         assert bool(sat)
@@ -205,6 +205,7 @@ def test_theorem1_guard_un_to_g_e3(dirn, dz, scale, yaw, v_d):
     R_d = _frame(u_sat, h)
     _check_frame(R_d)
     np.testing.assert_allclose(np.asarray(R_d)[:, 2], n_g, atol=1e-5)
+    assert float(np.asarray(R_d, np.float64)[:, 2] @ F) > 0.0  # Theorem 1's assumption
     J = _frame_jac(u, h)
     assert np.all(np.isfinite(np.asarray(J)))
 
@@ -212,11 +213,17 @@ def test_theorem1_guard_un_to_g_e3(dirn, dz, scale, yaw, v_d):
 @settings(HYP, max_examples=100 if FULL else 40)
 @given(vec3, st.sampled_from([0.0, 1e-9, 1e-7, 1e-5, 1e-3]), st.floats(-7.0, 7.0))
 def test_guidance_frame_at_zero_specific_thrust(dirn, eps, yaw):
-    """guidance_frame straight on an unsaturated u_n = g e3 (+ eps): F ~ 0, n_g falls back to e3;
-    a finite rotation, never NaN."""
+    """guidance_frame straight on an unsaturated u_n = g e3 (+ eps): F = g e3 - u_n ~ 0.  A
+    finite rotation, never NaN, whose third column n_g is e3 where F rounds to (about) zero
+    (|F| <= 1e-9, `so3.normalize`'s fallback) and F / |F| otherwise (eq. 12)."""
     u = jnp.asarray(np.array([0.0, 0.0, 9.80665]) + eps * np.asarray(dirn), jnp.float32)
     h = _heading(jnp.zeros(3, jnp.float32), jnp.float32(yaw))
-    _check_frame(_frame(u, h))
+    R_d = _frame(u, h)
+    _check_frame(R_d)
+    F = np.asarray(G * jnp.asarray([0.0, 0.0, 1.0], jnp.float32) - u, np.float64)  # as float32
+    n = np.linalg.norm(F)
+    expected = np.array([0.0, 0.0, 1.0]) if n <= 1e-9 else F / n
+    np.testing.assert_allclose(np.asarray(R_d, np.float64)[:, 2], expected, atol=1e-5)
 
 
 @settings(HYP, max_examples=200 if FULL else 60)
@@ -231,6 +238,7 @@ def test_theorem1_guard_heading_parallel_to_ng(dirn, dz, scale, h_len, flip, til
     R_d = _frame(u_sat, jnp.asarray(h, jnp.float32))
     _check_frame(R_d)
     np.testing.assert_allclose(np.asarray(R_d)[:, 2], n_g, atol=1e-5)
+    assert float(np.asarray(R_d, np.float64)[:, 2] @ F) > 0.0  # Theorem 1's assumption
 
 
 # --- diverging runs --------------------------------------------------------------------------------
@@ -415,12 +423,20 @@ def _kill_then_resume(s: dict, command: str, out: Path, rng: random.Random, prog
     --resume), checking after every kill that every output file parses; then finish it with
     --resume.  Returns the kill events and what `assert_outputs_parse` saw at the end."""
     args = (command, str(s["cfg"]), "--out", str(out), "--quiet")
-    events = []
-    for i, mode in enumerate(KILL_MODES):
-        events.append(_start_and_kill(args + (("--resume",) if i else ()), s["env"], rng,
-                                      progress, mode, wait))
-        if out.exists():
-            assert_outputs_parse(out)
+    for attempt in range(3):
+        events = []
+        for i, mode in enumerate(KILL_MODES):
+            events.append(_start_and_kill(args + (("--resume",) if i else ()), s["env"], rng,
+                                          progress, mode, wait))
+            if out.exists():
+                assert_outputs_parse(out)
+        # The property needs a kill after a checkpoint was written.  A run that finished
+        # inside the kill window proves nothing: start the chain again, with a shorter window.
+        if "killed-loop" in events:
+            break
+        shutil.rmtree(out, ignore_errors=True)
+        wait /= 2
+    assert "killed-loop" in events, events
     r = subprocess.run(_cli(*args, "--resume"), env=s["env"], capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stderr

@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxquad import controllers as C
 from jaxquad import metrics as M
@@ -63,9 +64,8 @@ def test_failure_is_flagged_and_metrics_stay_finite():
     m = ro.simulate(sc, C.super_twisting(surface="paper")).metrics
     assert bool(m.failed)
     assert np.isfinite(float(m.fail_time))
-    for x in m:
-        assert np.all(np.isfinite(np.asarray(x)) | np.isinf(np.asarray(x)))
-    assert np.isfinite(float(m.rmse_m))
+    for name, x in zip(m._fields, m):
+        assert np.all(np.isfinite(np.asarray(x))), (name, x)
 
 
 def test_gradient_through_rollout_is_finite():
@@ -84,13 +84,12 @@ def test_gradient_through_rollout_is_finite():
 
 def test_config_validation():
     sc = scn.get("circle")
-    for kw in [dict(dt=0.0), dict(control_dt=0.0015), dict(integrator="verlet"),
-               dict(measure=("rmse_m", "rms"))]:
-        try:
+    for kw, match in [(dict(dt=0.0), "dt and control_dt must be > 0"),
+                      (dict(control_dt=0.0015), r"control_dt \(0.0015\) must be a whole multiple"),
+                      (dict(integrator="verlet"), "unknown integrator 'verlet'"),
+                      (dict(measure=("rmse_m", "rms")), r"unknown metric\(s\) rms;")]:
+        with pytest.raises(JaxquadError, match=match):
             ro.RolloutConfig(sc, C.super_twisting(), **kw)
-        except JaxquadError:
-            continue
-        raise AssertionError(kw)
 
 
 def test_a_run_measuring_some_metrics_gives_their_values_and_nan_for_the_rest():

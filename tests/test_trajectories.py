@@ -137,6 +137,11 @@ def test_lemniscate_extent_and_period():
     # Half a lap later it is back at the crossing (figure eight), not before.
     half = lem.period / 2
     np.testing.assert_allclose(lem.position(half)[:2], [0.0, 0.0], atol=1e-5)
+    r = np.hypot(p[:, 0], p[:, 1])  # distance from the crossing over the lap
+    t = np.asarray(ts)
+    inner = (t > 0.02 * lem.period) & (np.abs(t - half) > 0.02 * lem.period) & (
+        t < 0.98 * lem.period)
+    assert r[inner].min() > 0.1, r[inner].min()
 
 
 # --- derivatives against finite differences ---------------------------------------------------
@@ -214,24 +219,30 @@ def test_septic_step_monotone_and_bounded(tau):
     assert ds >= -1e-5
 
 
-@pytest.mark.parametrize("points, times", [
-    (((0.0, 0.0, 0.0),), (0.0,)),  # one point
-    (((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)), (0.0, 0.0)),  # not strictly increasing
-    (((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (2.0, 0.0, 0.0)), (0.0, 2.0, 1.0)),  # decreasing
-    (((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)), (0.0, 1.0, 2.0)),  # count mismatch
-    (((0.0, 0.0), (1.0, 0.0)), (0.0, 1.0)),  # not 3-D
-    (((0.0, 0.0, float("nan")), (1.0, 0.0, 0.0)), (0.0, 1.0)),  # not finite
+@pytest.mark.parametrize("points, times, match", [
+    (((0.0, 0.0, 0.0),), (0.0,), "at least 2 points"),  # one point
+    (((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)), (0.0, 0.0),
+     r"strictly increasing, got times\[0\] = 0.0 and times\[1\] = 0.0"),
+    (((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (2.0, 0.0, 0.0)), (0.0, 2.0, 1.0),
+     r"strictly increasing, got times\[1\] = 2.0 and times\[2\] = 1.0"),  # decreasing
+    (((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)), (0.0, 1.0, 2.0), "2 points but 3 times"),
+    (((0.0, 0.0), (1.0, 0.0)), (0.0, 1.0), r"points\[0\] must have 3 components"),
+    (((0.0, 0.0, float("nan")), (1.0, 0.0, 0.0)), (0.0, 1.0),
+     r"points\[0\]\[2\] must be finite"),
 ])
-def test_waypoints_invalid(points, times):
-    with pytest.raises(JaxquadError):
+def test_waypoints_invalid(points, times, match):
+    with pytest.raises(JaxquadError, match=match):
         tr.Waypoints(points=points, times=times)
 
 
 def test_invalid_parameters():
-    for bad in (lambda: tr.Circle(radius=-1.0), lambda: tr.Circle(period=0.0),
-                lambda: tr.Lemniscate(laps_per_min=0.0), lambda: tr.Hover(position=(0, 0)),
-                lambda: tr.Helix(center=(0.0, 0.0, 0.0)), lambda: tr.FromFunction(3.0)):
-        with pytest.raises(JaxquadError):
+    for bad, match in ((lambda: tr.Circle(radius=-1.0), "Circle radius must be > 0"),
+                       (lambda: tr.Circle(period=0.0), "Circle period must be > 0"),
+                       (lambda: tr.Lemniscate(laps_per_min=0.0), "laps_per_min must be > 0"),
+                       (lambda: tr.Hover(position=(0, 0)), "Hover position .*3 components"),
+                       (lambda: tr.Helix(center=(0.0, 0.0, 0.0)), "Helix center .*2 comp"),
+                       (lambda: tr.FromFunction(3.0), "fn must be callable")):
+        with pytest.raises(JaxquadError, match=match):
             bad()
 
 
