@@ -102,12 +102,22 @@ def save_figure(fig, path, **kwargs: Any) -> None:
     atomic_write(path, lambda f: fig.savefig(f, format=fmt, **kwargs))
 
 
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict:
+    """json's object hook: a key given twice is an error (json.load would keep the last)."""
+    out: dict = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f"duplicate key {k!r}")
+        out[k] = v
+    return out
+
+
 def read_json_object(path: str | os.PathLike, what: str = "gains") -> dict:
     """Read a JSON object from `path`; a missing, unreadable or malformed file, or one that holds
     something other than an object, is a one-line `JaxquadError` naming `what` and the path."""
     try:
         with open(path) as f:
-            data = json.load(f)
+            data = json.load(f, object_pairs_hook=_no_duplicate_keys)
     except FileNotFoundError:
         raise JaxquadError(f"{what} file not found: {path}")
     except IsADirectoryError:
@@ -119,9 +129,12 @@ def read_json_object(path: str | os.PathLike, what: str = "gains") -> dict:
     return data
 
 
-def check_out_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
+def check_out_dir(path: str | os.PathLike, flag: str = "--out", files: tuple[str, ...] = (),
+                  folders: tuple[str, ...] = ()) -> Path:
     """Refuse an output folder that cannot be written *before* a long run starts (nothing is
-    created here): an existing non-folder, an empty name, or a folder without write access."""
+    created here): an existing non-folder, an empty name, a folder without write access, or
+    one where an output file's name (`files`) is taken by something that is not a file, or an
+    output subfolder's (`folders`) by something that is not a folder."""
     if str(path).strip() == "":
         raise JaxquadError(f"{flag} must name a folder (got an empty string)")
     if "\x00" in str(path):  # os calls refuse it with ValueError, not OSError
@@ -140,4 +153,10 @@ def check_out_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
         os.unlink(tmp)
     except OSError as e:
         raise JaxquadError(f"{flag} {out} cannot be written ({probe}: {e.strerror or e})")
+    for name in files:
+        if (out / name).exists() and not (out / name).is_file():
+            raise JaxquadError(f"{flag} {out}: its output {name} exists and is not a file")
+    for name in folders:
+        if (out / name).exists() and not (out / name).is_dir():
+            raise JaxquadError(f"{flag} {out}: {name} exists and is not a folder")
     return out

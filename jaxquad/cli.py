@@ -19,6 +19,7 @@ from .errors import JaxquadError
 EXIT_USAGE = 2
 SEED_MAX = 2 ** 63 - 1       # jax.random.key takes a 64-bit integer
 MIN_DURATION_S = 5e-3        # one control step (200 Hz)
+SIMULATE_OUTPUTS = ("log.npz", "flight.png", "metrics.json")
 MAX_SIM_DURATION_S = 36000.0  # 10 h: the 200 Hz log alone then needs ~2.5 GB
 
 
@@ -103,7 +104,8 @@ def cmd_simulate(args) -> int:
     con = ctl.make(args.controller)
     gains = (ctl.gains_from_dict(con, _read_gains(args.gains)) if args.gains is not None
              else None)
-    out = _io.check_out_dir(args.out)  # before the run: a bad --out must not waste it
+    out = _io.check_out_dir(args.out, files=SIMULATE_OUTPUTS)  # before the run: a bad --out
+    # must not waste it
     key = None if args.seed is None else jax.random.key(args.seed)
     res = simulate(sc, con, gains, key=key, integrator=args.integrator)
     m = metrics_dict(res.metrics)
@@ -131,7 +133,7 @@ def cmd_compare(args) -> int:
 
     _duration(args.duration)
     if args.out is not None:
-        _io.check_out_dir(args.out)
+        _io.check_out_dir(args.out, files=("comparison.json", "comparison.md"))
     rows = run_comparison(duration=args.duration, integrator=args.integrator)
     table = comparison_table(rows)
     print(table)

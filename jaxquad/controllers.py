@@ -540,11 +540,26 @@ def gains_from_dict(controller: Controller, values: dict[str, Any], base: Any = 
     if unknown:
         raise JaxquadError(f"unknown gain(s) for {controller.name}: {', '.join(unknown)} "
                            f"(known: {', '.join(sorted(names))})")
+    optional = {f.name for f in dataclasses.fields(cls) if f.default is None}
     conv = {}
     for k, v in values.items():
-        try:
-            conv[k] = None if v is None else (float(v) if np.ndim(v) == 0
-                                              else np.asarray(v, dtype=float))
-        except (TypeError, ValueError):
-            raise JaxquadError(f"gain {k} must be a number or a list of 3 numbers (got {v!r})")
+        if v is None and k in optional:  # null: the default rule (e.g. c = 1.5 sqrt(H))
+            conv[k] = None
+            continue
+        conv[k] = _gain_value(k, v)
     return dataclasses.replace(base, **conv)
+
+
+def _gain_value(name: str, v: Any) -> Any:
+    """A gain's value from a dict: a real number (float) or numbers (array); a null, a string,
+    a boolean or anything else is a one-line error naming the gain."""
+    a = None
+    if not isinstance(v, (str, bytes, bool, np.bool_)) and v is not None:
+        try:
+            a = np.asarray(v)
+        except (TypeError, ValueError):
+            a = None
+    if a is None or a.dtype.kind not in "iuf" or a.size == 0:
+        shown = "null" if v is None else repr(v)
+        raise JaxquadError(f"gain {name} must be a number or a list of 3 numbers (got {shown})")
+    return float(a) if a.ndim == 0 else a.astype(float)

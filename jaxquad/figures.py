@@ -508,20 +508,22 @@ def _cmd_figures(args) -> int:
         for n in names():
             print(n)
         return 0
+    from . import _io
+    from .cli import _duration  # the bounds `simulate` and `compare` apply
+
     if args.out is None:
         raise JaxquadError("--out is required (the folder for the figures)")
-    if args.duration is not None and not (np.isfinite(args.duration) and args.duration > 0):
-        raise JaxquadError(f"--duration must be a positive number (got {args.duration})")
+    _duration(args.duration)
     if args.dpi is not None and not (10 <= args.dpi <= 600):
         raise JaxquadError(f"--dpi must be in 10..600 (got {args.dpi})")
-    if Path(args.out).exists() and not Path(args.out).is_dir():
-        raise JaxquadError(f"--out {args.out} exists and is not a folder")
     selected = resolve(args.only)  # validate before any simulation
     t0 = time.perf_counter()
     formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
     bad = [f for f in formats if f not in ("png", "pdf", "svg")]
     if bad or not formats:
         raise JaxquadError(f"--formats takes png, pdf, svg (comma-separated), got {args.formats!r}")
+    # before any simulation: a bad --out must not waste it
+    _io.check_out_dir(args.out, files=tuple(f"{n}.{fmt}" for n in selected for fmt in formats))
     paths = make_figures(args.out, selected, args.duration, args.integrator, args.dpi,
                          progress=not args.quiet, formats=formats)
     print(f"{len(selected)} figures ({len(paths)} files) in {time.perf_counter() - t0:.1f} s "

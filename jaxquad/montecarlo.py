@@ -50,7 +50,7 @@ from . import dynamics, so3
 from .errors import JaxquadError
 from .params import ardrone2
 
-__all__ = ["Study", "SCHEMA", "from_dict", "load", "run_study", "with_sensing",
+__all__ = ["Study", "SCHEMA", "OUTPUTS", "from_dict", "load", "run_study", "with_sensing",
            "SensingGains", "UNCERTAIN", "sample_study_draw"]
 
 # --- configuration -----------------------------------------------------------------------------
@@ -136,7 +136,7 @@ def _check_uncertainty(name: str, value: Any) -> dict[str, Any]:
         return {"dist": "uniform", "fraction": f}
     dist = value.get("dist", "uniform")
     allowed = {"uniform": ("dist", "fraction"), "normal": ("dist", "std")}
-    if dist not in allowed:
+    if not isinstance(dist, str) or dist not in allowed:
         raise JaxquadError(f"config key {name}.dist must be uniform or normal (got {dist!r})")
     for k in value:
         if k not in allowed[dist]:

@@ -22,10 +22,11 @@ def add_montecarlo_parser(sub) -> None:
 
 def cmd_montecarlo(args) -> int:
     from ._io import check_out_dir
-    from .montecarlo import StopForTest, load, run_study
+    from .montecarlo import OUTPUTS, StopForTest, load, run_study
 
     study = load(args.config)  # validated before anything is written
-    out = check_out_dir(args.out)  # before the run: a bad --out must not waste it
+    # before the run: a bad --out must not waste it
+    out = check_out_dir(args.out, files=OUTPUTS, folders=(".checkpoint",))
     stop = os.environ.get("JAXQUAD_MC_STOP_AFTER_CHUNKS")  # test hook: simulate a crash
     t0 = time.perf_counter()
     try:

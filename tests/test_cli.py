@@ -52,6 +52,14 @@ def test_simulate_accepts_tuner_gains_file(tmp_path):
     (["montecarlo", "c\x00.toml", "--out", "X"], "cannot read config"),
     (["simulate", "circle"], "--out"),
     (["frobnicate"], "invalid choice"),
+    # checked before anything runs (these ran the simulation or the benchmark first)
+    (["figures", "--only", "fig10", "--out", "/proc/jaxquad-x"], "cannot be written"),
+    (["figures", "--only", "fig10", "--duration", "0.001", "--out", "X"], "--duration"),
+    (["figures", "--only", "fig10", "--duration", "5e5", "--out", "X"], "--duration"),
+    (["bench", "--json", ""], "--json"),
+    (["bench", "--json", "/proc/jaxquad-x.json"], "cannot be written"),
+    (["bench", "--duration", "0.0001"], "--duration must be in [0.005, 3600]"),
+    (["bench", "--memory-horizons", "10", "0.001"], "--memory-horizons"),
 ])
 def test_bad_input_one_line_exit_2(tmp_path, capsys, argv, word):
     argv = [a if a != "X" else str(tmp_path / "never") for a in argv]
@@ -66,13 +74,44 @@ def test_bad_gains_file_content(tmp_path, capsys):
     gf = tmp_path / "g.json"
     for text, word in [("{not json", "cannot read"), (b"{\xff}", "cannot read"),
                        ("[1, 2]", "must hold a JSON object"), ('{"k_x": 1}', "unknown gain"),
-                       ('{"k_n": -1}', "k_n"), ('{"k_n": "fast"}', "k_n")]:
+                       ('{"k_n": -1}', "k_n"), ('{"k_n": "fast"}', "k_n"),
+                       ('{"k_n": null}', "gain k_n must be a number"),  # was a traceback
+                       ('{"k_n": "2.5"}', "gain k_n must be a number"),  # was read as 2.5
+                       ('{"k_n": true}', "gain k_n must be a number"),  # was read as 1.0
+                       ('{"k_n": []}', "gain k_n must be a number"),
+                       ('{"k_n": -1, "k_n": 2.5}', "duplicate key 'k_n'")]:
         gf.write_bytes(text if isinstance(text, bytes) else text.encode())
         assert main(["simulate", "circle", "--gains", str(gf), "--out",
                      str(tmp_path / "never")]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and word in err, err
     assert not (tmp_path / "never").exists()
+
+
+def test_an_output_name_taken_by_a_folder_is_refused_before_the_run(tmp_path, capsys):
+    """simulate / compare / tune / montecarlo with one of their output files already a folder
+    (or montecarlo's .checkpoint a file): one line, exit 2, before any run writes anything
+    (simulate wrote log.npz and flight.png, then failed on metrics.json with a traceback)."""
+    tune_cfg = tmp_path / "t.toml"
+    tune_cfg.write_text('duration = 0.5\niterations = 1\n[draws]\ntrain = 2\nvalidation = 2\n')
+    mc_cfg = tmp_path / "m.toml"
+    mc_cfg.write_text("duration = 0.5\ndraws = 2\n")
+    cases = [(["simulate", "circle", "--duration", "1"], "metrics.json", "its output metrics.json"),
+             (["compare", "--duration", "1"], "comparison.md", "its output comparison.md"),
+             (["tune", str(tune_cfg), "--quiet"], "gains.json", "its output gains.json"),
+             (["montecarlo", str(mc_cfg), "--quiet"], "summary.json", "its output summary.json"),
+             (["montecarlo", str(mc_cfg), "--quiet"], ".checkpoint", ".checkpoint exists and is")]
+    for i, (argv, taken, word) in enumerate(cases):
+        out = tmp_path / f"o{i}"
+        out.mkdir()
+        if taken == ".checkpoint":
+            (out / taken).write_text("a file")
+        else:
+            (out / taken).mkdir()
+        assert main(argv + ["--out", str(out)]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and word in err, (argv, err)
+        assert sorted(p.name for p in out.iterdir()) == [taken], argv
 
 
 def test_console_script_scenarios():

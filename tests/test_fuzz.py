@@ -754,11 +754,12 @@ def figures_or_bench_argv(draw, base: Path):
 
 _NEG_NUMBER = re.compile(r"^-\d+$|^-\d*\.\d+$")  # what argparse takes as a value, not a flag
 
-# (type, upper bound) of bench's numeric options; each must lie in (0, bound]
-_BENCH_NUMBERS = {"--batch": (int, 2 ** 20), "--duration": (float, 3600.0),
-                  "--repeats": (int, 1000), "--grad-batch": (int, 2 ** 20),
-                  "--grad-duration": (float, 3600.0), "--memory-horizons": (float, 3600.0),
-                  "--memory-batch": (int, 2 ** 20)}
+# (type, lowest, highest) of bench's numeric options: counts from 1, horizons from one
+# control step (5 ms)
+_BENCH_NUMBERS = {"--batch": (int, 1, 2 ** 20), "--duration": (float, 5e-3, 3600.0),
+                  "--repeats": (int, 1, 1000), "--grad-batch": (int, 1, 2 ** 20),
+                  "--grad-duration": (float, 5e-3, 3600.0),
+                  "--memory-horizons": (float, 5e-3, 3600.0), "--memory-batch": (int, 1, 2 ** 20)}
 
 
 def _parses(typ, text_value):
@@ -792,7 +793,7 @@ def _figures_bench_expected(argv, base: Path):
                         return False
         if last.get("--out") != str(base / "figs"):
             return False
-        if "--duration" in last and not (0 < float(last["--duration"]) < math.inf):
+        if "--duration" in last and not 5e-3 <= float(last["--duration"]) <= 36000.0:
             return False
         if "--dpi" in last and not 10 <= int(last["--dpi"]) <= 600:
             return False
@@ -804,8 +805,8 @@ def _figures_bench_expected(argv, base: Path):
         if (opt == "--integrator" and v not in ("rk4", "euler")
                 or opt == "--skip" and v == "everything"):
             return False
-    for opt, (typ, hi) in _BENCH_NUMBERS.items():
-        if opt in last and not 0 < typ(last[opt]) <= hi:  # nan fails both comparisons
+    for opt, (typ, lo, hi) in _BENCH_NUMBERS.items():
+        if opt in last and not lo <= typ(last[opt]) <= hi:  # nan fails both comparisons
             return False
     return last.get("--json", str(base / "bench.json")) == str(base / "bench.json")
 

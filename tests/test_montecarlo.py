@@ -232,6 +232,9 @@ def _write(tmp_path, text):
     ('controllers = ["st", "xx"]\n', "unknown controller"),
     ("[uncertainty]\nmass = 1.5\n", "uncertainty.mass"),
     ('[uncertainty]\nmass = {dist = "normal"}\n', "uncertainty.mass.std"),
+    ('[uncertainty]\nmass = {dist = ["normal"]}\n', "uncertainty.mass.dist"),  # a traceback
+    ('[uncertainty]\nmass = {dist = {a = 1}}\n', "uncertainty.mass.dist"),
+    ('controllers = [{name = "st", gains = "null.json"}]\n', "gain k_n must be a number"),
     ("[sensing]\nlatency = 3\nlatency_max = 1\n", "latency_max"),
     ("[sensing]\nlatency = 1.5\n", "sensing.latency must be an integer"),
     ("[initial]\nspin = 1.0\n", "unknown config key initial.spin"),
@@ -242,6 +245,7 @@ def _write(tmp_path, text):
     ("[sensing]\nlatency_max = 1000000\n", "sensing.latency_max must be in [0, 1000]"),
 ])
 def test_bad_config_one_line_exit_2_nothing_written(tmp_path, capsys, text, needle):
+    (tmp_path / "null.json").write_text('{"k_n": null}')
     cfg = _write(tmp_path, text)
     out = tmp_path / "out"
     assert main(["montecarlo", str(cfg), "--out", str(out), "--quiet"]) == 2

@@ -236,6 +236,9 @@ def test_tune_improves_and_resume_matches_uninterrupted(tmp_path):
     ('[cost]\nposition = -1.0\n', "cost.position"),
     ('[cost]\nwhatever = 1.0\n', "unknown config key cost.whatever"),
     ('scenario = "circle\n', "cannot parse"),
+    # optimizers whose update needs more than (gradient, state, params) and a schedule
+    ('[optimizer]\nname = "lbfgs"\n', "optax.lbfgs does not run in the tuner's loop"),
+    ('[optimizer]\nname = "rprop"\n', "optax.rprop does not run in the tuner's loop"),
 ])
 def test_bad_configs_one_line_exit_2_nothing_written(tmp_path, capsys, text, word):
     p = tmp_path / "c.toml"
@@ -250,3 +253,40 @@ def test_bad_configs_one_line_exit_2_nothing_written(tmp_path, capsys, text, wor
 def test_missing_config_file(tmp_path, capsys):
     assert main(["tune", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_damaged_checkpoints_refused_in_one_line(tmp_path, capsys):
+    """--resume from a checkpoint that parses but was damaged or edited by hand: one line
+    naming the checkpoint, exit 2 (it was a traceback); nothing more written."""
+    import tomllib
+
+    text = ('scenario = "sim-wind"\nduration = 0.5\niterations = 3\n[draws]\ntrain = 2\n'
+            'validation = 2\n[tune]\ncheckpoint_every = 1\nvalidate_every = 1\n')
+    cfg_path = tmp_path / "c.toml"
+    cfg_path.write_text(text)
+    good = tmp_path / "good"
+    assert run(tc.from_dict(tomllib.loads(text)), good, progress=False, stop_after=1) is None
+    base = dict(np.load(good / "checkpoint.npz"))
+    state = json.loads(str(base["state_json"]))
+
+    def edited(**changes):
+        return dict(state, **changes)
+
+    cases = {"not an object": "[1]",
+             "no history": json.dumps({k: v for k, v in state.items() if k != "history"}),
+             "iteration text": json.dumps(edited(iteration="x")),
+             "history short": json.dumps(edited(iteration=state["iteration"] + 1)),
+             "best theta": json.dumps(edited(best=dict(state["best"], theta=[0.0])))}
+    for i, (name, text) in enumerate(list(cases.items()) + [("theta shape", None)]):
+        out = tmp_path / f"bad{i}"
+        out.mkdir()
+        arrays = dict(base, state_json=np.asarray(text if text is not None
+                                                   else base["state_json"]))
+        if text is None:
+            arrays["theta"] = np.zeros(7)
+        np.savez(out / "checkpoint.npz", **arrays)
+        before = sorted(p.name for p in out.iterdir())
+        assert main(["tune", str(cfg_path), "--out", str(out), "--resume", "--quiet"]) == 2, name
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "cannot resume from" in err, (name, err)
+        assert sorted(p.name for p in out.iterdir()) == before, name

@@ -17,10 +17,10 @@ def cmd_tune(args) -> int:
     from jaxquad._io import check_out_dir
 
     from .config import load
-    from .loop import run
+    from .loop import OUTPUTS, run
 
     cfg = load(args.config)  # validated before anything is written
-    out = check_out_dir(args.out)
+    out = check_out_dir(args.out, files=OUTPUTS)
     res = run(cfg, out, resume=args.resume, progress=not args.quiet)
     v = res["validation"]
     print(f"tuned {res['controller']} on {res['scenario']}: validation RMSE "

@@ -35,7 +35,7 @@ from .config import TuneConfig
 from .objective import (FORWARD_CHUNK, CostWeights, GainSpace, gradient_config,
                         make_objective, value_and_grad_forward)
 
-__all__ = ["PRIMARY_GAINS", "Tuner", "run"]
+__all__ = ["OUTPUTS", "PRIMARY_GAINS", "Tuner", "run"]
 
 PRIMARY_GAINS = {
     "st": ("k_n", "H_n", "k_a", "H_a"),
@@ -56,6 +56,17 @@ def _optimizer(name: str, schedule) -> optax.GradientTransformation:
         raise JaxquadError(f"optax.{name} is not an optimizer taking a learning rate")
     if not isinstance(tx, optax.GradientTransformation):
         raise JaxquadError(f"optax.{name} is not an optimizer")
+    # The loop gives an update the gradient and the parameters only, and the learning rate is
+    # a schedule.  Optimizers that need more (L-BFGS's line search wants the value and the
+    # value function) or a constant rate (rprop) fail there: probe one update now, on a tiny
+    # array, so the config is refused before anything is compiled.
+    try:
+        z = jnp.zeros(1)
+        tx.update(z, tx.init(z), z)
+    except TypeError as e:
+        raise JaxquadError(f"optax.{name} does not run in the tuner's loop (an update with the "
+                           f"gradient and the parameters, a learning-rate schedule): "
+                           f"{str(e).splitlines()[0] if str(e) else type(e).__name__}")
     return tx
 
 
@@ -158,6 +169,10 @@ class Tuner:
                              "failures": int(failed.sum())}
 
 
+# The files a run writes into its --out folder.
+OUTPUTS = ("gains.json", "history.csv", "report.png", "checkpoint.npz", "checkpoint.json")
+
+
 def _checkpoint_paths(out: Path) -> tuple[Path, Path]:
     return out / "checkpoint.npz", out / "checkpoint.json"
 
@@ -191,9 +206,40 @@ def _load_checkpoint(out: Path, tuner: Tuner):
             raise ValueError("optimizer state does not match the config")
         leaves = [jnp.asarray(data[f"opt_{i}"], dtype=jnp.asarray(x).dtype)
                   for i, x in enumerate(tleaves)]
-        return (state, jnp.asarray(data["theta"]), jax.tree_util.tree_unflatten(treedef, leaves))
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        theta = jnp.asarray(data["theta"])
+        _check_checkpoint(state, theta, leaves, tleaves, tuner)
+        return (state, theta, jax.tree_util.tree_unflatten(treedef, leaves))
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
         raise JaxquadError(f"cannot resume from {npz}: {e}".splitlines()[0])
+
+
+def _check_checkpoint(state: Any, theta, leaves, template, tuner: Tuner) -> None:
+    """A checkpoint's content has the shapes and types a resume uses (ValueError if not): a
+    damaged or hand-edited file that still parses must not fail later with a traceback."""
+    def number(x, nullable=False):
+        return (x is None and nullable) or (isinstance(x, (int, float))
+                                            and not isinstance(x, bool))
+
+    if not isinstance(state, dict):
+        raise ValueError("its state is not a JSON object")
+    it, history, best = state.get("iteration"), state.get("history"), state.get("best")
+    if not (isinstance(it, int) and not isinstance(it, bool) and it >= 0):
+        raise ValueError(f"iteration must be a count (got {it!r})")
+    if not (isinstance(history, list) and len(history) == it
+            and all(isinstance(r, dict) for r in history)):
+        raise ValueError(f"history must hold one row per iteration ({it})")
+    if not (isinstance(best, dict) and number(best.get("val_cost"), nullable=True)
+            and isinstance(best.get("theta"), list)
+            and len(best["theta"]) == tuner.theta0.shape[0]
+            and all(number(x) for x in best["theta"]) and number(best.get("stale"))):
+        raise ValueError("best must hold val_cost, theta (one per tuned gain) and stale")
+    if theta.shape != tuner.theta0.shape:
+        raise ValueError(f"theta has shape {theta.shape}, the config tunes "
+                         f"{tuner.theta0.shape[0]} gains")
+    for i, (a, b) in enumerate(zip(leaves, template)):
+        if a.shape != jnp.shape(b):
+            raise ValueError(f"optimizer state opt_{i} has shape {a.shape}, expected "
+                             f"{jnp.shape(b)}")
 
 
 _TUNERS: BoundedCache[Tuner] = BoundedCache(4)  # each holds compiled programs and its draws

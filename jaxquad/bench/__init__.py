@@ -358,19 +358,25 @@ def add_bench_parser(sub) -> None:
 def cmd_bench(args) -> int:
     from .. import _io
 
-    limits = {"batch": 2 ** 20, "memory_horizons": 3600.0, "duration": 3600.0,
-              "grad_duration": 3600.0, "repeats": 1000, "grad_batch": 2 ** 20,
-              "memory_batch": 2 ** 20}
-    for name, hi in limits.items():
+    from ..cli import MIN_DURATION_S
+
+    # (lowest, highest): counts from 1, horizons from one control step (a shorter one
+    # simulates nothing and would report 0 steps/s)
+    limits = {"batch": (1, 2 ** 20), "memory_horizons": (MIN_DURATION_S, 3600.0),
+              "duration": (MIN_DURATION_S, 3600.0), "grad_duration": (MIN_DURATION_S, 3600.0),
+              "repeats": (1, 1000), "grad_batch": (1, 2 ** 20), "memory_batch": (1, 2 ** 20)}
+    for name, (lo, hi) in limits.items():
         vals = getattr(args, name)
         for v in (vals if isinstance(vals, list) else [vals]):
-            if not (math.isfinite(v) and 0 < v <= hi):
-                raise JaxquadError(f"--{name.replace('_', '-')} must be in (0, {hi:g}] "
+            if not (math.isfinite(v) and lo <= v <= hi):
+                lo_s, hi_s = (f"{x:g}" if isinstance(x, float) else str(x) for x in (lo, hi))
+                raise JaxquadError(f"--{name.replace('_', '-')} must be in [{lo_s}, {hi_s}] "
                                    f"(got {v})")
-    if args.json:
+    if args.json is not None:
         target = Path(args.json)
-        if target.is_dir() or not target.parent.is_dir():
-            raise JaxquadError(f"--json {args.json}: not a file in an existing folder")
+        if str(args.json).strip() == "" or target.is_dir() or not target.parent.is_dir():
+            raise JaxquadError(f"--json {args.json!r}: not a file in an existing folder")
+        _io.check_out_dir(target.parent, "--json's folder")  # writable, before the run
     res = run(args.batch, tuple(args.integrator), args.duration, args.repeats, args.grad_batch,
               args.grad_duration, tuple(args.memory_horizons), args.memory_batch,
               tuple(args.skip), progress=lambda msg: print(msg, flush=True))
