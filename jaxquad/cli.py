@@ -104,8 +104,8 @@ def cmd_simulate(args) -> int:
     con = ctl.make(args.controller)
     gains = (ctl.gains_from_dict(con, _read_gains(args.gains)) if args.gains is not None
              else None)
-    out = _io.check_out_dir(args.out, files=SIMULATE_OUTPUTS)  # before the run: a bad --out
-    # must not waste it
+    # before the run: a bad --out must not waste it
+    out = _io.check_out_dir(args.out, files=SIMULATE_OUTPUTS)
     key = None if args.seed is None else jax.random.key(args.seed)
     res = simulate(sc, con, gains, key=key, integrator=args.integrator)
     m = metrics_dict(res.metrics)

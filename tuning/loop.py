@@ -59,10 +59,9 @@ def _optimizer(name: str, schedule) -> optax.GradientTransformation:
     # The loop gives an update the gradient and the parameters only, and the learning rate is
     # a schedule.  Optimizers that need more (L-BFGS's line search wants the value and the
     # value function) or a constant rate (rprop) fail there: probe one update now, on a tiny
-    # array, so the config is refused before anything is compiled.
+    # array, so the config is refused before anything is compiled (traced only: eval_shape).
     try:
-        z = jnp.zeros(1)
-        tx.update(z, tx.init(z), z)
+        jax.eval_shape(lambda z: tx.update(z, tx.init(z), z), jnp.zeros(1))
     except TypeError as e:
         raise JaxquadError(f"optax.{name} does not run in the tuner's loop (an update with the "
                            f"gradient and the parameters, a learning-rate schedule): "
