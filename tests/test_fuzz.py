@@ -58,6 +58,9 @@ _FUZZ = settings(deadline=None, derandomize=True, database=None,
 def fuzz(n: int) -> settings:
     return settings(_FUZZ, max_examples=n)
 
+# Every test here is a fuzz study: a small one in CI, FUZZ_SCALE times larger with JAXQUAD_FULL=1.
+pytestmark = pytest.mark.slow
+
 HAS_MC = importlib.util.find_spec("jaxquad.montecarlo") is not None
 # the session's compilation cache (tests/conftest.py), for main() and the subprocesses
 _SESSION_CACHE = jax.config.jax_compilation_cache_dir

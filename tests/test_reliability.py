@@ -123,6 +123,7 @@ def _check_finite_result(grad, cost, res):
 FAULT_STATS = {"runs": 0, "failed": 0}
 
 
+@pytest.mark.slow  # JAXQUAD_FULL=1: the full study
 @pytest.mark.parametrize("scenario, wind, controller", _fault_cases())
 def test_no_nan_anywhere_inside_the_gain_bounds(scenario, wind, controller):
     """Gains anywhere in the tuner's box (default initial/20 .. initial*20, corners included),
@@ -191,6 +192,7 @@ def _guard_holds(u_sat, sat, F, n_g, dz):
         assert bool(sat)
 
 
+@pytest.mark.slow  # JAXQUAD_FULL=1: the full study
 @settings(HYP, max_examples=300 if FULL else 100)
 @given(vec3, st.floats(-30.0, 1e-3), st.sampled_from([0.0, 1e-7, 1e-4, 1e-2, 1.0, 30.0]),
        st.floats(-7.0, 7.0), vec3)
@@ -210,6 +212,7 @@ def test_theorem1_guard_un_to_g_e3(dirn, dz, scale, yaw, v_d):
     assert np.all(np.isfinite(np.asarray(J)))
 
 
+@pytest.mark.slow  # JAXQUAD_FULL=1: the full study
 @settings(HYP, max_examples=100 if FULL else 40)
 @given(vec3, st.sampled_from([0.0, 1e-9, 1e-7, 1e-5, 1e-3]), st.floats(-7.0, 7.0))
 def test_guidance_frame_at_zero_specific_thrust(dirn, eps, yaw):
@@ -226,6 +229,7 @@ def test_guidance_frame_at_zero_specific_thrust(dirn, eps, yaw):
     np.testing.assert_allclose(np.asarray(R_d, np.float64)[:, 2], expected, atol=1e-5)
 
 
+@pytest.mark.slow  # JAXQUAD_FULL=1: the full study
 @settings(HYP, max_examples=200 if FULL else 60)
 @given(vec3, st.floats(-30.0, 1e-3), st.sampled_from([0.0, 1e-7, 1e-4, 1e-2, 1.0, 30.0]),
        st.floats(1e-6, 1e3), st.booleans(), st.sampled_from([0.0, 1e-7, 1e-5]), vec3)
@@ -444,6 +448,7 @@ def _kill_then_resume(s: dict, command: str, out: Path, rng: random.Random, prog
     return events, assert_outputs_parse(out)
 
 
+@pytest.mark.slow  # JAXQUAD_FULL=1: the full study
 @pytest.mark.parametrize("chain", range(3 if FULL else 1))
 def test_tune_sigkill_then_resume_matches_uninterrupted(tune_setup, chain):
     """`jaxquad tune` SIGKILLed at random moments (during start-up and mid-loop, several times
@@ -542,6 +547,7 @@ def _same_npz(a: Path, b: Path) -> None:
 
 
 @pytest.mark.skipif(not HAS_MC_CLI, reason="jaxquad montecarlo not there yet")
+@pytest.mark.slow  # JAXQUAD_FULL=1: the full study
 @pytest.mark.parametrize("chain", range(2 if FULL else 1))
 def test_montecarlo_sigkill_then_resume_matches_uninterrupted(mc_setup, chain):
     s = mc_setup
@@ -597,6 +603,7 @@ def test_montecarlo_is_bit_identical(mc_setup, tmp_path):
 
 # --- 5. long horizons ----------------------------------------------------------------------------------
 
+@pytest.mark.slow  # JAXQUAD_FULL=1: the full study
 def test_long_horizon_stays_on_so3_and_bounded():
     """The circle in the persistent wind, float32 (benchmarks/long_horizon.py; the hour-long run
     is in BENCHMARKS.md): |R^T R - I| < 1e-5 at every control step, the error bounded and not
