@@ -18,9 +18,13 @@ from . import so3
 from .errors import JaxquadError
 
 __all__ = ["Accumulator", "Metrics", "init", "accumulate", "summarize", "attitude_error",
-           "FAILURE_ERROR_M", "SOURCES", "sums_for", "settle"]
+           "FAILURE_ERROR_M", "SOURCES", "sums_for", "settle", "failure_margin"]
 
 FAILURE_ERROR_M = 5.0  # a position error beyond this (m) counts as a failed run
+# Where the smooth failure penalty starts (`failure_margin`): half the error bound, and a tilt
+# of 60 deg (the failure is at 90 deg; the guidance frame commands at most 28.6 deg).
+MARGIN_ERROR_FRACTION = 0.5
+MARGIN_COS_TILT = 0.5
 
 
 class Accumulator(NamedTuple):
@@ -35,6 +39,7 @@ class Accumulator(NamedTuple):
     sat: Array          # control steps with rotor or u_n saturation
     sat_excess: Array   # sum of sum_i (f_cmd,i - f_sat,i)^2, N^2 (a smooth saturation penalty)
     heading_err: Array  # max |yaw - path tangent yaw| where the path speed > 0.1 m/s, rad
+    fail_margin: Array  # sum of failure_margin over the steps before a failure (from t = 0)
     prev_f: Array       # (4,) previous rotor command, N
     failed: Array       # bool
     fail_time: Array    # s (inf when not failed)
@@ -53,6 +58,10 @@ class Metrics(NamedTuple):
       saturation_fraction: fraction of control steps with rotor or tilt/thrust saturation.
       saturation_excess: mean of sum_i (commanded - clipped f_i)^2, N^2.
       heading_error_max_deg: largest yaw deviation from the path tangent, deg.
+      failure_proximity: integral over the flight, from t = 0 to a failure, of
+        `failure_margin` (s): 0 while the position error stays under half the failure bound
+        and the tilt under 60 deg; a smooth penalty of runs that approach a failure (the
+        failure flag itself has no derivative).
       failed: bool.
       fail_time: s, inf if the run did not fail.
     """
@@ -66,6 +75,7 @@ class Metrics(NamedTuple):
     saturation_fraction: Array
     saturation_excess: Array
     heading_error_max_deg: Array
+    failure_proximity: Array
     failed: Array
     fail_time: Array
 
@@ -76,7 +86,7 @@ SOURCES = {"rmse_m": ("sq_err",), "mse_m2": ("sq_err",), "max_abs_error_m": ("ma
            "attitude_error_mean": ("att_err",), "effort": ("effort",),
            "chattering_index": ("tv", "prev_f"), "saturation_fraction": ("sat",),
            "saturation_excess": ("sat_excess",), "heading_error_max_deg": ("heading_err",),
-           "failed": (), "fail_time": ()}
+           "failure_proximity": ("fail_margin",), "failed": (), "fail_time": ()}
 _ALWAYS = ("n", "failed", "fail_time")
 _PIECEWISE_CONSTANT = ("n", "sat", "fail_time")  # zero derivative in the gains
 
@@ -111,8 +121,22 @@ def attitude_error(R: Array, R_d: Array) -> Array:
 def init(f0: Array) -> Accumulator:
     """An empty accumulator; f0 (4,) the rotor command before the first step."""
     z = jnp.zeros((), f0.dtype)
-    return Accumulator(z, z, jnp.zeros(3, f0.dtype), z, z, z, z, z, z, f0,
+    return Accumulator(z, z, jnp.zeros(3, f0.dtype), z, z, z, z, z, z, z, f0,
                        jnp.zeros((), bool), jnp.full((), jnp.inf, f0.dtype))
+
+
+def failure_margin(err2: Array, cos_tilt: Array) -> Array:
+    """How far past the failure margins a state is: (err2 / E^2 - f^2)_+^2 + (c - cos_tilt)_+^2,
+    with E = FAILURE_ERROR_M, f = MARGIN_ERROR_FRACTION and c = MARGIN_COS_TILT; C^1, and 0
+    inside both margins.
+
+    Args:
+      err2: |p - p_d|^2, m^2.
+      cos_tilt: R[2, 2], the cosine of the tilt (1 level, 0 at 90 deg).
+    """
+    pos = jnp.maximum(err2 / FAILURE_ERROR_M ** 2 - MARGIN_ERROR_FRACTION ** 2, 0.0)
+    tilt = jnp.maximum(MARGIN_COS_TILT - cos_tilt, 0.0)
+    return pos * pos + tilt * tilt
 
 
 def _wrap(a: Array) -> Array:
@@ -169,6 +193,9 @@ def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_s
     if want("sat_excess"):
         f_cmd_s = jnp.where(safe, f_cmd, acc.prev_f)
         new["sat_excess"] = acc.sat_excess + w * jnp.sum((f_cmd_s - f_sat_s) ** 2)
+    if want("fail_margin"):  # from t = 0: failures happen in the transient too
+        new["fail_margin"] = acc.fail_margin + jnp.where(safe, failure_margin(err2, Rc[2][2]),
+                                                         0.0)
     if want("heading_err"):
         yaw = jnp.arctan2(Rc[1][0], Rc[0][0])
         vdx, vdy, _ = so3.components(v_d)
@@ -197,6 +224,7 @@ def summarize(acc: Accumulator, control_dt: float,
         saturation_fraction=acc.sat / n,
         saturation_excess=acc.sat_excess / n,
         heading_error_max_deg=jnp.degrees(acc.heading_err),
+        failure_proximity=acc.fail_margin * control_dt,
         failed=acc.failed,
         fail_time=acc.fail_time,
     )

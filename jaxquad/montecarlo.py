@@ -10,8 +10,11 @@ is reproducible from (seed, i) alone: its key is `fold_in(key(seed), i)`, split 
     control latency in whole control steps),
   * the initial-state offsets (position, attitude; uniform per axis),
 
-so a study gives the same numbers whatever its chunk size, device count or interruption.  All
-controllers see the same draws (common random numbers).
+so a study draws the same random inputs whatever its chunk size, device count or interruption
+(bit for bit), and a resumed study writes the same bytes as an uninterrupted one.  Another
+chunk size or device count can change a block's width and with it XLA's float rounding: the
+metrics then agree to float32 rounding, which a chaotic run (rotors saturated at every step)
+can amplify to a percent.  All controllers see the same draws (common random numbers).
 
     summary = run_study({"scenario": "circle", "wind": "persistent", "draws": 1000,
                          "controllers": ["st", "pd"], "uncertainty": {"mass": 0.1}})

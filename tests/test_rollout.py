@@ -179,3 +179,33 @@ def test_tie_to_keeps_values_exact_and_compiles_away():
     hlo = jax.jit(lambda g, x: tie_to(g, x)).lower(1.0, tree[0]).compile().as_text()
     assert "select" not in hlo and "reduce" not in hlo
     assert tie_to(jnp.arange(3), tree) is tree  # no float input: nothing to tie to
+
+
+def test_failure_proximity_is_zero_in_clean_flight_and_smooth_toward_a_failure():
+    """The smooth part of the failure penalty: 0 for a clean run; for a run that flips (the
+    literal paper surface from 60 deg) positive, with a finite, nonzero derivative in the gains
+    where the failure flag has none; `failure_margin` is 0 inside its margins and C^1 at them."""
+    clean = ro.simulate("circle", duration=1.0, integrator="euler").metrics
+    assert float(clean.failure_proximity) == 0.0 and not bool(clean.failed)
+
+    sc = scn.get("hover-fan", wind="none", duration=0.5).replace(  # it fails at 0.24 s
+        initial_attitude_error=(1.0, 0.0, 0.0), transient=0.0)
+    cfg = ro.RolloutConfig(sc, C.super_twisting(surface="paper"), log=False, integrator="euler")
+    p, draw = ro.default_params(), sc.disturbance.nominal()
+
+    def metric(k_a, name):
+        return getattr(ro.rollout(cfg, C.STGains(k_a=k_a), p, draw).metrics, name)
+
+    m = jax.jit(lambda k: ro.rollout(cfg, C.STGains(k_a=k), p, draw).metrics)(8.0)
+    assert bool(m.failed) and float(m.failure_proximity) > 0.0
+    g = float(jax.jit(jax.grad(lambda k: metric(k, "failure_proximity")))(8.0))
+    assert np.isfinite(g) and g != 0.0
+    assert float(jax.grad(lambda k: metric(k, "failed").astype(float))(8.0)) == 0.0
+
+    E2, c = M.FAILURE_ERROR_M ** 2, M.MARGIN_COS_TILT
+    inside = M.failure_margin(jnp.asarray([0.0, 0.2 * E2, 0.25 * E2]), jnp.asarray([1.0, 0.7, c]))
+    np.testing.assert_array_equal(inside, 0.0)
+    np.testing.assert_allclose(M.failure_margin(jnp.float32(0.36 * E2), jnp.float32(0.0)),
+                               (0.36 - 0.25) ** 2 + c ** 2, rtol=1e-5)
+    d = jax.grad(M.failure_margin, argnums=(0, 1))(jnp.float32(0.25 * E2), jnp.float32(c))
+    np.testing.assert_array_equal(d, [0.0, 0.0])  # C^1 at the margins

@@ -177,13 +177,29 @@ def test_tuning_on_two_devices_compiles_its_programs_once():
     assert r.stdout.split("OUT", 1)[1].split() == ["1", "1"], r.stdout
 
 
-def test_aggregates():
+def test_aggregates(x64):
     c = jnp.array([1.0, 2.0, 3.0, 10.0])
     assert float(aggregate(c, "mean")) == 4.0
     assert float(aggregate(c, "cvar", alpha=0.25)) == 10.0
     assert float(aggregate(c, "cvar", alpha=0.5)) == 6.5
+    assert float(aggregate(c, "cvar", alpha=1.0)) == 4.0
+    assert float(aggregate(c, "cvar", alpha=0.1)) == 10.0  # less than one draw: the worst
     sm = float(aggregate(c, "smoothmax", temperature=0.05))
     assert 4.0 < sm <= 10.0 + 1e-6 and sm > 9.0
+    # CVaR of the empirical distribution: alpha n = 2.5 worst of 0..9 -> (9 + 8 + 0.5 7) / 2.5
+    ten = jnp.arange(10.0)
+    np.testing.assert_allclose(float(aggregate(ten, "cvar", alpha=0.25)), 8.2, rtol=1e-12)
+    # alpha n = 7 exactly, though 0.07 * 100 rounds to 7.000000000000001: the worst 7 of 0..99
+    np.testing.assert_allclose(float(aggregate(jnp.arange(100.0), "cvar", alpha=0.07)), 96.0,
+                               rtol=1e-12)
+    # every aggregate's gradient is that of its value (central differences, float64)
+    w = jnp.linspace(0.5, 1.5, 32).at[5].set(1.9)
+    for kind, kw in (("mean", {}), ("cvar", {"alpha": 0.3}), ("smoothmax", {"temperature": 0.1})):
+        f = lambda th, kind=kind, kw=kw: aggregate(th * w + th ** 2, kind, **kw)  # noqa: E731
+        g = float(jax.grad(f)(1.3))
+        h = 1e-6
+        fd = (float(f(1.3 + h)) - float(f(1.3 - h))) / (2 * h)
+        np.testing.assert_allclose(g, fd, rtol=1e-7, err_msg=kind)
 
 
 @settings(max_examples=50, deadline=None)

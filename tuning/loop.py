@@ -277,7 +277,11 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
     out = Path(out) if out is not None else None
     theta, opt_state = tuner.theta0, tuner.tx.init(tuner.theta0)
     history: list[dict[str, Any]] = []
-    best = {"val_cost": math.inf, "theta": [float(x) for x in tuner.theta0], "stale": 0}
+    init_cost, init_val = tuner.evaluate(tuner.theta0, tuner.val_draws)
+    # The starting gains compete too: if no iterate beats them on the validation draws, they
+    # are what the run returns (early stopping keeps the best gains seen, the first included).
+    best = {"val_cost": init_cost if math.isfinite(init_cost) else math.inf,
+            "theta": [float(x) for x in tuner.theta0], "stale": 0}
     start = 0
     if out is not None:  # temporaries of a killed run's unfinished writes
         _io.remove_stale_temporaries(out)
@@ -299,7 +303,6 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
                 for k, v in row.items():
                     if v is None:
                         row[k] = float("nan")
-    init_cost, init_val = tuner.evaluate(tuner.theta0, tuner.val_draws)
     n_iter = top["iterations"]
     bar = None
     if progress:

@@ -2,7 +2,11 @@
 
     J(gains) = aggregate_over_draws( w_pos * MSE + w_att * attitude error + w_eff * effort
                                      + w_chat * chattering + w_sat * saturation excess
-                                     + w_fail * failed )
+                                     + w_fail * (failed + failure proximity) )
+
+The saturation excess and the failure proximity (`metrics.failure_margin` integrated over the
+flight) are the smooth penalties: both are 0 in a clean flight and have a derivative where the
+saturation and failure flags have none.
 
 Gains are tuned in an unconstrained space theta: gain = exp(log_lo + (log_hi - log_lo) *
 sigmoid(theta)), which keeps every gain positive and inside the user's [lo, hi] bounds with a
@@ -83,29 +87,40 @@ class GainSpace(NamedTuple):
 
 
 def aggregate(costs, kind: str = "mean", alpha: float = 0.25, temperature: float = 0.1):
-    """Aggregate per-draw costs (n,): mean, CVaR_alpha (mean of the worst alpha-fraction), or a
-    smooth maximum (temperature * logsumexp(c / temperature) relative to the mean scale)."""
+    """Aggregate per-draw costs (n,): their mean; CVaR_alpha, the mean of the worst
+    alpha-fraction of the draws (alpha n of them: when that is not a whole number the boundary
+    draw counts with its fraction, Rockafellar & Uryasev's CVaR of the empirical distribution);
+    or a smooth maximum, t logsumexp(c / t) - t log n with the temperature t = temperature x
+    mean(c) (the mean is part of the objective, so the gradient is that of the value)."""
     if kind == "mean":
         return jnp.mean(costs)
     if kind == "cvar":
-        k = max(1, int(np.ceil(alpha * costs.shape[0])))
-        return jnp.mean(jax.lax.top_k(costs, k)[0])
+        n = costs.shape[0]
+        m = alpha * n
+        # whole draws plus a fraction; the tolerance keeps 0.07 * 100 = 7.000000000000001 at 7
+        k = min(n, max(1, int(np.ceil(m - 1e-9 * max(1.0, m)))))
+        worst = jax.lax.top_k(costs, k)[0]
+        frac = min(max(m - (k - 1), 0.0), 1.0)  # the k-th worst draw's weight, in (0, 1]
+        weights = np.ones(k)
+        weights[-1] = frac
+        return jnp.sum(worst * jnp.asarray(weights, costs.dtype)) / (k - 1 + frac)
     if kind == "smoothmax":
-        scale = jax.lax.stop_gradient(jnp.mean(costs)) + 1e-12
-        t = temperature * scale
+        t = temperature * jnp.mean(costs) + 1e-12
         return t * (jax.nn.logsumexp(costs / t) - jnp.log(costs.shape[0]))
     raise JaxquadError(f"unknown aggregate {kind!r}; choose one of {', '.join(AGGREGATES)}")
 
 
-# The `Metrics` field each weight of `CostWeights` multiplies.
-_TERMS = {"position": "mse_m2", "attitude": "attitude_error_mean", "effort": "effort",
-          "chattering": "chattering_index", "saturation": "saturation_excess",
-          "failure": "failed"}
+# The `Metrics` fields each weight of `CostWeights` multiplies.  The failure term is the flag
+# (no derivative) plus its smooth part, `failure_proximity`, which is 0 unless a run nears the
+# failure criteria, and then pushes the gains away from them.
+_TERMS = {"position": ("mse_m2",), "attitude": ("attitude_error_mean",), "effort": ("effort",),
+          "chattering": ("chattering_index",), "saturation": ("saturation_excess",),
+          "failure": ("failed", "failure_proximity")}
 
 
 def _weighted_terms(w: CostWeights) -> list[tuple[float, str]]:
     """(weight, metric name) of each term of nonzero weight."""
-    return [(getattr(w, k), m) for k, m in _TERMS.items() if getattr(w, k) != 0]
+    return [(getattr(w, k), m) for k, ms in _TERMS.items() if getattr(w, k) != 0 for m in ms]
 
 
 def cost_metrics(w: CostWeights) -> tuple[str, ...]:
