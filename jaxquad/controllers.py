@@ -267,13 +267,14 @@ def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, s
 
     Returns (R_d, Omega_d, dOmega_d, u_n saturated, saturated flag).
 
-    rates = "jvp" (default): Omega_d = (R_d^T dR_d/dt)^vee exactly, by a forward-mode derivative
+    rates = "jvp": Omega_d = (R_d^T dR_d/dt)^vee exactly, by a forward-mode derivative
     of the guidance map along the motion (dp = v; dv = the acceleration the current thrust
     axis produces, g e3 - ((g e3 - u_n) . R e3) R e3, not u_n itself: a level vehicle does not
     yet accelerate sideways, and assuming it does flips the sign of Omega_d in transients; the
-    reference's own derivatives; d extra = extra_rate); dOmega_d by a backward
-    difference of that exact Omega_d.  rates = "fd": the paper's finite difference of R_d
-    (experiments, §4) with dOmega_d = 0, the ST absorbing the rest (DESIGN §3e).
+    reference's own derivatives; d extra = extra_rate; exact for that estimated acceleration,
+    which leaves out drag); dOmega_d by a backward difference of that Omega_d.  rates = "fd"
+    (the controllers' default): the paper's finite difference of R_d (experiments, §4) with
+    dOmega_d = 0, the ST absorbing the rest (DESIGN §3e).
     """
     g = params.gravity
     lim = limits(params)
@@ -310,12 +311,23 @@ def _initial_frame(un_fn, params, heading, state, ref, extra):
     return guidance_frame(u_n, g, heading_vector(ref.v, ref.yaw, heading))
 
 
-def _cascade_init(un_fn_of: Callable, heading: str) -> Callable:
-    """`init` of the stateless-position baselines: the first R_d and a zero Omega_d."""
+def _initial_rates(un_fn, params, heading, rates, state, ref, R_d, extra=None, extra_rate=None):
+    """Omega_d before the first step: 0 for rates="fd"; for "jvp" the exact Omega_d of the first
+    step itself, so that its backward difference dOmega_d starts at 0 (from 0 it was a one-step
+    spike of Omega_d / dt: 50 rad/s^2 in yaw at the circle's start, past the rotors' range)."""
+    z = jnp.zeros_like(state.p)
+    if rates != "jvp":
+        return z
+    return _desired(un_fn, params, heading, rates, state, ref, R_d, z, 1.0, extra, extra_rate)[1]
+
+
+def _cascade_init(un_fn_of: Callable, heading: str, rates: str) -> Callable:
+    """`init` of the stateless-position baselines: the first R_d and Omega_d."""
 
     def init(gains, params, state, ref):
-        z = jnp.zeros_like(state.p)
-        return _CascadeState(_initial_frame(un_fn_of(gains), params, heading, state, ref, None), z)
+        R_d = _initial_frame(un_fn_of(gains), params, heading, state, ref, None)
+        return _CascadeState(R_d, _initial_rates(un_fn_of(gains), params, heading, rates, state,
+                                                 ref, R_d))
 
     return init
 
@@ -373,7 +385,10 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
     def init(gains, params, state, ref):
         z = jnp.zeros_like(state.p)
         R_d = _initial_frame(un_law(gains), params, heading, state, ref, z)
-        return _STState(w_n=z, w_a=z, R_d=R_d, Omega_d=z)
+        s_n = sliding_variable(state.v - ref.v, state.p - ref.p, gains.k_n)
+        dw_n = -gains.coefficients()[1] * jnp.tanh(gains.sharp_n * s_n)  # as in the first update
+        Omega_d = _initial_rates(un_law(gains), params, heading, rates, state, ref, R_d, z, dw_n)
+        return _STState(w_n=z, w_a=z, R_d=R_d, Omega_d=Omega_d)
 
     def update(gains, params, cs: _STState, state, ref, dt):
         c_n, b_n, c_a, b_a = gains.coefficients()
@@ -428,7 +443,7 @@ def pd(rates: str = "fd", heading: str = "tangent") -> Controller:
             return ref.a - gains.kp_n * (p - ref.p) - gains.kd_n * (v - ref.v)
         return un_fn
 
-    init = _cascade_init(un_fn_of, heading)
+    init = _cascade_init(un_fn_of, heading, rates)
 
     def update(gains, params, cs, state, ref, dt):
         R_d, Omega_d, _, u_n, sat = _desired(un_fn_of(gains), params, heading, rates, state, ref,
@@ -466,7 +481,7 @@ def smc(rates: str = "fd", heading: str = "tangent") -> Controller:
             return ref.a - gains.k_n * e_v - gains.K_n * _sat(s_n / gains.phi_n)
         return un_fn
 
-    init = _cascade_init(un_fn_of, heading)
+    init = _cascade_init(un_fn_of, heading, rates)
 
     def update(gains, params, cs, state, ref, dt):
         R_d, Omega_d, dOmega_d, u_n, sat = _desired(un_fn_of(gains), params, heading, rates,
@@ -495,7 +510,7 @@ def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
             return ref.a - gains.k_x * (p - ref.p) - gains.k_v * (v - ref.v)
         return un_fn
 
-    init = _cascade_init(un_fn_of, heading)
+    init = _cascade_init(un_fn_of, heading, rates)
 
     def update(gains, params, cs, state, ref, dt):
         R_d, Omega_d, dOmega_d, u_n, sat = _desired(un_fn_of(gains), params, heading, rates,

@@ -624,7 +624,7 @@ class Dryden(Disturbance):
     With h the altitude in ft: L_w = h, L_u = L_v = h / (0.177 + 0.000823 h)^1.2 ft;
     sigma_w = 0.1 W20, sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)^0.4, W20 the wind speed
     at 20 ft (light 15 kn = 7.72 m/s, moderate 30 kn, severe 45 kn).  At h = 1.5 m (4.92 ft),
-    light: L_u = L_v = 11.64 m, L_w = 1.5 m, sigma_u = sigma_v = 1.53 m/s, sigma_w = 0.77 m/s.
+    light: L_u = L_v = 11.66 m, L_w = 1.5 m, sigma_u = sigma_v = 1.53 m/s, sigma_w = 0.77 m/s.
     (MIL-HDBK-1797 states the form for h >= 10 ft; it is applied here as written.)
 
     A pure function of (t, p, draw) has no filter state, so each component c is a sum of

@@ -29,9 +29,12 @@ Why: the attitude loops are linear at flight amplitudes, and a margin of 2 on th
 survives closing the angle loop around it; the velocity loop is strongly nonlinear at the
 scenarios' amplitudes (tilt limit, thrust and rotor saturation), and a margin of 2 there does
 not survive closing the position loop.  Measured: with K_vel = 0.5 Ku_vel = 10.9 the
-position-loop search finds Ku_pos = 0.43, and its P-rule gains (kp_n = 2.37, kd_n = 10.9) fly
-sim-nominal and sim-gust (RMSE 12 cm) but lose sim-wind (RMSE 3.6 m, chattering 271 N/s); a
-hand sweep on the three cases (kp_n = 0.4-0.8 kd_n) puts the flight limit of kd_n at 5-7.  With
+position-loop search found Ku_pos = 0.43 when this was written (session 3) and finds 0.12 on
+the current code (session 17; the search over this saturating loop is sensitive, below).  The
+P-rule gains of the first, kp_n = 2.37, kd_n = 10.9, fly sim-nominal and sim-gust (RMSE 13.6
+/ 13.7 cm) but lose sim-wind; those of the second, kp_n = 0.65, fly all three but 30-38 cm off
+(session 17, euler); a hand sweep on the three cases (kp_n = 0.4-0.8 kd_n) puts the flight
+limit of kd_n at 5-7.  With
 0.2 Ku on both navigation loops (kp_n = 0.840, kd_n = 4.356) every case flies but slowly (RMSE
 9-10 cm, circle 2.6 cm): the outermost loop has no loop closed around it, so its margin need
 not be kept for one, and 0.5 Ku is the rule there.  Both rules need Ku only (no Tu), which
@@ -75,8 +78,10 @@ Numbers (AR.Drone 2.0 preset, `tune()`):
            => kp_n = 2.100 1/s^2, kd_n = 4.356 1/s
   (the `PDGains` defaults; they fly sim-nominal, sim-gust and sim-wind, RMSE 1.2-3.6 cm).
 Sensitivity of the navigation numbers: rk4 instead of euler 21.84 / 0.939; 6 s instead of 4 s
-21.78 / 1.044; the start of sim-wind instead of sim-nominal 14.78 / 1.85 (the wind adds to the
-step), i.e. kp_n 2.05-2.73, kd_n 2.96-4.37.
+21.78 / 1.098 (1.044 in session 3; 1.073 with kp_a, kd_a rounded to 4730.6, 100.0: the position
+loop's Ku moves by percents with the sixth digit of the attitude gains); the start of sim-wind
+instead of sim-nominal 14.78 / 1.85 (the wind adds to the step), i.e. kp_n 2.05-2.73, kd_n
+2.96-4.37.
 
 Why not the classic ZN PD rule (Kp = 0.8 Ku, Td = Tu/8) on the navigation loops.  It needs
 Tu, which the flight experiment does not have (latch, above).  A relay experiment
@@ -93,13 +98,17 @@ it (`rates="jvp"`: failed at 0.54-0.58 s), nor a softer yaw loop (per-axis gains
 first demand to saturate the rotors, and the clipped mixer then loses roll and pitch): that
 fails at 6.7-7.1 s, saturated all the time (sim-nominal and sim-wind, rk4, measured).  So
 the navigation gains keep the Ku-only rules.  (The classic PD rule on the angle loop alone,
-kp_a = 7568, kd_a = 147.3 with the `PDGains` navigation gains, does fly: RMSE 1.23 / 2.84 /
-3.65 cm in the three cases against 1.18 / 2.80 / 3.63 cm, chattering 0.34 against 0.19 N/s,
-measured.  The defaults keep one rule, the P rule, on every attitude loop.)
+kp_a = 7568, kd_a = 147.3 with the `PDGains` navigation gains, does fly: RMSE 1.22 / 2.69 /
+3.65 cm in the three cases against 1.18 / 2.67 / 3.63 cm, chattering 0.34 against 0.19 N/s,
+measured (session 17, with the gust after the transient; `disturbances.GaussianGusts`).  The
+defaults keep one rule, the P rule, on every attitude loop.)
 
 Attitude ultimate gains are found by bisection in log K on `oscillation_growth` of a small step
 response (small enough that rotors and tilt do not saturate: the attitude loops are linear in
-flight too).  `tune()` returns every Ku, Tu and the gains (`ZNResult`); `tune_attitude()` runs
+flight too).  Its criterion, the late error grown past the initial step, sits slightly above
+the onset of a sustained oscillation when the marginal cycle is smaller than the step: for the
+angle loop it returns 94.61 where the exact discrete-time limit (200 Hz hold, one-period delay,
+K_rate = 100) is 94.43, 0.2 % (the rate loop's 200.0 is exact).  `tune()` returns every Ku, Tu and the gains (`ZNResult`); `tune_attitude()` runs
 the first two loops only, `tune_navigation()` the last two.
 """
 

@@ -96,3 +96,19 @@ def test_per_axis_gains_are_accepted():
     g = dataclasses.replace(C.STGains(), k_n=jnp.array([2.5, 2.5, 3.0]))
     m = simulate("circle", "st", g, duration=8.0).metrics
     assert float(m.rmse_m) < 0.01
+
+
+def test_exact_desired_rates_start_without_a_spike():
+    """rates="jvp": the controllers start from the exact Omega_d of their first step, so its
+    backward-differenced dOmega_d starts at 0 (from Omega_d = 0 it spiked: Lee's first yaw
+    command on the circle was 54 rad/s^2, past the rotors' range, against ~4 at the next steps);
+    rates="fd" starts from 0 as before."""
+    from jaxquad import rollout as ro
+
+    for con in (C.lee(rates="jvp"), C.smc(rates="jvp"), C.super_twisting(rates="jvp")):
+        log = ro.simulate("circle", con, duration=0.05, integrator="euler").log
+        u_a = np.abs(np.asarray(log.u_a))
+        assert u_a[0, 2] < 2 * u_a[1:4, 2].max() + 1.0, (con.name, u_a[:4])
+    sc, p = scn.get("circle"), ro.default_params()
+    cs = C.lee(rates="fd").init(C.LeeGains(), p, ro.initial_state(sc, p), sc.trajectory(0.0))
+    np.testing.assert_array_equal(cs.Omega_d, 0.0)
