@@ -29,7 +29,8 @@ import numpy as np
 from .errors import JaxquadError
 
 __all__ = ["FIGURES", "names", "resolve", "make_figures", "Flight", "Flights", "tracking_figure",
-           "path3d_figure", "yaw_figure", "vectors_figure", "sliding_figure", "add_figures_parser"]
+           "path3d_figure", "yaw_figure", "break_wraps", "vectors_figure", "sliding_figure",
+           "add_figures_parser"]
 
 ALT = np.array([1.0, 1.0, -1.0])  # NED -> (north, east, altitude)
 AXES = ("x north (m)", "y east (m)", "altitude (m)")
@@ -142,6 +143,9 @@ def path3d_axes(ax, flight: Flight, label: str = "vehicle", ref: bool = True, **
     if ref:
         ax.plot(r[:, 0], r[:, 1], r[:, 2], label="reference", **REF)
     ax.plot(p[:, 0], p[:, 1], p[:, 2], label=label, lw=1.2, **kw)
+    from .plots import set_min_zspan
+
+    set_min_zspan(ax, r[:, 2], p[:, 2])
     ax.set_xlabel("x north (m)")
     ax.set_ylabel("y east (m)")
     ax.set_zlabel("altitude (m)")
@@ -155,12 +159,12 @@ def path3d_figure(flight: Flight, title: str = ""):
     path3d_axes(ax, flight)
     ax.legend(loc="upper left")
     rm = float(flight.metrics.rmse_m) * 100
-    fig.suptitle(title or f"{flight.scenario}: 3D path (RMSE {rm:.2f} cm)")
+    fig.suptitle(title or f"{flight.scenario}: 3D path (RMSE {rm:.3g} cm)")
     fig.tight_layout()
     return fig
 
 
-def _break_wraps(t, y, jump=180.0):
+def break_wraps(t, y, jump=180.0):
     """Insert NaN where a wrapped angle jumps, so the line breaks instead of drawing a wall."""
     idx = np.nonzero(np.abs(np.diff(y)) > jump)[0] + 1
     return np.insert(t.astype(float), idx, np.nan), np.insert(y.astype(float), idx, np.nan)
@@ -178,7 +182,7 @@ def yaw_figure(flight: Flight, wrapped: bool = True, title: str = ""):
         y = np.degrees(np.angle(np.exp(1j * y)) if wrapped else np.unwrap(y))
         tt, yy = _dec(t, y)
         if wrapped:
-            tt, yy = _break_wraps(tt, yy)
+            tt, yy = break_wraps(tt, yy)
         ax.plot(tt, yy, label=lab, **style)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("yaw ψ (deg)" + ("" if wrapped else ", continuous"))
@@ -259,7 +263,7 @@ def _fig04(F: Flights):
         f = F(sc)
         ax = fig.add_subplot(2, 2, k + 1, projection="3d")
         path3d_axes(ax, f)
-        ax.set_title(f"{lab}: RMSE {float(f.metrics.rmse_m) * 100:.2f} cm", loc="left")
+        ax.set_title(f"{lab}: RMSE {float(f.metrics.rmse_m) * 100:.3g} cm", loc="left")
         if k == 0:
             ax.legend(loc="upper left")
     a = fig.add_subplot(2, 2, 4)
@@ -315,7 +319,7 @@ def _comparison(scenario: str, number: int, what: str):
             f = F(scenario, c)
             ax = fig.add_subplot(2, 2, k + 1, projection="3d")
             path3d_axes(ax, f, color=f"C{k}")
-            ax.set_title(f"({'abc'[k]}) {f.label}: RMSE {float(f.metrics.rmse_m) * 100:.2f} cm",
+            ax.set_title(f"({'abc'[k]}) {f.label}: RMSE {float(f.metrics.rmse_m) * 100:.3g} cm",
                          loc="left")
         a = fig.add_subplot(2, 2, 4)
         for k, c in enumerate(("st", "pd", "smc", "lee")):
@@ -326,7 +330,8 @@ def _comparison(scenario: str, number: int, what: str):
         a.set_ylabel("|p - p_d| (cm)")
         a.set_title("(d) position error, all controllers", loc="left")
         a.legend(loc="upper right")
-        fig.suptitle(f"Fig. {number}: ST vs PD vs conventional SMC, {what} (helix)")
+        fig.suptitle(f"Fig. {number}: ST vs PD vs conventional SMC (and Lee SE(3)), {what} "
+                     "(helix)")
         fig.tight_layout()
         return fig
 
@@ -485,7 +490,7 @@ def make_figures(out: str | Path, only: list[str] | None = None, duration: float
     written: list[Path] = []
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from ._progress import progress_bar as tqdm
 
         bar = tqdm(selected, desc="figures", unit="fig", dynamic_ncols=True)
     for name in (bar if bar is not None else selected):
@@ -541,7 +546,8 @@ def add_figures_parser(sub) -> None:
                    "default: all (see --list)")
     s.add_argument("--list", action="store_true", help="print the figure names and exit")
     s.add_argument("--duration", type=float, default=None,
-                   help="shorten every flight to this many seconds (default: the presets')")
+                   help="shorten every flight to this many seconds (default: the presets'; "
+                   "a Gaussian gust moves into the shortened flight)")
     s.add_argument("--integrator", default="rk4", choices=["rk4", "euler"])
     s.add_argument("--dpi", type=int, default=None, help="PNG resolution (default: the style's)")
     s.add_argument("--formats", default="png,pdf", help="comma-separated: png, pdf, svg "

@@ -740,7 +740,7 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
         return [programs[(j, i < env_chunks)] for j in range(len(study.controllers))]
 
     t_series = _t_series(study)
-    from tqdm.auto import tqdm
+    from ._progress import progress_bar as tqdm
 
     bar = tqdm(total=n_chunks, initial=len(done), unit="chunk", disable=not progress,
                desc=f"montecarlo {n} draws")
@@ -823,11 +823,12 @@ def _summarize(study: Study, merged: dict) -> dict:
 
 
 def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
+    # jaxquad.plots first: headless by default, but never over the backend Jupyter chose
+    # (matplotlib.use("Agg") here hid every later figure of a notebook that ran a study)
+    from .plots import style
     import matplotlib.pyplot as plt
 
+    style()
     labels = [s.label for s in study.controllers]
     arrays = {}
     for k, v in merged.items():

@@ -14,13 +14,24 @@ if not os.environ.get("MPLBACKEND") and "ipykernel" not in sys.modules:
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["style", "flight_figure"]
+__all__ = ["style", "flight_figure", "set_min_zspan"]
 
 STYLE = {
     "figure.dpi": 100, "savefig.dpi": 110, "axes.grid": True, "grid.alpha": 0.3,
     "axes.spines.top": False, "axes.spines.right": False, "font.size": 9,
     "legend.fontsize": 8, "legend.frameon": False,
 }
+
+
+def set_min_zspan(ax, *zs, span: float = 0.5) -> None:
+    """Give a 3D axes' vertical axis at least `span` (m) around the data `zs`: autoscaled, a
+    flight that holds its altitude to a millimetre draws its take-off transient as a tall spike
+    beside metres of horizontal path."""
+    z = np.concatenate([np.ravel(np.asarray(a, float)) for a in zs])
+    z = z[np.isfinite(z)]
+    if z.size and z.max() - z.min() < span:
+        mid = 0.5 * (z.max() + z.min())
+        ax.set_zlim(mid - span / 2, mid + span / 2)
 
 
 def style() -> None:
@@ -41,6 +52,7 @@ def flight_figure(log, title: str = ""):
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     ax.plot(r[:, 0], r[:, 1], _altitude(r[:, 2]), "k--", lw=1, label="reference")
     ax.plot(p[:, 0], p[:, 1], _altitude(p[:, 2]), "C0", lw=1.2, label="vehicle")
+    set_min_zspan(ax, _altitude(r[:, 2]), _altitude(p[:, 2]))
     ax.set_xlabel("x north (m)")
     ax.set_ylabel("y east (m)")
     ax.set_zlabel("altitude (m)")

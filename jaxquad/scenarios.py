@@ -110,5 +110,22 @@ def get(name: str, wind: str | None = None, duration: float | None = None) -> Sc
     if duration is not None:
         if not (duration > 0 and duration < 1e6):
             raise JaxquadError(f"duration must be a positive number of seconds (got {duration})")
-        sc = sc.replace(duration=float(duration), transient=min(sc.transient, 0.5 * duration))
+        short = sc.replace(duration=float(duration), transient=min(sc.transient, 0.5 * duration))
+        sc = short.replace(disturbance=_gusts_within(sc.disturbance, sc, short))
     return sc
+
+
+def _gusts_within(family: Any, before: Scenario, after: Scenario) -> Any:
+    """Gaussian gusts whose window no longer fits a shortened flight (their centre plus two of
+    the widest sigmas past its end) moved into it: the window keeps its place relative to the
+    measured part of the flight, [transient, duration], so `--duration 6` on sim-gust still
+    has its gust (at 10 s it came after the end, and the run was the undisturbed one)."""
+    if not isinstance(family, dist.GaussianGusts):
+        return family
+    (lo, hi), w = family.t_window, family.width[1]
+    if hi + 2 * w <= after.duration:
+        return family
+    a0, b0 = before.transient, before.duration
+    a1, b1 = after.transient, after.duration
+    scale = (b1 - a1) / (b0 - a0)
+    return dataclasses.replace(family, t_window=(a1 + (lo - a0) * scale, a1 + (hi - a0) * scale))

@@ -146,7 +146,8 @@ does (`tuning/loop.py`); here are the same steps, one at a time:
 
 1. a static `RolloutConfig` (scenario, controller, integrator);
 2. a bounded gain space: the tuned gains are `exp(lo + (hi − lo) σ(θ))`, θ unconstrained;
-3. the objective: the mean position MSE (m²) over vmapped draws, plus a small saturation term;
+3. the objective: the mean position MSE (m²) over vmapped draws, plus a small saturation term
+   and the failure term (10 per failed run, plus its smooth part, 0 in a clean flight);
 4. its gradient, checked against central finite differences in float64;
 5. an optax loop (Adam with gradient clipping);
 6. before/after flights on held-out draws.
@@ -198,6 +199,7 @@ with jax.enable_x64(True):
     cfg64 = ro.RolloutConfig(sc64, C.super_twisting(), log=False, integrator="euler")
     space64 = GainSpace.build(C.STGains(), NAMES)
     draws64 = ro.sample_draws(sc64.disturbance, jax.random.key(0), 2)
+    # the MSE alone: the saturation and failure terms are 0 on these flights anyway
     obj64 = make_objective(cfg64, space64, ro.default_params(jnp.float64),
                            CostWeights(saturation=0.0, failure=0.0))
     f = jax.jit(lambda th: obj64(th, draws64)[0])
@@ -226,25 +228,29 @@ theta, opt_state = theta0, tx.init(theta0)
 history = []
 t0 = time.perf_counter()
 for it in range(ITERATIONS):
-    cost, g = value_and_grad(theta, train)
+    cost, g = value_and_grad(theta, train)  # the cost and gradient at the current gains
+    history.append({"iterate": it, "cost": float(cost), **space.values(space.to_gains(theta))})
+    print(f"{it:3d}  train cost {float(cost):.3e} m^2  |grad| {float(jnp.linalg.norm(g)):.2e}  "
+          + "  ".join(f"{n} {history[-1][n]:.3g}" for n in NAMES))
     updates, opt_state = tx.update(g, opt_state, theta)
     # a fresh host copy: the update carries the gradient's placement over the devices, and a
     # jitted function compiles again for an argument placed otherwise than on its first call
     theta = jnp.asarray(np.asarray(optax.apply_updates(theta, updates)))
-    history.append({"iteration": it + 1, "cost": float(cost), **space.values(space.to_gains(theta))})
-    print(f"{it + 1:3d}  train cost {float(cost):.3e} m^2  |grad| {float(jnp.linalg.norm(g)):.2e}  "
-          + "  ".join(f"{n} {history[-1][n]:.3g}" for n in NAMES))
+cost = float(value_and_grad(theta, train)[0])  # and at the gains the last update gave
+history.append({"iterate": ITERATIONS, "cost": cost, **space.values(space.to_gains(theta))})
+print(f"{ITERATIONS:3d}  train cost {cost:.3e} m^2  (the tuned gains)")
 print(f"{ITERATIONS} iterations in {time.perf_counter() - t0:.1f} s (the first one compiles)")
 tuned = space.to_gains(theta)
 '''),
     code('''
 fig, axs = plt.subplots(1, 2, figsize=(10, 3.2))
-it = [h["iteration"] for h in history]
+it = [h["iterate"] for h in history]  # each cost beside the gains it was computed at
 axs[0].semilogy(it, [h["cost"] for h in history], "o-")
-axs[0].set_xlabel("iteration"); axs[0].set_ylabel("training cost (m²)")
+axs[0].set_xlabel("iterate (updates made)"); axs[0].set_ylabel("training cost (m²)")
 for n in NAMES:
     axs[1].plot(it, [h[n] / getattr(d, n) for h in history], "o-", label=n)
-axs[1].set_xlabel("iteration"); axs[1].set_ylabel("gain / default gain (-)"); axs[1].legend()
+axs[1].set_xlabel("iterate (updates made)"); axs[1].set_ylabel("gain / default gain (-)")
+axs[1].legend()
 fig.tight_layout()
 '''),
     md("""
@@ -344,8 +350,9 @@ assert a_good[-1] < 1.0 and (a_bad.max() > 90 or bool(runs["printed eq. 27, lite
 Why: on the printed surface `s_a = 0` means `−(Ω − Ω_d) + k_a e_R = 0`, i.e. the body rate
 *adds* `k_a e_R` to the error's own direction (positive feedback), and `e_R` is an inertial-frame
 vector compared with the body-frame rate. With Lee's errors, on `s_a = 0`,
-`de_R/dt = −k_a C e_R`, `C = ½(tr(RᵀR_d) I − RᵀR_d)` positive definite below 180°: the error
-decays.
+`de_R/dt = −k_a C e_R`, `C = ½(tr(RᵀR_d) I − RᵀR_d)`. Along the rotation axis `C e_R = cos θ e_R`,
+and the angle itself obeys `dθ/dt = −k_a sin θ`: it decays from any error below 180° (from
+above 90°, `|e_R| = sin θ` first grows while θ comes down).
 
 ## The guidance frame's heading
 """),
@@ -367,15 +374,18 @@ yaw at hover), so the yaw turns with the path as in the paper's Figs. 12 and 17;
 `heading="fixed"` the vehicle keeps the reference yaw and flies the circle sideways.
 """),
     code('''
+from jaxquad.figures import break_wraps  # no vertical line where the angle wraps at +-180 deg
+
 fig, ax = plt.subplots(figsize=(8, 3.5))
 for heading, style in (("tangent", {"lw": 1.5}), ("fixed", {"lw": 1.5, "ls": "--"})):
     r = rollout.simulate("circle", C.super_twisting(heading=heading), duration=CIRCLE_DURATION)
     t, yaw = np.asarray(r.log.t), np.degrees(np.asarray(r.log.yaw))
     print(f"heading={heading:8s} RMSE {float(r.metrics.rmse_m) * 100:.3f} cm, "
           f"max yaw deviation from the path tangent {float(r.metrics.heading_error_max_deg):.1f} deg")
-    ax.plot(t, yaw, label=f'heading="{heading}"', **style)
+    ax.plot(*break_wraps(t, yaw), label=f'heading="{heading}"', **style)
 v = np.asarray(r.log.ref.v)
-ax.plot(t, np.degrees(np.arctan2(v[:, 1], v[:, 0])), "k:", lw=1, label="path tangent")
+ax.plot(*break_wraps(t, np.degrees(np.arctan2(v[:, 1], v[:, 0]))), "k:", lw=1,
+        label="path tangent")
 ax.set_xlabel("time (s)"); ax.set_ylabel("yaw ψ (deg, wrapped)"); ax.legend()
 ax.set_ylim(-190, 190); ax.set_yticks([-180, -90, 0, 90, 180]);
 '''),

@@ -166,6 +166,11 @@ def test_default_gusts_fall_inside_every_presets_measured_window(name):
     (t_lo, t_hi), w_hi = fam.t_window, fam.width[1]
     assert t_lo - 2 * w_hi >= sc.transient, (t_lo, sc.transient)
     assert t_hi + 2 * w_hi <= sc.duration, (t_hi, sc.duration)
+    # a shortened flight keeps its gusts: their centres move into its measured part
+    for d in (2.0, 6.0, 12.0):
+        short = scn.get(name, wind="gust", duration=d)
+        lo, hi = short.disturbance.t_window
+        assert short.transient <= lo < hi <= d, (d, short.transient, lo, hi)
 
 
 def test_gust_options():

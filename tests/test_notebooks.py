@@ -49,6 +49,15 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
               if o.get("output_type") == "error"]
     assert not errors, errors
+    # every cell that draws a figure shows it (a study's outputs once switched the kernel's
+    # backend to Agg, and every later figure of the notebook silently vanished)
+    for i, c in enumerate(nb.cells):
+        if c.cell_type == "code" and ("plt.subplots(" in c.source or "plt.figure(" in c.source):
+            assert any("image/png" in o.get("data", {}) for o in c.outputs), (path.name, i)
+    # no stray warnings in the outputs (tqdm's "IProgress not found" without ipywidgets)
+    streams = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
+                      for o in c.outputs if o.get("name") == "stderr")
+    assert "Warning" not in streams, streams[-2000:]
     print(f"{path.name}: {elapsed:.1f} s")
     assert elapsed < NB_TIMEOUT_S, f"{path.name} took {elapsed:.0f} s"
 

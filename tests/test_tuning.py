@@ -107,7 +107,7 @@ def test_gradient_matches_central_differences_float64(x64, scenario, remat, meas
     the soa physics with its hand-written adjoint (`gradient_config`), the rollouts measuring
     the objective's terms only."""
     sc = scn.get(scenario, wind="persistent" if scenario == "circle" else None, duration=2.0)
-    if scenario == "sim-gust":  # the preset's gusts come after 7 s: bring them into the horizon
+    if scenario == "sim-gust":  # the gust in mid-horizon, the transient included
         sc = sc.replace(disturbance=dataclasses.replace(sc.disturbance, t_window=(0.6, 1.4)))
     params = ro.default_params(jnp.float64)
     cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler", **remat)

@@ -306,7 +306,7 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
     n_iter = top["iterations"]
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from jaxquad._progress import progress_bar as tqdm
 
         bar = tqdm(total=n_iter, initial=start, desc="tune", unit="it", dynamic_ncols=True)
     stopped_early = bool(best.get("stopped", False))
@@ -388,7 +388,11 @@ def _write_outputs(out: Path, tuner: Tuner, result: dict, history: list[dict], t
         w.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else v)
                     for k, v in row.items()})
     _io.write_text(out / "history.csv", buf.getvalue())
-    _io.save_figure(_report_figure(tuner, history, tuned), out / "report.png")
+    import matplotlib.pyplot as plt
+
+    fig = _report_figure(tuner, history, tuned)
+    _io.save_figure(fig, out / "report.png")
+    plt.close(fig)  # written, not shown: a notebook would display it again
     _io.write_json(out / "gains.json", result)
 
 
@@ -399,13 +403,15 @@ def _report_figure(tuner: Tuner, history: list[dict], tuned):
 
     style()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    # x = the iterate, the gains after that many updates: a row's training cost was taken at
+    # the gains its step started from (iteration - 1), its validation cost at those it ended on
     it = [r["iteration"] for r in history]
-    axes[0].semilogy(it, [r["train_cost"] for r in history], label="train")
+    axes[0].semilogy([i - 1 for i in it], [r["train_cost"] for r in history], label="train")
     vi = [(r["iteration"], r["validation_cost"]) for r in history
           if not math.isnan(r["validation_cost"])]
     if vi:
         axes[0].semilogy(*zip(*vi), "o-", label="validation")
-    axes[0].set_xlabel("iteration")
+    axes[0].set_xlabel("iterate (gains after that many updates)")
     axes[0].set_ylabel("cost (m^2)")
     axes[0].legend()
     draw = jax.tree_util.tree_map(lambda x: x[0], tuner.val_draws)
