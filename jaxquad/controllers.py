@@ -64,12 +64,15 @@ class ControlOutput(NamedTuple):
 
 
 class Controller(NamedTuple):
-    """A controller: `init`, `update`, its default gains and a name (see the module docstring)."""
+    """A controller: `init`, `update`, its default gains, a name (see the module docstring),
+    and the heading its guidance frame takes ("tangent" or "fixed"; the rollout's initial
+    state faces the same way)."""
 
     init: Callable[..., Any]
     update: Callable[..., tuple[Any, ControlOutput]]
     default_gains: Callable[[], Any]
     name: str
+    heading: str = "tangent"
 
 
 # --- gains -------------------------------------------------------------------------------------
@@ -419,7 +422,7 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
                             s_n=s_n, s_a=s_a, R_d=R_d, Omega_d=Omega_d, un_saturated=sat)
         return _STState(w_n=w_n, w_a=w_a, R_d=R_d, Omega_d=Omega_d), out
 
-    return Controller(init, update, STGains, f"st-{surface}")
+    return Controller(init, update, STGains, f"st-{surface}", heading)
 
 
 # --- baselines ----------------------------------------------------------------------------------
@@ -459,7 +462,7 @@ def pd(rates: str = "fd", heading: str = "tangent") -> Controller:
                             Omega_d, sat)
         return _CascadeState(R_d, Omega_d), out
 
-    return Controller(init, update, PDGains, "pd")
+    return Controller(init, update, PDGains, "pd", heading)
 
 
 def _sat(x: Array) -> Array:
@@ -496,7 +499,7 @@ def smc(rates: str = "fd", heading: str = "tangent") -> Controller:
                             u_n, u_a, s_n, s_a, R_d, Omega_d, sat)
         return _CascadeState(R_d, Omega_d), out
 
-    return Controller(init, update, SMCGains, "smc")
+    return Controller(init, update, SMCGains, "smc", heading)
 
 
 @functools.lru_cache(maxsize=None)
@@ -524,7 +527,7 @@ def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
                             sat)
         return _CascadeState(R_d, Omega_d), out
 
-    return Controller(init, update, LeeGains, "lee")
+    return Controller(init, update, LeeGains, "lee", heading)
 
 
 CONTROLLERS: dict[str, Callable[..., Controller]] = {

@@ -363,7 +363,7 @@ def with_sensing(con: ctl.Controller, noise: tuple[bool, bool, bool, bool] = (Fa
             out = jax.tree_util.tree_map(lambda b: b[j], buf)
         return _SensingState(inner, key, buf, cs.k + 1 if L > 0 else None), out
 
-    return ctl.Controller(init, update, con.default_gains, con.name)
+    return ctl.Controller(init, update, con.default_gains, con.name, con.heading)
 
 
 # --- draws -------------------------------------------------------------------------------------
@@ -526,7 +526,7 @@ def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding, envelope: bool)
         params = _perturb(base, info.factors) if mismatch else base
         x0 = None
         if offsets:
-            x0 = ro.initial_state(sc, params, dtype)
+            x0 = ro.initial_state(sc, params, dtype, inner.heading)
             if ini["position"] > 0:
                 x0 = x0._replace(p=x0.p + info.p0_offset)
             if ini["attitude"] > 0:

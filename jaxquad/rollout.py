@@ -212,13 +212,16 @@ def default_params(dtype=None) -> VehicleParams:
     return ardrone2().astype(dtype or jnp.zeros(()).dtype)
 
 
-def initial_state(scenario, params: VehicleParams, dtype=None) -> dynamics.State:
+def initial_state(scenario, params: VehicleParams, dtype=None,
+                  heading: str = "tangent") -> dynamics.State:
     """Initial state: at rest at the reference's start plus the scenario's offset, facing the
-    path tangent (or the reference yaw at hover), with the scenario's attitude error."""
+    way the controller's guidance frame will (heading "tangent": the path tangent, or the
+    reference yaw at hover; "fixed": the reference yaw), with the scenario's attitude error."""
     dtype = dtype or jnp.zeros(()).dtype
     ref = scenario.trajectory(jnp.zeros((), dtype))
     speed = jnp.hypot(ref.v[0], ref.v[1])
-    yaw = jnp.where(speed > 1e-6, jnp.arctan2(ref.v[1], ref.v[0]), ref.yaw)
+    tangent = (speed > 1e-6) & (heading != "fixed")
+    yaw = jnp.where(tangent, jnp.arctan2(ref.v[1], ref.v[0]), ref.yaw)
     R = so3.from_euler_zyx(yaw, jnp.zeros((), dtype), jnp.zeros((), dtype))
     R = so3.matmul(R, so3.exp(jnp.asarray(scenario.initial_attitude_error, dtype)))
     f0 = jnp.full(4, params.mass * params.gravity / 4.0, dtype)
@@ -234,7 +237,9 @@ def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
                    state0: dynamics.State | None = None) -> tuple:
     """(state, controller state, metrics accumulator) before the first control step."""
     dtype = jnp.zeros(()).dtype
-    x0 = initial_state(cfg.scenario, params, dtype) if state0 is None else state0
+    x0 = (initial_state(cfg.scenario, params, dtype, getattr(cfg.controller, "heading",
+                                                            "tangent"))
+          if state0 is None else state0)
     c0 = cfg.controller.init(gains, params, x0, cfg.scenario.trajectory(jnp.zeros((), dtype)))
     return x0, c0, metrics.init(x0.rotor)
 
@@ -486,8 +491,11 @@ def _run_batch(cfg, gains, params, draws, axes):
 
 
 def _resolve(scenario, controller, gains, params, wind, duration):
-    sc = scn.get(scenario, wind=wind, duration=duration) if isinstance(scenario, str) else (
-        scenario.with_wind(wind) if wind is not None else scenario)
+    if isinstance(scenario, str):
+        sc = scn.get(scenario, wind=wind, duration=duration)
+    else:  # a Scenario: the same overrides (duration was ignored here)
+        sc = scenario.with_wind(wind) if wind is not None else scenario
+        sc = sc if duration is None else scn.with_duration(sc, duration)
     con = ctl.make(controller) if isinstance(controller, str) else controller
     gains = con.default_gains() if gains is None else gains
     if isinstance(gains, dict):

@@ -8,13 +8,14 @@ built (and jitted) for one.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 from . import disturbances as dist
 from . import trajectories as traj
 from .errors import JaxquadError
 
-__all__ = ["Scenario", "SCENARIOS", "get", "names", "WINDS"]
+__all__ = ["Scenario", "SCENARIOS", "get", "with_duration", "names", "WINDS"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,15 +105,23 @@ def get(name: str, wind: str | None = None, duration: float | None = None) -> Sc
         raise JaxquadError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
     sc = SCENARIOS[name]
     if wind is not None:
-        if wind not in WINDS:
+        if isinstance(wind, str) and wind not in WINDS:
             raise JaxquadError(f"unknown wind {wind!r}; choose one of {', '.join(WINDS)}")
-        sc = sc.with_wind(wind)
-    if duration is not None:
-        if not (duration > 0 and duration < 1e6):
-            raise JaxquadError(f"duration must be a positive number of seconds (got {duration})")
-        short = sc.replace(duration=float(duration), transient=min(sc.transient, 0.5 * duration))
-        sc = short.replace(disturbance=_gusts_within(sc.disturbance, sc, short))
-    return sc
+        sc = sc.with_wind(wind)  # a name, or a disturbance family
+    return sc if duration is None else with_duration(sc, duration)
+
+
+def with_duration(sc: Scenario, duration: float) -> Scenario:
+    """`sc` flown for `duration` s: the metric transient capped at half of it, and Gaussian
+    gusts that would fall past the end moved into the flight (`_gusts_within`)."""
+    try:
+        d = float(duration)
+    except (TypeError, ValueError):
+        d = math.nan
+    if isinstance(duration, bool) or not 0 < d < 1e6:  # NaN fails the comparison
+        raise JaxquadError(f"duration must be a positive number of seconds (got {duration})")
+    short = sc.replace(duration=d, transient=min(sc.transient, 0.5 * d))
+    return short.replace(disturbance=_gusts_within(sc.disturbance, sc, short))
 
 
 def _gusts_within(family: Any, before: Scenario, after: Scenario) -> Any:
@@ -127,5 +136,7 @@ def _gusts_within(family: Any, before: Scenario, after: Scenario) -> Any:
         return family
     a0, b0 = before.transient, before.duration
     a1, b1 = after.transient, after.duration
+    if b0 <= a0:  # no measured part to keep the place in
+        return family
     scale = (b1 - a1) / (b0 - a0)
     return dataclasses.replace(family, t_window=(a1 + (lo - a0) * scale, a1 + (hi - a0) * scale))

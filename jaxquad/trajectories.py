@@ -495,6 +495,10 @@ class FromFunction(Trajectory):
       fn: pure JAX function of scalar t (s) -> (3,) position, NED, m; smooth to third order.
       yaw_fn: optional pure JAX function of t -> () yaw, rad; None uses the constant `yaw`.
       yaw: constant yaw when yaw_fn is None, rad.
+
+    The yaw is the reference's heading for a controller built with heading="fixed"; with the
+    default heading="tangent" the vehicle faces along the path and the yaw takes over only
+    where the path slows to a stop (`guidance.heading_vector`).
     """
 
     fn: Callable[[Array], Array]
@@ -513,6 +517,22 @@ class FromFunction(Trajectory):
             raise JaxquadError("FromFunction: fn and yaw_fn must be hashable "
                                "(they are static jit arguments)") from None
         _set(self, "yaw", _float("FromFunction yaw", self.yaw))
+        # what the functions return, traced once (nothing runs): a wrong shape would otherwise
+        # surface deep in a rollout as an indexing error that names neither
+        t0 = jax.ShapeDtypeStruct((), jnp.zeros(()).dtype)
+        for name, f, shape in (("fn", self.fn, (3,)), ("yaw_fn", self.yaw_fn, ())):
+            if f is None:
+                continue
+            try:
+                out = jax.eval_shape(lambda t, f=f: jnp.asarray(f(t)), t0)
+            except Exception as e:  # a function that cannot be traced at a scalar t
+                raise JaxquadError(f"FromFunction: {name}(t) fails for a scalar t: "
+                                   f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+                                   ) from None
+            if out.shape != shape:
+                raise JaxquadError(f"FromFunction: {name}(t) must return shape {shape} "
+                                   f"({'a position, m' if shape else 'a yaw, rad'}), got "
+                                   f"{out.shape}")
 
     def position(self, t: Array) -> Array:
         t = _as_time(t)

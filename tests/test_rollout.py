@@ -209,3 +209,22 @@ def test_failure_proximity_is_zero_in_clean_flight_and_smooth_toward_a_failure()
                                (0.36 - 0.25) ** 2 + c ** 2, rtol=1e-5)
     d = jax.grad(M.failure_margin, argnums=(0, 1))(jnp.float32(0.25 * E2), jnp.float32(c))
     np.testing.assert_array_equal(d, [0.0, 0.0])  # C^1 at the margins
+
+
+def test_simulate_overrides_apply_to_scenario_objects_and_the_start_faces_the_heading():
+    """duration= reaches a Scenario object as it does a preset name (it was ignored), wind=
+    takes a disturbance family with a preset name too, and the initial yaw is the one the
+    controller's heading mode asks for (heading="fixed" started 90 deg off on the circle)."""
+    from jaxquad import disturbances as D
+
+    obj = scn.get("circle").replace(duration=0.3)
+    assert ro.simulate(obj, duration=0.1, integrator="euler").log.t.shape == (20,)
+    with pytest.raises(JaxquadError, match="duration must be a positive number"):
+        ro.simulate(obj, duration=-1.0)
+    assert ro.simulate("circle", wind=D.NoWind(), duration=0.1,
+                       integrator="euler").log.t.shape == (20,)
+    for heading, yaw0 in (("tangent", np.pi / 2), ("fixed", 0.0)):
+        log = ro.simulate("circle", C.make("st", heading=heading), duration=0.5,
+                          integrator="euler").log
+        np.testing.assert_allclose(float(log.yaw[0]), yaw0, atol=1e-6)
+        assert float(np.abs(np.asarray(log.Omega)[:, 2]).max()) < 0.5, heading

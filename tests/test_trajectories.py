@@ -325,3 +325,19 @@ def test_registry():
         tr.make("circle", radious=2.0)
     with pytest.raises(JaxquadError):
         tr.make("waypoints")  # points and times are required
+
+
+def test_from_function_checks_what_its_functions_return():
+    """A position function that does not return (3,), or a yaw function that does not return a
+    scalar, is refused where the trajectory is built, naming the function (it failed deep in a
+    rollout with an indexing error)."""
+    for kw, match in ((dict(fn=lambda t: t), r"fn\(t\) must return shape \(3,\)"),
+                      (dict(fn=lambda t: jnp.stack([t, t])), r"fn\(t\) must return shape"),
+                      (dict(fn=lambda t: jnp.eye(3) * t), r"fn\(t\) must return shape"),
+                      (dict(fn=lambda t: jnp.stack([t, t, t]), yaw_fn=lambda t: jnp.stack([t, t])),
+                       r"yaw_fn\(t\) must return shape \(\)"),
+                      (dict(fn=lambda t: t[0]), "fn\\(t\\) fails for a scalar t")):
+        with pytest.raises(JaxquadError, match=match):
+            tr.FromFunction(**kw)
+    ok = tr.FromFunction(lambda t: [t, 2 * t, -1.5], yaw_fn=lambda t: 0.1 * t)  # a list is fine
+    np.testing.assert_allclose(ok(jnp.float32(1.0)).p, [1.0, 2.0, -1.5])
