@@ -385,18 +385,21 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
 
         return un_fn
 
+    def position_surface(gains: STGains, state, ref):
+        """s_n (eq. 18) and the position integrator's rate dw_n/dt = -b_n tanh(k s_n)."""
+        s_n = sliding_variable(state.v - ref.v, state.p - ref.p, gains.k_n)
+        return s_n, -gains.coefficients()[1] * jnp.tanh(gains.sharp_n * s_n)
+
     def init(gains, params, state, ref):
         z = jnp.zeros_like(state.p)
         R_d = _initial_frame(un_law(gains), params, heading, state, ref, z)
-        s_n = sliding_variable(state.v - ref.v, state.p - ref.p, gains.k_n)
-        dw_n = -gains.coefficients()[1] * jnp.tanh(gains.sharp_n * s_n)  # as in the first update
+        dw_n = position_surface(gains, state, ref)[1]  # as in the first update
         Omega_d = _initial_rates(un_law(gains), params, heading, rates, state, ref, R_d, z, dw_n)
         return _STState(w_n=z, w_a=z, R_d=R_d, Omega_d=Omega_d)
 
     def update(gains, params, cs: _STState, state, ref, dt):
         c_n, b_n, c_a, b_a = gains.coefficients()
-        s_n = sliding_variable(state.v - ref.v, state.p - ref.p, gains.k_n)
-        dw_n = -b_n * jnp.tanh(gains.sharp_n * s_n)
+        s_n, dw_n = position_surface(gains, state, ref)
         R_d, Omega_d, dOmega_d, u_n, sat = _desired(
             un_law(gains), params, heading, rates, state, ref, cs.R_d, cs.Omega_d, dt,
             extra=cs.w_n, extra_rate=dw_n)

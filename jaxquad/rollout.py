@@ -219,9 +219,11 @@ def initial_state(scenario, params: VehicleParams, dtype=None,
     reference yaw at hover; "fixed": the reference yaw), with the scenario's attitude error."""
     dtype = dtype or jnp.zeros(()).dtype
     ref = scenario.trajectory(jnp.zeros((), dtype))
-    speed = jnp.hypot(ref.v[0], ref.v[1])
-    tangent = (speed > 1e-6) & (heading != "fixed")
-    yaw = jnp.where(tangent, jnp.arctan2(ref.v[1], ref.v[0]), ref.yaw)
+    if heading == "fixed":
+        yaw = ref.yaw
+    else:
+        speed = jnp.hypot(ref.v[0], ref.v[1])
+        yaw = jnp.where(speed > 1e-6, jnp.arctan2(ref.v[1], ref.v[0]), ref.yaw)
     R = so3.from_euler_zyx(yaw, jnp.zeros((), dtype), jnp.zeros((), dtype))
     R = so3.matmul(R, so3.exp(jnp.asarray(scenario.initial_attitude_error, dtype)))
     f0 = jnp.full(4, params.mass * params.gravity / 4.0, dtype)
@@ -237,8 +239,7 @@ def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
                    state0: dynamics.State | None = None) -> tuple:
     """(state, controller state, metrics accumulator) before the first control step."""
     dtype = jnp.zeros(()).dtype
-    x0 = (initial_state(cfg.scenario, params, dtype, getattr(cfg.controller, "heading",
-                                                            "tangent"))
+    x0 = (initial_state(cfg.scenario, params, dtype, cfg.controller.heading)
           if state0 is None else state0)
     c0 = cfg.controller.init(gains, params, x0, cfg.scenario.trajectory(jnp.zeros((), dtype)))
     return x0, c0, metrics.init(x0.rotor)

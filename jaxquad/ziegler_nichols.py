@@ -108,7 +108,8 @@ response (small enough that rotors and tilt do not saturate: the attitude loops 
 flight too).  Its criterion, the late error grown past the initial step, sits slightly above
 the onset of a sustained oscillation when the marginal cycle is smaller than the step: for the
 angle loop it returns 94.61 where the exact discrete-time limit (200 Hz hold, one-period delay,
-K_rate = 100) is 94.43, 0.2 % (the rate loop's 200.0 is exact).  `tune()` returns every Ku, Tu and the gains (`ZNResult`); `tune_attitude()` runs
+K_rate = 100) is 94.43, 0.2 % (the rate loop's 200.0 is exact).  `tune()` returns every
+Ku, Tu and the gains (`ZNResult`); `tune_attitude()` runs
 the first two loops only, `tune_navigation()` the last two.
 """
 
