@@ -32,7 +32,7 @@ from .trajectories import Reference
 
 __all__ = [
     "ControlOutput", "Controller", "STGains", "PDGains", "SMCGains", "LeeGains",
-    "super_twisting", "pd", "smc", "lee", "make", "CONTROLLERS", "gains_from_dict",
+    "super_twisting", "pd", "smc", "lee", "make", "CONTROLLERS", "gains_from_dict", "stack_gains",
     "sliding_variable", "st_term", "attitude_errors",
 ]
 
@@ -569,6 +569,42 @@ def gains_from_dict(controller: Controller, values: dict[str, Any], base: Any = 
             continue
         conv[k] = _gain_value(k, v)
     return dataclasses.replace(base, **conv)
+
+
+def stack_gains(items: list[Any]) -> Any:
+    """One gains pytree whose leaves have a leading axis n, from n gain pytrees of one type
+    (one set per run, for `rollout.simulate_batch(..., batch_gains=True)` or a vmap).
+
+    A scalar gain is broadcast to per-axis values where another run gives that gain per
+    axis.  A coefficient left None (the paper's rule) must be None in every run.
+    """
+    items = list(items)
+    if not items:
+        raise JaxquadError("stack_gains needs at least one set of gains")
+    cls = type(items[0])
+    for i, g in enumerate(items):
+        if type(g) is not cls or not dataclasses.is_dataclass(g):
+            raise JaxquadError(f"gains[{i}] is a {type(g).__name__}, gains[0] a {cls.__name__}"
+                               f" (every run needs gains of one controller)")
+    fields = {}
+    for f in dataclasses.fields(cls):
+        vals = [getattr(g, f.name) for g in items]
+        unset = [v is None for v in vals]
+        if all(unset):
+            fields[f.name] = None
+            continue
+        if any(unset):
+            raise JaxquadError(f"gain {f.name} is None (the default rule) in some runs and set "
+                               f"in others; set it in every run or in none")
+        arrs = [jnp.asarray(v) for v in vals]
+        shape = jnp.broadcast_shapes(*(a.shape for a in arrs))
+        fields[f.name] = jnp.stack([jnp.broadcast_to(a, shape) for a in arrs])
+    leaves, treedef = jax.tree_util.tree_flatten(
+        dataclasses.replace(items[0], **{k: (None if v is None else 1.0)
+                                         for k, v in fields.items()}))
+    # rebuilt through the pytree (as a vmap would): the constructor checks one run's gains
+    return jax.tree_util.tree_unflatten(
+        treedef, [fields[k] for k, v in fields.items() if v is not None])
 
 
 def _gain_value(name: str, v: Any) -> Any:

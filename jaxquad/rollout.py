@@ -18,6 +18,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from . import controllers as ctl
@@ -501,8 +502,77 @@ def _resolve(scenario, controller, gains, params, wind, duration):
     gains = con.default_gains() if gains is None else gains
     if isinstance(gains, dict):
         gains = ctl.gains_from_dict(con, gains)
+    want = type(con.default_gains())
+    if dataclasses.is_dataclass(want) and dataclasses.is_dataclass(gains) and not isinstance(
+            gains, want):
+        raise JaxquadError(f"gains are {type(gains).__name__} but the {con.name} controller "
+                           f"takes {want.__name__}")
     params = default_params() if params is None else params
+    if not isinstance(params, VehicleParams):
+        raise JaxquadError(f"params must be a VehicleParams (got {type(params).__name__})")
     return sc, con, gains, params
+
+
+def _check_leading_axis(tree, n: int, what: str) -> None:
+    """Every leaf of a per-run pytree has a leading axis n (a one-line error naming the leaf
+    where one does not, instead of vmap's message about its arguments)."""
+    for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+        shape = jnp.shape(leaf)
+        if not shape or shape[0] != n:
+            name = what + jax.tree_util.keystr(path)
+            got = "a scalar" if not shape else f"a leading axis of {shape[0]}"
+            raise JaxquadError(f"{name} has {got}; one value per run needs a leading axis "
+                               f"of n = {n}")
+
+
+def _stack(trees, what: str):
+    try:
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]),
+                                      *trees)
+    except ValueError as e:  # structures differ (a None in one, a number in another)
+        raise JaxquadError(f"the per-run {what} differ in which fields are set: {e}".split(
+            "\n")[0]) from None
+
+
+def _stack_params(items):
+    for i, p in enumerate(items):
+        if not isinstance(p, VehicleParams):
+            raise JaxquadError(f"params[{i}] must be a VehicleParams (got {type(p).__name__})")
+    return _stack(items, "params")
+
+
+def _per_run(value, n: int, what: str, stack):
+    """One pytree with a leading axis n from a list of n pytrees or a batched pytree."""
+    if isinstance(value, (list, tuple)):
+        if len(value) != n:
+            raise JaxquadError(f"{what}: {len(value)} per-run values for n = {n} runs")
+        value = stack(list(value))
+    elif value is None:
+        raise JaxquadError(f"batch_{what}=True needs per-run {what} (got None)")
+    _check_leading_axis(value, n, what)
+    return value
+
+
+def _per_run_gains(con, gains, n: int):
+    """Per-run gains of `con` (see `simulate_batch`), stacked with a leading axis n."""
+    if isinstance(gains, dict) and not isinstance(gains.get("tuned"), dict):
+        # {name: values}: values with a leading axis n are per run, plain numbers shared
+        rows = [{} for _ in range(n)]
+        for k, v in gains.items():
+            a = None if v is None or isinstance(v, (str, bytes, bool)) else np.asarray(v)
+            per_run = a is not None and a.dtype.kind in "iuf" and a.ndim >= 1 and (
+                a.shape[0] == n and not (a.ndim == 1 and n == 3))
+            if a is not None and a.ndim == 1 and a.shape[0] == 3 and n == 3:
+                raise JaxquadError(f"gain {k}: 3 values for n = 3 runs is ambiguous (per "
+                                   f"axis or per run?); give a list of 3 gain dicts")
+            for i in range(n):
+                rows[i][k] = a[i] if per_run else v
+        gains = rows
+    if isinstance(gains, (list, tuple)):
+        if len(gains) != n:
+            raise JaxquadError(f"gains: {len(gains)} per-run values for n = {n} runs")
+        gains = [ctl.gains_from_dict(con, g) if isinstance(g, dict) else g for g in gains]
+    return _per_run(gains, n, "gains", lambda items: ctl.stack_gains(items))
 
 
 def simulate(scenario="circle", controller="st", gains=None, params=None, key=None, *,
@@ -539,12 +609,31 @@ def simulate_batch(scenario="circle", controller="st", gains=None, params=None, 
                    ) -> Result:
     """Simulate `n` flights over disturbance draws from `key` (vmapped, jitted).
 
-    With batch_gains / batch_params the gains / params pytrees carry a leading axis of size n
-    too (one set per run).  Returns a `Result` whose leaves have a leading axis n.
+    Args:
+      scenario, controller, wind, duration, dt, control_dt, integrator: as in `simulate`.
+      gains: one set for every run (pytree or {name: value}), or with batch_gains=True one
+        set per run: a list of n gain pytrees or dicts, a {name: values} dict whose values
+        have a leading axis n (a (n,) or (n, 3) array; a plain number is shared), or a gain
+        pytree whose leaves have a leading axis n (`controllers.stack_gains`).
+      params: one `VehicleParams` for every run, or with batch_params=True a list of n of
+        them, or one whose leaves have a leading axis n.
+      key: PRNG key of the disturbance draws (default key 0); n: the number of runs.
+      log: keep the time series (B, steps, ...) as well as the metrics.
+
+    Returns:
+      `Result` whose leaves have a leading axis n.
     """
-    sc, con, gains, params = _resolve(scenario, controller, gains, params, wind, duration)
+    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
+        raise JaxquadError(f"n must be a positive integer (got {n!r})")
+    n = int(n)
+    con0 = ctl.make(controller) if isinstance(controller, str) else controller
+    if batch_gains:
+        gains = _per_run_gains(con0, gains, n)
+    if batch_params:
+        params = _per_run(params, n, "params", _stack_params)
+    sc, con, gains, params = _resolve(scenario, con0, gains, params, wind, duration)
     cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log,
-                        **dynamics.exact_models(params))
+                        **dynamics.exact_models(params))  # any() over every run
     key = jax.random.key(0) if key is None else key
     draws = sample_draws(sc.disturbance, key, n)
     return _run_batch(cfg, gains, params, draws, (0 if batch_gains else None,

@@ -48,6 +48,55 @@ def test_batch_over_keys_and_gains():
     np.testing.assert_allclose(res2.metrics.rmse_m, res.metrics.rmse_m, rtol=1e-4)
 
 
+def test_per_run_gains_every_form_gives_the_runs_of_those_gains():
+    """batch_gains=True: a {name: values} dict, a list of dicts, a list of pytrees and a
+    stacked pytree are one batch; run i is the flight of gains i (against a batch sharing gains
+    i over the same draws); a scalar gain broadcasts against per-axis values."""
+    kw = dict(key=jax.random.key(2), n=4, wind="persistent", duration=1.0)
+    ks = [1.0, 2.0, 3.0, 4.0]
+    forms = [{"k_n": np.array(ks), "H_a": 25.0}, [{"k_n": k, "H_a": 25.0} for k in ks],
+             [C.STGains(k_n=k, H_a=25.0) for k in ks],
+             C.stack_gains([C.STGains(k_n=k, H_a=25.0) for k in ks])]
+    rm = [np.asarray(ro.simulate_batch("circle", gains=g, batch_gains=True, **kw).metrics.rmse_m)
+          for g in forms]
+    for r in rm[1:]:
+        np.testing.assert_array_equal(r, rm[0])
+    for i, k in enumerate(ks):
+        shared = ro.simulate_batch("circle", gains={"k_n": k, "H_a": 25.0}, **kw).metrics.rmse_m
+        np.testing.assert_allclose(rm[0][i], np.asarray(shared)[i], rtol=1e-5)
+    assert len(set(rm[0].tolist())) == 4
+    st = C.stack_gains([C.STGains(k_n=1.0), C.STGains(k_n=[1.0, 2.0, 3.0])])
+    assert st.k_n.shape == (2, 3) and st.H_n.shape == (2,) and st.c_n is None
+    np.testing.assert_array_equal(st.k_n[0], [1.0, 1.0, 1.0])
+    params = [ro.default_params()] * 4
+    a = ro.simulate_batch("circle", params=params, batch_params=True, **kw).metrics.rmse_m
+    np.testing.assert_allclose(a, ro.simulate_batch("circle", **kw).metrics.rmse_m, rtol=1e-5)
+
+
+@pytest.mark.parametrize("call, match", [
+    (dict(gains=[C.STGains()] * 2, batch_gains=True), "2 per-run values for n = 3"),
+    (dict(gains=C.stack_gains([C.STGains()] * 2), batch_gains=True),
+     r"gains\.k_n has a leading axis of 2; .* n = 3"),
+    (dict(batch_gains=True), "needs per-run gains"),
+    (dict(gains={"k_n": [1.0, 2.0, 3.0]}, batch_gains=True), "ambiguous"),
+    (dict(gains=[C.STGains(c_n=1.0), C.STGains(), C.STGains()], batch_gains=True),
+     "c_n is None .* in some runs"),
+    (dict(gains=[C.STGains(), C.PDGains(), C.STGains()], batch_gains=True),
+     r"gains\[1\] is a PDGains"),
+    (dict(gains=C.PDGains()), "PDGains but the st-corrected controller takes STGains"),
+    (dict(gains={"k_n": [1.0, -2.0, 3.0, 4.0]}, batch_gains=True, n=4), "k_n must be > 0"),
+    (dict(params=ro.default_params(), batch_params=True), "params.mass has a scalar"),
+    (dict(params=[ro.default_params(), {}, ro.default_params()], batch_params=True),
+     r"params\[1\] must be a VehicleParams"),
+    (dict(params={"mass": 1.0}), "params must be a VehicleParams"),
+    (dict(n=0), "n must be a positive integer"),
+])
+def test_simulate_batch_bad_per_run_inputs_are_one_line_errors(call, match):
+    kw = dict(key=jax.random.key(2), n=3, duration=0.05) | call
+    with pytest.raises(JaxquadError, match=match):
+        ro.simulate_batch("circle", **kw)
+
+
 def test_same_key_same_result_and_no_retrace():
     k = jax.random.key(3)
     a = ro.simulate("sim-gust", key=k, duration=2.0).metrics
@@ -228,3 +277,12 @@ def test_simulate_overrides_apply_to_scenario_objects_and_the_start_faces_the_he
                           integrator="euler").log
         np.testing.assert_allclose(float(log.yaw[0]), yaw0, atol=1e-6)
         assert float(np.abs(np.asarray(log.Omega)[:, 2]).max()) < 0.5, heading
+
+
+def test_the_package_exposes_simulate_and_its_modules():
+    """Issue 3 names `jaxquad.simulate(...)`: the package exports it and the batched form."""
+    import jaxquad
+
+    assert jaxquad.simulate is ro.simulate and jaxquad.simulate_batch is ro.simulate_batch
+    for name in jaxquad.__all__:
+        assert getattr(jaxquad, name) is not None, name
