@@ -205,12 +205,16 @@ def test_aggregates(x64):
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(-30, 30), min_size=4, max_size=4))
 def test_gain_space_stays_inside_bounds(theta):
-    space = GainSpace.build(C.STGains(), ("k_n", "H_n", "k_a", "H_a"), {"k_n": (0.5, 5.0)})
-    g = space.to_gains(jnp.asarray(theta, jnp.float32))
-    assert 0.5 * (1 - 1e-5) <= float(g.k_n) <= 5.0 * (1 + 1e-5)
-    for n in ("H_n", "k_a", "H_a"):
-        v, v0 = float(getattr(g, n)), getattr(C.STGains(), n)
-        assert v0 / 20 * (1 - 1e-5) <= v <= v0 * 20 * (1 + 1e-5)
+    """Every gain inside its bounds exactly, as the float64 value gains.json reports, also
+    where the sigmoid saturates and at bounds float32 cannot hold (0.3, 3.3, 9.9)."""
+    bounds = {"k_n": (0.3, 3.3), "H_n": (0.7, 9.9)}
+    space = GainSpace.build(C.STGains(), ("k_n", "H_n", "k_a", "H_a"), bounds)
+    for th in (theta, [-60.0] * 4, [60.0] * 4):
+        vals = space.values(space.to_gains(jnp.asarray(th, jnp.float32)))
+        for n, v in vals.items():
+            v0 = getattr(C.STGains(), n)
+            lo, hi = bounds.get(n, (v0 / 20, v0 * 20))
+            assert lo <= v <= hi, (n, v, lo, hi)
     back = space.to_gains(space.to_theta(C.STGains()))
     np.testing.assert_allclose(float(back.k_a), C.STGains().k_a, rtol=1e-4)
 

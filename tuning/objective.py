@@ -10,7 +10,8 @@ saturation and failure flags have none.
 
 Gains are tuned in an unconstrained space theta: gain = exp(log_lo + (log_hi - log_lo) *
 sigmoid(theta)), which keeps every gain positive and inside the user's [lo, hi] bounds with a
-smooth, invertible map.
+smooth, invertible map (then held inside the bounds as float32 rounds them inward: exp of a
+float32 log can land an ulp outside).
 """
 
 from __future__ import annotations
@@ -50,10 +51,18 @@ class GainSpace(NamedTuple):
     log_lo: Any  # (n,)
     log_hi: Any  # (n,)
     base: Any    # the controller's full gains pytree
+    lo: Any = None  # (n,) float32 bounds rounded inward (None: not clipped)
+    hi: Any = None
 
     def to_gains(self, theta):
         """Unconstrained theta (n,) -> the gains pytree."""
         g = jnp.exp(self.log_lo + (self.log_hi - self.log_lo) * jax.nn.sigmoid(theta))
+        if self.lo is not None:
+            # exp(log) in float32 can land an ulp outside [lo, hi]: a gain at a saturated
+            # sigmoid would be reported beyond the user's bound.  Where, not clip: the
+            # gradient stays 1 inside the bounds (clip's is 1/2 at a tie)
+            lo, hi = jnp.asarray(self.lo, g.dtype), jnp.asarray(self.hi, g.dtype)
+            g = jnp.where(g < lo, lo, jnp.where(g > hi, hi, g))
         return dataclasses.replace(self.base, **{n: g[i] for i, n in enumerate(self.names)})
 
     def to_theta(self, gains) -> jnp.ndarray:
@@ -81,9 +90,18 @@ class GainSpace(NamedTuple):
             a, b = bounds.get(n, (g0 / spread, g0 * spread))
             if not (0 < a < b and np.isfinite(a) and np.isfinite(b)):
                 raise JaxquadError(f"bounds of gain {n} must satisfy 0 < lo < hi (got {a}, {b})")
-            lo.append(np.log(a))
-            hi.append(np.log(b))
-        return GainSpace(tuple(names), jnp.asarray(lo), jnp.asarray(hi), base)
+            lo.append(a)
+            hi.append(b)
+        lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        return GainSpace(tuple(names), jnp.asarray(np.log(lo)), jnp.asarray(np.log(hi)), base,
+                         _inward(lo, up=True), _inward(hi, up=False))
+
+
+def _inward(x: np.ndarray, up: bool) -> np.ndarray:
+    """x in float32, rounded toward the inside of the bounds (up for a lower bound)."""
+    f = x.astype(np.float32)
+    bad = f < x if up else f > x
+    return np.where(bad, np.nextafter(f, np.float32(np.inf if up else 0)), f)
 
 
 def aggregate(costs, kind: str = "mean", alpha: float = 0.25, temperature: float = 0.1):
