@@ -117,7 +117,8 @@ def cmd_simulate(args) -> int:
     arrays.update({f"ref_{k}": v for k, v in log.ref._asdict().items()})
     from .plots import flight_figure
 
-    fig = flight_figure(log, f"{sc.name} - {args.controller} - RMSE {m['rmse_m'] * 100:.2f} cm")
+    fig = flight_figure(log, f"{sc.name}, {m['wind']}, {args.controller}: RMSE "
+                             f"{m['rmse_m'] * 100:.2f} cm after {sc.transient:g} s")
     _io.write_npz(out / "log.npz", **arrays)
     _io.save_figure(fig, out / "flight.png")
     _io.write_json(out / "metrics.json", m)

@@ -29,6 +29,7 @@ import numpy as np
 from .errors import JaxquadError
 
 __all__ = ["FIGURES", "names", "resolve", "make_figures", "Flight", "Flights", "tracking_figure",
+           "zoom_after_transient",
            "path3d_figure", "yaw_figure", "break_wraps", "vectors_figure", "sliding_figure",
            "add_figures_parser"]
 
@@ -49,6 +50,18 @@ def _plt():
     return plt
 
 
+def _log_headroom(ax, decades: float = 1.5) -> None:
+    """Raise a log axis' top by `decades` so that a legend at the top covers no data."""
+    lo, hi = ax.get_ylim()
+    ax.set_ylim(lo, hi * 10 ** decades)
+
+
+def _legend_above(ax, **kw):
+    from . import plots
+
+    return plots.legend_above(ax, **kw)
+
+
 def _dec(*arrays):
     """Every k-th sample so that a line has at most MAX_POINTS points."""
     n = len(arrays[0])
@@ -66,6 +79,13 @@ class Flight:
     wind: str | None
     log: Any
     metrics: Any
+    transient: float = 5.0  # s: the metrics' RMSE and max error are measured after it
+
+    @property
+    def rmse_title(self) -> str:
+        """'RMSE x cm after t s' (the metrics skip the transient)."""
+        return (f"RMSE {float(self.metrics.rmse_m) * 100:.3g} cm after "
+                f"{self.transient:.3g} s")
 
     @property
     def label(self) -> str:
@@ -95,7 +115,8 @@ class Flights:
             res = simulate(sc, controller, integrator=self.integrator)
             log = jax.tree_util.tree_map(np.asarray, res.log)
             self._cache[k] = Flight(scenario, controller, wind, log,
-                                    jax.tree_util.tree_map(np.asarray, res.metrics))
+                                    jax.tree_util.tree_map(np.asarray, res.metrics),
+                                    float(sc.transient))
         return self._cache[k]
 
 
@@ -110,6 +131,7 @@ def tracking_axes(axs, flight: Flight, label: str = "vehicle", ref: bool = True,
             a.plot(t, r[:, i], label="reference", **REF)
         a.plot(t, p[:, i], label=label, lw=1.2, **kw)
         a.set_ylabel(AXES[i])
+        a.ticklabel_format(axis="y", useOffset=False)  # 1.500 m, not +1.5 above the axis
     axs[-1].set_xlabel("time (s)")
 
 
@@ -122,6 +144,29 @@ def error_axes(axs, flight: Flight, label: str = "vehicle", **kw):
     axs[-1].set_xlabel("time (s)")
 
 
+def zoom_after_transient(axs, t0: float, factor: float = 3.0, unit: str = " cm") -> None:
+    """Scale each axes' y range to its lines after `t0` (s) where the start-up transient
+    would otherwise flatten them (a peak more than `factor` times the later range), and say
+    so on the axes: the transient is drawn, off-scale."""
+    for a in axs:
+        late, peak = [], 0.0
+        for ln in a.get_lines():
+            x, y = np.asarray(ln.get_xdata(), float), np.asarray(ln.get_ydata(), float)
+            ok = np.isfinite(y)
+            peak = max(peak, float(np.max(np.abs(y[ok]), initial=0.0)))
+            late.append(y[ok & (x >= t0)])
+        late = np.concatenate(late) if late else np.zeros(0)
+        if late.size == 0:
+            continue
+        lo, hi = float(late.min()), float(late.max())
+        span = max(hi - lo, 1e-9)
+        if peak <= factor * max(abs(lo), abs(hi), 1e-12):
+            continue
+        a.set_ylim(lo - 0.25 * span, hi + 0.25 * span)
+        a.text(0.99, 0.03, f"start-up off-scale (peak {peak:.2g}{unit})", transform=a.transAxes,
+               ha="right", va="bottom", fontsize=7, color="0.35")
+
+
 def tracking_figure(flight: Flight, title: str = ""):
     """Figs. 11, 16, 22, 27: x, y, altitude of the vehicle against the reference (left) and
     the per-axis error (right)."""
@@ -129,9 +174,10 @@ def tracking_figure(flight: Flight, title: str = ""):
     fig, axs = plt.subplots(3, 2, figsize=(11, 6), sharex=True)
     tracking_axes(axs[:, 0], flight)
     error_axes(axs[:, 1], flight, color="C3")
+    zoom_after_transient(axs[:, 1], flight.transient)
     for i, a in enumerate(axs[:, 0]):
         a.set_title(f"({'abc'[i]})", loc="left")
-    axs[0, 0].legend(loc="upper right")
+    _legend_above(axs[0, 0])
     axs[0, 1].set_title("tracking error", loc="left")
     fig.suptitle(title or f"{flight.scenario}: per-axis tracking")
     fig.tight_layout()
@@ -158,8 +204,7 @@ def path3d_figure(flight: Flight, title: str = ""):
     ax = fig.add_subplot(projection="3d")
     path3d_axes(ax, flight)
     ax.legend(loc="upper left")
-    rm = float(flight.metrics.rmse_m) * 100
-    fig.suptitle(title or f"{flight.scenario}: 3D path (RMSE {rm:.3g} cm)")
+    fig.suptitle(title or f"{flight.scenario}: 3D path ({flight.rmse_title})")
     fig.tight_layout()
     return fig
 
@@ -211,10 +256,10 @@ def vectors_figure(flight: Flight, title: str = "", order=VECTORS):
             a.plot(t, v[:, i], color=f"C{i}", lw=1.2, label=f"{name[0]}_{comp}")
         a.set_ylabel(f"{name} (-)")
         a.set_ylim(-1.1, 1.1)
-        a.set_title(f"({'abc'[j]}) {name}: R solid, R_d dashed", loc="left")
-        a.legend(loc="upper right", ncol=3)
+        a.set_title(f"({'abc'[j]}) {name}", loc="left")
+        _legend_above(a)
     axs[-1].set_xlabel("time (s)")
-    fig.suptitle(title or f"{flight.scenario}: control vectors of R and R_d")
+    fig.suptitle((title or f"{flight.scenario}: control vectors") + ": R solid, R_d dashed")
     fig.tight_layout()
     return fig
 
@@ -227,11 +272,12 @@ def sliding_figure(flight: Flight, title: str = ""):
     gs = fig.add_gridspec(6, 2)
     t = _dec(log.t)
     panels = [
-        (gs[0:3, 0], log.s_n, "s_n (m/s)", "(a) position sliding variable"),
-        (gs[3:6, 0], log.s_a, "s_a (rad/s)", "(a) attitude sliding variable"),
-        (gs[0:2, 1], log.u_n, "u_n (m/s²)", "(b) virtual control"),
-        (gs[2:4, 1], log.thrust[:, None], "thrust T (N)", "(b) total thrust"),
-        (gs[4:6, 1], log.u_a, "u_a (rad/s²)", "(b) attitude control"),
+        # the paper's (a) column (sliding variables) and (b) column (controls), numbered
+        (gs[0:3, 0], log.s_n, "s_n (m/s)", "(a1) position sliding variable"),
+        (gs[3:6, 0], log.s_a, "s_a (rad/s)", "(a2) attitude sliding variable"),
+        (gs[0:2, 1], log.u_n, "u_n (m/s²)", "(b1) virtual control"),
+        (gs[2:4, 1], log.thrust[:, None], "thrust T (N)", "(b2) total thrust"),
+        (gs[4:6, 1], log.u_a, "u_a (rad/s²)", "(b3) attitude control"),
     ]
     first = None
     for spec, y, ylab, name in panels:
@@ -244,7 +290,7 @@ def sliding_figure(flight: Flight, title: str = ""):
         a.set_ylabel(ylab)
         a.set_title(name, loc="left")
         if y.shape[1] == 3:
-            a.legend(loc="upper right", ncol=3)
+            _legend_above(a)
         if spec in (gs[3:6, 0], gs[4:6, 1]):
             a.set_xlabel("time (s)")
     fig.suptitle(title or f"{flight.scenario}: sliding variables and control signals")
@@ -263,7 +309,7 @@ def _fig04(F: Flights):
         f = F(sc)
         ax = fig.add_subplot(2, 2, k + 1, projection="3d")
         path3d_axes(ax, f)
-        ax.set_title(f"{lab}: RMSE {float(f.metrics.rmse_m) * 100:.3g} cm", loc="left")
+        ax.set_title(f"{lab}: {f.rmse_title}", loc="left")
         if k == 0:
             ax.legend(loc="upper left")
     a = fig.add_subplot(2, 2, 4)
@@ -274,6 +320,7 @@ def _fig04(F: Flights):
     a.set_xlabel("time (s)")
     a.set_ylabel("|p - p_d| (cm)")
     a.set_title("(d) position error (starts 0.48 m off the path)", loc="left")
+    _log_headroom(a)
     a.legend(loc="upper right")
     fig.suptitle("Fig. 4: super-twisting without and with disturbances (helix)")
     fig.tight_layout()
@@ -294,19 +341,23 @@ def _fig05(F: Flights):
             a.plot(t, vd[:, i], color=f"C{i}", ls="--", lw=1.0)
             a.plot(t, v[:, i], color=f"C{i}", lw=1.2, label=f"{name[0]}_{comp}")
         a.set_ylabel(f"{name} (-)")
-        a.set_title(f"({'abc'[j]}) {name}: R solid, R_d dashed", loc="left")
-        a.legend(loc="lower right", ncol=3)
+        a.set_title(f"({'abc'[j]}) {name}", loc="left")
+        _legend_above(a)
     a = axs.flat[3]
     un, w = _dec(log.u_n, log.wind)
+    same = np.array_equal(w[:, 0], w[:, 1])  # the paper's wind is the same in X and Y
     for i, comp in enumerate("xy"):
-        a.plot(t, un[:, i], color=f"C{i}", lw=1.2, label=f"u_n,{comp} (m/s²)")
-        a.plot(t, w[:, i], color=f"C{i}", ls=":", lw=1.0, label=f"wind {comp} (m/s)")
+        a.plot(t, un[:, i], color=f"C{i}", lw=1.2, label=f"u_n,{comp}")
+        if not (same and i == 0):
+            a.plot(t, w[:, i], color=f"C{i}", ls=":", lw=1.0,
+                   label="wind x = y" if same else f"wind {comp}")
     a.set_ylabel("u_n (m/s²), wind (m/s)")
-    a.set_title("(d) control + wind disturbance", loc="left")
-    a.legend(loc="lower right", ncol=2)
+    a.set_title("(d) control + wind", loc="left")
+    _legend_above(a)
     for a in axs[1]:
         a.set_xlabel("time (s)")
-    fig.suptitle("Fig. 5: guidance frame tracking under the persistent wind (helix)")
+    fig.suptitle("Fig. 5: guidance frame tracking under the persistent wind (helix): "
+                 "R solid, R_d dashed")
     fig.tight_layout()
     return fig
 
@@ -319,8 +370,9 @@ def _comparison(scenario: str, number: int, what: str):
             f = F(scenario, c)
             ax = fig.add_subplot(2, 2, k + 1, projection="3d")
             path3d_axes(ax, f, color=f"C{k}")
-            ax.set_title(f"({'abc'[k]}) {f.label}: RMSE {float(f.metrics.rmse_m) * 100:.3g} cm",
-                         loc="left")
+            ax.set_title(f"({'abc'[k]}) {f.label}: {f.rmse_title}", loc="left")
+            if k == 0:
+                ax.legend(loc="upper left")
         a = fig.add_subplot(2, 2, 4)
         for k, c in enumerate(("st", "pd", "smc", "lee")):
             f = F(scenario, c)
@@ -329,7 +381,8 @@ def _comparison(scenario: str, number: int, what: str):
         a.set_xlabel("time (s)")
         a.set_ylabel("|p - p_d| (cm)")
         a.set_title("(d) position error, all controllers", loc="left")
-        a.legend(loc="upper right")
+        _log_headroom(a)
+        a.legend(loc="upper right", ncol=2)
         fig.suptitle(f"Fig. {number}: ST vs PD vs conventional SMC (and Lee SE(3)), {what} "
                      "(helix)")
         fig.tight_layout()
@@ -366,11 +419,11 @@ def _fig20(F: Flights):
                                                                 "C0")):
         tracking_axes(axs[:, 0], f, label=lab, ref=(c == "C3"), color=c)
         error_axes(axs[:, 1], f, label=lab, color=c)
+    zoom_after_transient(axs[:, 1], f.transient)
     for i, a in enumerate(axs[:, 0]):
         a.set_title(f"({'abc'[i]})", loc="left")
-    axs[0, 0].legend(loc="upper right", ncol=3)
+    _legend_above(axs[0, 0])
     axs[0, 1].set_title("tracking error", loc="left")
-    axs[0, 1].legend(loc="upper right", ncol=2)
     fig.suptitle("Fig. 20: circle with and without the fan's disturbance")
     fig.tight_layout()
     return fig

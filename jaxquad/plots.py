@@ -14,7 +14,7 @@ if not os.environ.get("MPLBACKEND") and "ipykernel" not in sys.modules:
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["style", "flight_figure", "set_min_zspan"]
+__all__ = ["style", "flight_figure", "set_min_zspan", "legend_above"]
 
 STYLE = {
     "figure.dpi": 100, "savefig.dpi": 110, "axes.grid": True, "grid.alpha": 0.3,
@@ -32,6 +32,15 @@ def set_min_zspan(ax, *zs, span: float = 0.5) -> None:
     if z.size and z.max() - z.min() < span:
         mid = 0.5 * (z.max() + z.min())
         ax.set_zlim(mid - span / 2, mid + span / 2)
+
+
+def legend_above(ax, ncol: int | None = None, **kw):
+    """The axes' legend in one row above its top right corner, outside the data: inside,
+    dense time series leave no free corner (a panel's title sits at the left)."""
+    handles, labels = ax.get_legend_handles_labels()
+    return ax.legend(handles, labels, loc="lower right", bbox_to_anchor=(1.0, 1.0),
+                     ncol=ncol or len(labels), borderaxespad=0.1, handlelength=1.8,
+                     columnspacing=1.2, **kw)
 
 
 def style() -> None:
@@ -65,9 +74,11 @@ def flight_figure(log, title: str = ""):
         a.plot(t, sgn * p[:, i], "C0", lw=1.2, label="vehicle")
         a.set_ylabel(labels[i])
         if i == 0:
-            a.legend(loc="upper right")
+            legend_above(a)
     a.set_xlabel("time (s)")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    # tight_layout does not see a 3D axes' labels: room for its altitude label
+    fig.subplots_adjust(wspace=0.35)
     return fig

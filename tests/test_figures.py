@@ -1,0 +1,52 @@
+"""The paper's figures: no legend covers plotted data or a title (built from short flights)."""
+
+import matplotlib
+import numpy as np
+import pytest
+from matplotlib.text import Text
+
+from jaxquad import figures
+
+# every figure with a 2D legend (the 3D paths' legends sit beside their box; Fig. 28 has none)
+CHECKED = [n for n in figures.names() if not n.endswith("-3d") and not n.startswith("fig28")]
+
+
+@pytest.fixture(scope="module")
+def flights():
+    return figures.Flights(duration=8.0, integrator="euler")
+
+
+def _overlaps(a, b) -> bool:
+    return a.x0 < b.x1 and b.x0 < a.x1 and a.y0 < b.y1 and b.y0 < a.y1
+
+
+@pytest.mark.parametrize("name", CHECKED)
+def test_no_legend_covers_data_or_a_title(name, flights):
+    matplotlib.use("Agg")
+    fig = figures.FIGURES[name].build(flights)
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    checked = 0
+    for ax in fig.axes:
+        leg = ax.get_legend()
+        if leg is None or ax.name == "3d":
+            continue
+        box = leg.get_window_extent(r)
+        inside = ax.get_window_extent(r)
+        for ln in ax.get_lines():
+            xy = ln.get_transform().transform(np.column_stack(ln.get_data()).astype(float))
+            xy = xy[np.all(np.isfinite(xy), axis=1)]
+            shown = ((xy[:, 0] >= inside.x0) & (xy[:, 0] <= inside.x1)
+                     & (xy[:, 1] >= inside.y0) & (xy[:, 1] <= inside.y1))
+            covered = shown & ((xy[:, 0] >= box.x0) & (xy[:, 0] <= box.x1)
+                               & (xy[:, 1] >= box.y0) & (xy[:, 1] <= box.y1))
+            assert not covered.any(), (name, ax.get_title(loc="left"), ln.get_label())
+        titles = [t for t in ax.get_children() if isinstance(t, Text) and t.get_text()
+                  and t is not leg] + list(fig.texts)
+        for t in titles:
+            assert not _overlaps(box, t.get_window_extent(r)), (name, t.get_text())
+        checked += 1
+    assert checked >= 1, name
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
