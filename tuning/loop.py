@@ -390,13 +390,13 @@ def _write_outputs(out: Path, tuner: Tuner, result: dict, history: list[dict], t
     _io.write_text(out / "history.csv", buf.getvalue())
     import matplotlib.pyplot as plt
 
-    fig = _report_figure(tuner, history, tuned)
+    fig = _report_figure(tuner, history, tuned, result["validation"]["initial_cost"])
     _io.save_figure(fig, out / "report.png")
     plt.close(fig)  # written, not shown: a notebook would display it again
     _io.write_json(out / "gains.json", result)
 
 
-def _report_figure(tuner: Tuner, history: list[dict], tuned):
+def _report_figure(tuner: Tuner, history: list[dict], tuned, initial_cost: float):
     import matplotlib.pyplot as plt
 
     from jaxquad.plots import style
@@ -407,8 +407,8 @@ def _report_figure(tuner: Tuner, history: list[dict], tuned):
     # the gains its step started from (iteration - 1), its validation cost at those it ended on
     it = [r["iteration"] for r in history]
     axes[0].semilogy([i - 1 for i in it], [r["train_cost"] for r in history], label="train")
-    vi = [(r["iteration"], r["validation_cost"]) for r in history
-          if not math.isnan(r["validation_cost"])]
+    vi = [(0, initial_cost)] + [(r["iteration"], r["validation_cost"]) for r in history
+                                if not math.isnan(r["validation_cost"])]
     if vi:
         axes[0].semilogy(*zip(*vi), "o-", label="validation")
     axes[0].set_xlabel("iterate (gains after that many updates)")

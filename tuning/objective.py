@@ -74,7 +74,15 @@ class GainSpace(NamedTuple):
         return jnp.asarray(np.log(u / (1 - u)))
 
     def values(self, gains) -> dict[str, float]:
-        return {n: float(np.mean(getattr(gains, n))) for n in self.names}
+        """{name: value} of the tuned gains (a per-axis gain: its mean), each the shortest
+        decimal that reads back as the gain in its own precision (0.8, not the float32
+        0.800000011920929 written as a float64), for gains.json and history.csv."""
+        out = {}
+        for n in self.names:
+            a = np.asarray(getattr(gains, n))
+            m = a.dtype.type(np.mean(a)) if a.dtype.kind == "f" else np.float64(np.mean(a))
+            out[n] = float(str(m))
+        return out
 
     @staticmethod
     def build(base, names, bounds: dict[str, tuple[float, float]] | None = None,
