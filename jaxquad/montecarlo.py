@@ -805,6 +805,9 @@ def _summarize(study: Study, merged: dict) -> dict:
     out: dict[str, Any] = {
         "draws": n, "scenario": top["scenario"], "wind": top["wind"],
         "duration_s": top["duration"], "seed": top["seed"], "integrator": top["integrator"],
+        # the RMSE and max error are measured after this (the preset's, capped at half of
+        # a shortened flight)
+        "transient_s": float(_scenario(study).transient),
         "controllers": {},
     }
     for j, spec in enumerate(study.controllers):
@@ -849,7 +852,7 @@ def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
         if x.size:
             ax.step(x, np.arange(1, x.size + 1) / study.draws, where="post",
                     label=f"{lab} ({ok.sum()} ok)")
-    ax.set_xlabel("position RMSE, cm")
+    ax.set_xlabel(f"position RMSE after {summary['transient_s']:g} s (cm)")
     ax.set_ylabel("fraction of draws")
     ax.set_title(f"ECDF of RMSE, {study.draws} draws (failures never reach 1)")
     ax.grid(True, alpha=0.3)
@@ -872,9 +875,9 @@ def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
         line, = ax.plot(t_series, med * 100, label=f"{lab} median ({len(e)} draws)")
         ax.fill_between(t_series, lo * 100, hi * 100, alpha=0.25, color=line.get_color(),
                         label=f"{lab} p5-p95")
-    ax.set_xlabel("t, s")
-    ax.set_ylabel("|p - p_d|, cm")
-    ax.set_title("tracking-error envelope")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("|p - p_d| (cm)")
+    ax.set_title("tracking-error envelope (failed draws left out)")
     ax.grid(True, alpha=0.3)
     if ax.has_data():
         ax.legend()
@@ -887,11 +890,11 @@ def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
     for name in UNCERTAIN:
         a = merged[f"draw.param.{name}"]
         if a.ndim == 2:
-            cols += [(f"{name} {ax_} factor", a[:, i]) for i, ax_ in enumerate("xyz")]
+            cols += [(f"{name} {ax_} factor (-)", a[:, i]) for i, ax_ in enumerate("xyz")]
         else:
-            cols.append((f"{name} factor", a))
-    cols.append(("latency, steps", merged["draw.latency"]))
-    cols.append(("|initial offset|, m", np.linalg.norm(merged["draw.p0_offset"], axis=1)))
+            cols.append((f"{name} factor (-)", a))
+    cols.append(("latency (control steps)", merged["draw.latency"]))
+    cols.append(("|initial offset| (m)", np.linalg.norm(merged["draw.p0_offset"], axis=1)))
     cols = [(lab_, v) for lab_, v in cols if np.ptp(v) > 0] or cols[:1]
     ncol = min(3, len(cols))
     nrow = -(-len(cols) // ncol)
@@ -903,11 +906,15 @@ def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
             a_.scatter(v[sub][ok[sub]], merged[f"c{j}.rmse_m"][sub][ok[sub]] * 100, s=3,
                        alpha=0.4, label=lab)
         a_.set_xlabel(lab_)
-        a_.set_ylabel("RMSE, cm")
+        a_.set_ylabel("RMSE (cm)")
         a_.grid(True, alpha=0.3)
+        if lab_.startswith("latency"):  # whole control steps
+            a_.xaxis.set_major_locator(plt.MaxNLocator(integer=True))
     for a_ in list(axes.flat)[len(cols):]:
         a_.axis("off")
     axes.flat[0].legend(markerscale=3)
+    fig.suptitle(f"RMSE after {summary['transient_s']:g} s against each drawn parameter "
+                 "(failed draws left out)")
     fig.tight_layout()
     _io.save_figure(fig, out / "rmse_vs_params.png", dpi=100)
     plt.close(fig)
