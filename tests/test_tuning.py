@@ -70,6 +70,36 @@ def test_an_objective_in_blocks_has_the_same_value_and_forward_gradient():
     np.testing.assert_allclose(g2, g1, rtol=1e-4, atol=1e-12)
 
 
+def test_per_axis_entries_tune_one_axis_each_and_their_gradients_sum_to_the_whole_gain():
+    """tune.gains "k_n.x"/"k_n.y"/"k_n.z": k_n becomes per-axis, untuned axes keep the base;
+    with equal bounds and values the three partial derivatives sum to that of "k_n" (chain
+    rule through k_n = k (1, 1, 1)), so the per-axis gradient reaches each axis."""
+    base = C.STGains(k_a=[6.0, 7.0, 8.0])
+    sp = GainSpace.build(base, ("k_n.x", "k_n.z", "k_a.y", "H_n"), {"k_n": (0.5, 10.0)})
+    g = sp.to_gains(sp.theta_of([2.0, 3.0, 9.0, 4.0]))
+    np.testing.assert_allclose(g.k_n, [2.0, 2.5, 3.0], rtol=1e-5)
+    np.testing.assert_allclose(g.k_a, [6.0, 9.0, 8.0], rtol=1e-5)
+    assert sp.gain_values(g) == {"k_n": [2.0, 2.5, 3.0], "k_a": [6.0, 9.0, 8.0], "H_n": 4.0}
+    assert list(sp.values(g)) == ["k_n.x", "k_n.z", "k_a.y", "H_n"]
+    np.testing.assert_allclose(sp.entry_values(g), [2.0, 3.0, 9.0, 4.0], rtol=1e-5)
+    for names, match in [(("k_n", "k_n.x"), "whole and by axes"), (("k_n.q",), "x, y or z"),
+                         (("k_a",), "per-axis"), (("kk.x",), "no gain 'kk'")]:
+        with pytest.raises(JaxquadError, match=match):
+            GainSpace.build(base, names)
+
+    sc = scn.get("sim-wind", duration=0.5)
+    cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler")
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(5), 2)
+    grads = []
+    for names in (("k_n",), ("k_n.x", "k_n.y", "k_n.z")):
+        space = GainSpace.build(C.STGains(), names, {"k_n": (0.5, 10.0)})
+        obj = make_objective(cfg, space, ro.default_params(), CostWeights(), measure="cost")
+        th = space.theta_of(np.full(len(names), 1.7))
+        grads.append(np.asarray(jax.jit(jax.grad(lambda t: obj(t, draws)[0]))(th)))
+    assert np.all(grads[1] != 0) and len(set(grads[1].tolist())) == 3  # the axes differ
+    np.testing.assert_allclose(grads[1].sum(), grads[0][0], rtol=1e-3)
+
+
 def test_an_equal_config_reuses_its_tuner_and_another_does_not():
     """run() reuses the Tuner (its jitted programs) of an equal config within a process, and
     builds another for any other config, x64 mode included."""

@@ -46,7 +46,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "clip_norm": (float, 1.0, _POS, "global gradient-norm clip"),
     },
     "tune": {
-        "gains": (list, None, _ANY, "names of the gains to tune (default: all of the "
+        "gains": (list, None, _ANY, "names of the gains to tune, or of one axis of a "
+                  "gain (k_n.x, k_n.y, k_n.z: it becomes per-axis) (default: all of the "
                   "controller's primary gains)"),
         "checkpoint_every": (int, 10, _POS, "iterations between checkpoints"),
         "validate_every": (int, 5, _POS, "iterations between validation evaluations"),
@@ -55,7 +56,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "remat_chunk": (int, 0, _NONNEG, "control steps per checkpointed chunk in reverse mode (0: none; memory ~ sqrt(horizon))"),
         "remat_steps": (bool, True, _ANY, "checkpoint every control step in reverse mode (one carry stored per step; fastest)"),
         "start_scale": (float, 1.0, _POS, "multiply the initial gains (0.2: a poor start)"),
-        "bounds": (dict, None, _ANY, "{gain = [lo, hi]} (default: initial / 20 .. * 20)"),
+        "bounds": (dict, None, _ANY, "{gain = [lo, hi]}, a gain's bounds also its axes' (default: initial / 20 .. * 20)"),
     },
     "cost": {
         "position": (float, 1.0, _NONNEG, "weight of the position MSE (m^2)"),

@@ -32,7 +32,7 @@ from jaxquad import scenarios as scn
 from jaxquad.errors import JaxquadError
 
 from .config import TuneConfig
-from .objective import (FORWARD_CHUNK, CostWeights, GainSpace, gradient_config,
+from .objective import (FORWARD_CHUNK, CostWeights, GainSpace, gradient_config, split_entry,
                         make_objective, value_and_grad_forward)
 
 __all__ = ["OUTPUTS", "PRIMARY_GAINS", "Tuner", "run"]
@@ -90,19 +90,16 @@ class Tuner:
         self.controller = ctl.make(top["controller"])
         names = tuple(t["gains"] or PRIMARY_GAINS[top["controller"]])
         defaults = self.controller.default_gains()
-        known = [f.name for f in dataclasses.fields(defaults)]
-        for n in names:
-            if n not in known:
-                raise JaxquadError(f"config key tune.gains: {top['controller']} has no gain {n!r}"
-                                   f" (known: {', '.join(known)})")
         bounds = {k: tuple(v) for k, v in (t["bounds"] or {}).items()}
+        try:  # the entries ("k_n", or "k_n.x" for one axis) and their bounds
+            fields = {split_entry(n)[0] for n in names}
+            self.space = GainSpace.build(defaults, names, bounds)
+        except JaxquadError as e:
+            raise JaxquadError(f"config key tune.gains: {top['controller']}: {e}") from None
         for k in bounds:
-            if k not in names:
+            if k not in names and k not in fields:
                 raise JaxquadError(f"config key tune.bounds.{k}: {k} is not a tuned gain")
-        self.space = GainSpace.build(defaults, names, bounds)
-        start = dataclasses.replace(defaults, **{n: float(np.mean(getattr(defaults, n)))
-                                                 * t["start_scale"] for n in names})
-        self.theta0 = self.space.to_theta(start)
+        self.theta0 = self.space.theta_of(self.space.entry_values(defaults) * t["start_scale"])
         # auto: forward mode costs one tangent per tuned gain, reverse mode the same for any
         # number. Measured at 32 draws x 30 s: 4 gains 0.186 s forward / 0.182 s reverse
         # (forward compiles in 9 s, reverse in 13 s); 6 gains 0.41 / 0.30 s.
@@ -356,8 +353,8 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
     result = {
         "controller": top["controller"],
         "scenario": tuner.scenario.name,
-        "initial": tuner.space.values(tuner.initial_gains),
-        "tuned": tuner.space.values(tuned_gains),
+        "initial": tuner.space.gain_values(tuner.initial_gains),
+        "tuned": tuner.space.gain_values(tuned_gains),
         "validation": {"initial_rmse_m": init_val["rmse_m"], "tuned_rmse_m": tuned_val["rmse_m"],
                        "initial_cost": init_cost, "tuned_cost": tuned_cost,
                        "initial_failures": init_val["failures"],

@@ -44,8 +44,25 @@ class CostWeights:
     failure: float = 10.0
 
 
+AXES = "xyz"
+
+
+def split_entry(entry: str) -> tuple[str, int | None]:
+    """A tuned entry's (gain field, axis): "k_n" -> ("k_n", None), "k_n.y" -> ("k_n", 1)."""
+    name, dot, ax = entry.partition(".")
+    if not dot:
+        return name, None
+    if ax not in AXES or not ax:
+        raise JaxquadError(f"tuned gain {entry!r}: the axis after the dot must be x, y or z")
+    return name, AXES.index(ax)
+
+
 class GainSpace(NamedTuple):
-    """The tuned gains: names, log-bounds, and the untuned base gains."""
+    """The tuned gains: entries, log-bounds, and the untuned base gains.
+
+    An entry is a gain field ("k_n": one value for every axis) or one axis of it ("k_n.x",
+    "k_n.y", "k_n.z": that gain becomes per-axis, its other axes keeping the base value).
+    """
 
     names: tuple[str, ...]
     log_lo: Any  # (n,)
@@ -63,46 +80,118 @@ class GainSpace(NamedTuple):
             # gradient stays 1 inside the bounds (clip's is 1/2 at a tie)
             lo, hi = jnp.asarray(self.lo, g.dtype), jnp.asarray(self.hi, g.dtype)
             g = jnp.where(g < lo, lo, jnp.where(g > hi, hi, g))
-        return dataclasses.replace(self.base, **{n: g[i] for i, n in enumerate(self.names)})
+        new: dict[str, Any] = {}
+        for i, entry in enumerate(self.names):
+            name, ax = split_entry(entry)
+            if ax is None:
+                new[name] = g[i]
+                continue
+            comps = new.get(name)
+            if comps is None:
+                b = jnp.broadcast_to(jnp.asarray(getattr(self.base, name), g.dtype), (3,))
+                comps = [b[k] for k in range(3)]
+            comps[ax] = g[i]
+            new[name] = comps
+        return dataclasses.replace(self.base, **{
+            n: (jnp.stack(v) if isinstance(v, list) else v) for n, v in new.items()})
 
-    def to_theta(self, gains) -> jnp.ndarray:
-        """The gains pytree -> theta (inverse of `to_gains`; values clipped into the bounds)."""
-        vals = np.array([float(np.mean(getattr(gains, n))) for n in self.names])
+    def entry_values(self, gains) -> np.ndarray:
+        """(n,) float64: each entry's value in `gains` (a field tuned as one value: its mean
+        over the axes)."""
+        out = []
+        for entry in self.names:
+            name, ax = split_entry(entry)
+            a = np.asarray(getattr(gains, name), np.float64)
+            out.append(float(np.mean(a)) if ax is None else float(np.broadcast_to(a, (3,))[ax]))
+        return np.asarray(out)
+
+    def theta_of(self, values) -> jnp.ndarray:
+        """Entry values (n,) -> theta (inverse of `to_gains`; clipped into the bounds)."""
+        vals = np.asarray(values, np.float64)
         u = (np.log(vals) - np.asarray(self.log_lo)) / (np.asarray(self.log_hi)
                                                         - np.asarray(self.log_lo))
         u = np.clip(u, 1e-4, 1 - 1e-4)
         return jnp.asarray(np.log(u / (1 - u)))
 
+    def to_theta(self, gains) -> jnp.ndarray:
+        """The gains pytree -> theta (inverse of `to_gains`; values clipped into the bounds)."""
+        return self.theta_of(self.entry_values(gains))
+
     def values(self, gains) -> dict[str, float]:
-        """{name: value} of the tuned gains (a per-axis gain: its mean), each the shortest
-        decimal that reads back as the gain in its own precision (0.8, not the float32
-        0.800000011920929 written as a float64), for gains.json and history.csv."""
+        """{entry: value} of the tuned gains, for history.csv: each the shortest decimal that
+        reads back as the gain in its own precision (0.8, not the float32 0.800000011920929
+        written as a float64)."""
         out = {}
-        for n in self.names:
-            a = np.asarray(getattr(gains, n))
-            m = a.dtype.type(np.mean(a)) if a.dtype.kind == "f" else np.float64(np.mean(a))
-            out[n] = float(str(m))
+        for entry in self.names:
+            name, ax = split_entry(entry)
+            a = np.asarray(getattr(gains, name))
+            a = a if ax is None else np.broadcast_to(a, (3,))[ax]
+            out[entry] = _shortest(np.mean(a), a.dtype)
+        return out
+
+    def gain_values(self, gains) -> dict[str, Any]:
+        """{gain: value} of every tuned gain field, for gains.json (which `jaxquad simulate
+        --gains` reads): a number, or [x, y, z] for a gain tuned per axis."""
+        out: dict[str, Any] = {}
+        for entry in self.names:
+            name, ax = split_entry(entry)
+            if name in out:
+                continue
+            a = np.asarray(getattr(gains, name))
+            out[name] = (_shortest(np.mean(a), a.dtype) if ax is None
+                         else [_shortest(x, a.dtype) for x in np.broadcast_to(a, (3,))])
         return out
 
     @staticmethod
     def build(base, names, bounds: dict[str, tuple[float, float]] | None = None,
               spread: float = 20.0) -> "GainSpace":
-        """Bounds default to [g0 / spread, g0 * spread] around the base value g0."""
+        """The space of the entries `names` ("k_n", or "k_n.x" for one axis) around `base`.
+
+        Args:
+          base: the controller's gains pytree (the untuned gains and the start of the bounds).
+          names: the tuned entries; a field either whole or by axes, not both.
+          bounds: {entry or field: (lo, hi)}, 0 < lo < hi; a field's bounds apply to each of
+            its axes.  Default [g0 / spread, g0 * spread] around the base value g0.
+
+        Raises JaxquadError for an unknown gain, a gain with no value (None), a field tuned
+        whole and by axes, a whole field whose base is per axis, or bad bounds.
+        """
         bounds = bounds or {}
+        known = [f.name for f in dataclasses.fields(base)]
+        whole, by_axis = set(), set()
         lo, hi = [], []
-        for n in names:
-            v = getattr(base, n)
+        for entry in names:
+            name, ax = split_entry(entry)
+            if name not in known:
+                raise JaxquadError(f"no gain {name!r} (known: {', '.join(known)})")
+            v = getattr(base, name)
             if v is None:
-                raise JaxquadError(f"gain {n} has no value to start from; set it first")
-            g0 = float(np.mean(v))
-            a, b = bounds.get(n, (g0 / spread, g0 * spread))
-            if not (0 < a < b and np.isfinite(a) and np.isfinite(b)):
-                raise JaxquadError(f"bounds of gain {n} must satisfy 0 < lo < hi (got {a}, {b})")
-            lo.append(a)
-            hi.append(b)
+                raise JaxquadError(f"gain {name} has no value to start from; set it first")
+            a = np.asarray(v, np.float64)
+            (whole if ax is None else by_axis).add(name)
+            if name in whole and name in by_axis:
+                raise JaxquadError(f"gain {name} is tuned whole and by axes; list either "
+                                   f"{name} or {name}.x/.y/.z")
+            if ax is None and a.ndim and np.ptp(a) > 0:
+                raise JaxquadError(f"gain {name} is per-axis ({a.tolist()}); tune its axes "
+                                   f"{name}.x, {name}.y, {name}.z")
+            g0 = float(np.mean(a)) if ax is None else float(np.broadcast_to(a, (3,))[ax])
+            lim = bounds.get(entry, bounds.get(name, (g0 / spread, g0 * spread)))
+            a_, b_ = lim
+            if not (0 < a_ < b_ and np.isfinite(a_) and np.isfinite(b_)):
+                raise JaxquadError(f"bounds of gain {entry} must satisfy 0 < lo < hi "
+                                   f"(got {a_}, {b_})")
+            lo.append(a_)
+            hi.append(b_)
         lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
         return GainSpace(tuple(names), jnp.asarray(np.log(lo)), jnp.asarray(np.log(hi)), base,
                          _inward(lo, up=True), _inward(hi, up=False))
+
+
+def _shortest(x, dtype) -> float:
+    """x as the shortest decimal that reads back as x in `dtype` (float64 for non-floats)."""
+    t = np.dtype(dtype).type if np.dtype(dtype).kind == "f" else np.float64
+    return float(str(t(x)))
 
 
 def _inward(x: np.ndarray, up: bool) -> np.ndarray:
