@@ -181,6 +181,9 @@ class LeeGains:
     """Lee, Leok & McClamroch (CDC 2010) geometric SE(3) gains, normalised by m and J.
 
     u_n = a_d - k_x e_x - k_v e_v;  J^-1 M = -k_R e_R - k_Omega e_Omega + feed-forward.
+
+    Attributes (scalars or (3,) per-axis): k_x position gain, 1/s^2; k_v velocity gain, 1/s;
+    k_R attitude gain, 1/s^2; k_Omega rate gain, 1/s.
     """
 
     k_x: Any = 4.0
@@ -442,6 +445,12 @@ def pd(rates: str = "fd", heading: str = "tangent") -> Controller:
     Position: u_n = a_d - kp_n e_p - kd_n e_v, then the same guidance frame.  Attitude: a classic
     PD on the ZYX Euler-angle errors (roll, pitch, yaw) and the body rates,
     tau = Omega x J Omega + J (kp_a e_eta - kd_a (Omega - Omega_d)).
+
+    Args:
+      rates, heading: as in `super_twisting` ("fd" or "jvp" desired rates; "tangent" or
+        "fixed" heading).
+
+    Returns a `Controller` (its gains: `PDGains`).
     """
 
     def un_fn_of(gains):
@@ -478,6 +487,12 @@ def smc(rates: str = "fd", heading: str = "tangent") -> Controller:
 
     The same surfaces and equivalent controls as the ST (DESIGN §3b, d), with the ST action
     replaced by -K sat(s / phi): discontinuous-like switching, hence chattering when phi is thin.
+
+    Args:
+      rates, heading: as in `super_twisting` ("fd" or "jvp" desired rates; "tangent" or
+        "fixed" heading).
+
+    Returns a `Controller` (its gains: `SMCGains`).
     """
 
     def un_fn_of(gains):
@@ -509,7 +524,14 @@ def smc(rates: str = "fd", heading: str = "tangent") -> Controller:
 def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
     """Lee, Leok & McClamroch (CDC 2010) geometric tracking control on SE(3), gains per unit
     mass / inertia: b3d from a PD position law, b1d from the heading (as DESIGN §3c),
-    M = Omega x J Omega + J (-k_R e_R - k_Omega e_Omega + ff)."""
+    M = Omega x J Omega + J (-k_R e_R - k_Omega e_Omega + ff).
+
+    Args:
+      rates, heading: as in `super_twisting` ("fd" or "jvp" desired rates; "tangent" or
+        "fixed" heading).
+
+    Returns a `Controller` (its gains: `LeeGains`).
+    """
 
     def un_fn_of(gains):
         def un_fn(p, v, ref, _):
@@ -548,7 +570,13 @@ def make(name: str, **options: Any) -> Controller:
 def gains_from_dict(controller: Controller, values: dict[str, Any], base: Any = None) -> Any:
     """Gains of `controller` from a {name: value} dict (unknown names are an error).
 
-    A dict holding a "tuned" object (as `jaxquad tune` writes) uses that object.
+    Args:
+      controller: the `Controller` whose gains these are.
+      values: {name: number or [x, y, z]} (null for an optional coefficient: its default
+        rule); a dict holding a "tuned" object (as `jaxquad tune` writes) uses that object.
+      base: the gains that names missing from `values` keep (default: the controller's).
+
+    Returns the controller's gains pytree; a bad name or value is a `JaxquadError`.
     """
     if isinstance(values, dict) and isinstance(values.get("tuned"), dict):
         values = values["tuned"]

@@ -272,7 +272,9 @@ class PersistentWind(Disturbance):
     `v(t) = sin(0.8 pi t) + cos(0.2 pi t) + sin(0.4 pi t) + cos(0.6 pi t)` m/s, applied along
     each NED axis with gain `scale * axes[i]` (X and Y by default, Z untouched).  A sample adds
     independent uniform phases in [0, 2 pi) to each of the 4 terms on each axis; the nominal draw
-    has zero phases, i.e. exactly the paper's formula on both X and Y.  |v| <= 4 scale m/s.
+    has zero phases, i.e. exactly the paper's formula on both X and Y.  Per axis |v_i| <= 4
+    scale |axes[i]| m/s (the nominal draw peaks at 3.08 scale per axis, |v| = 4.35 scale on X =
+    Y; random phases can reach 4 sqrt(2) scale in the default X-Y plane).
 
     Attributes:
       axes: gain per NED axis (x, y, z).

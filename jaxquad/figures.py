@@ -198,7 +198,8 @@ def path3d_axes(ax, flight: Flight, label: str = "vehicle", ref: bool = True, **
 
 
 def path3d_figure(flight: Flight, title: str = ""):
-    """Figs. 10, 15, 21, 26: the 3D path (altitude up) against the reference."""
+    """Figs. 10, 15, 21: the 3D path (altitude up) against the reference (Fig. 26, the hover,
+    has its own: positions around a set point)."""
     plt = _plt()
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
@@ -244,7 +245,8 @@ VECTORS = (("binormal b", 1), ("forward f", 0), ("normal n", 2))  # the paper's 
 
 
 def vectors_figure(flight: Flight, title: str = "", order=VECTORS):
-    """Figs. 5, 13, 18, 24: the components of R's and R_d's columns f, b, n (unitless)."""
+    """Figs. 13, 18, 24: the components of R's and R_d's columns f, b, n (unitless); Fig. 5
+    has its own layout, with a control and wind panel."""
     plt = _plt()
     log = flight.log
     fig, axs = plt.subplots(len(order), 1, figsize=(7, 2.3 * len(order)), sharex=True)

@@ -48,6 +48,9 @@ class Accumulator(NamedTuple):
 class Metrics(NamedTuple):
     """Per-run metrics (one vehicle; vmapped runs give a leading batch axis).
 
+    Every metric but the failure terms is taken over the control steps after the scenario's
+    transient (and before a failure): the start-up from the initial offset is not scored.
+
     Attributes:
       rmse_m: position RMSE after the transient, m.
       mse_m2: its square (smooth at 0: what objectives use), m^2.
@@ -57,7 +60,8 @@ class Metrics(NamedTuple):
       chattering_index: total variation of the commanded rotor forces per second, N/s.
       saturation_fraction: fraction of control steps with rotor or tilt/thrust saturation.
       saturation_excess: mean of sum_i (commanded - clipped f_i)^2, N^2.
-      heading_error_max_deg: largest yaw deviation from the path tangent, deg.
+      heading_error_max_deg: largest yaw deviation from the path tangent, deg, where the
+        path's horizontal speed is above 0.1 m/s (a hover has no tangent).
       failure_proximity: integral over the flight, from t = 0 to a failure, of
         `failure_margin` (s): 0 while the position error stays under half the failure bound
         and the tilt under 60 deg; a smooth penalty of runs that approach a failure (the

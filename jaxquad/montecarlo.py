@@ -181,7 +181,8 @@ class Study:
         return self.sections[""]["draws"]
 
     def as_dict(self) -> dict[str, Any]:
-        """The normalised configuration (JSON-able; gains as loaded)."""
+        """The normalised configuration (JSON-able); each controller's "gains" is the path
+        of its gains file as resolved (None: its defaults), not the values."""
         out = {k: v for k, v in self.sections[""].items() if k != "controllers"}
         out["controllers"] = [{"name": c.name, "label": c.label, "gains": c.gains_path}
                               for c in self.controllers]

@@ -78,13 +78,16 @@ class RolloutConfig:
       physics: "soa" (`soa.substeps`: the equations of `dynamics.step` written with every
         3-vector as three scalars, which XLA fuses into far fewer loops over a batch; measured
         at batch 4096: Euler 35 -> 41 M, RK4 14 -> 20 M steps/s), "reference" (`dynamics.step`
-        itself: faster for one vehicle and small batches), or "auto" (default: "soa" for
-        vmapped blocks of at least `SOA_MIN_BATCH` vehicles, else "reference").  Both give the
-        same trajectories to float rounding (tests compare them).
+        itself: faster for one vehicle and small batches), or "auto" (default: `rollout_batch`
+        takes "soa" for vmapped blocks of at least `SOA_MIN_BATCH` vehicles, else "reference";
+        `rollout` alone, or under a user's own `jax.vmap`, cannot see the batch and runs
+        "auto" as "reference").  Both give the same trajectories to float rounding (tests
+        compare them).
       remat_chunk: if > 0, scan over chunks of about this many control steps, each under
         `jax.checkpoint`, so a reverse-mode gradient stores one carry per chunk and recomputes
         inside it: memory ~ sqrt of the horizon instead of linear (the chunk is the largest
-        divisor of the step count not above the value).
+        divisor of the step count not above the value).  Ignored when `log` is True (the log
+        stacks every step anyway).
       remat_steps: run each control step under `jax.checkpoint`, so a reverse-mode gradient
         stores only the step's carry (~40 floats per vehicle) and recomputes the step's
         intermediates in its backward pass instead of stacking them (~700 floats per vehicle
@@ -175,10 +178,14 @@ class RolloutConfig:
 class Log(NamedTuple):
     """Time series at the control rate (leading axis: control steps; batch axes before it).
 
-    t (s); p, v (NED, m, m/s); R, R_d (3x3); Omega, Omega_d (rad/s); ref (`Reference`);
-    s_n, s_a (sliding variables); u_n (m/s^2), u_a (rad/s^2); thrust (N); rotor (4,) commanded
-    and clipped rotor thrusts (N); yaw (rad); wind (NED m/s, at the vehicle);
-    sat_rotor, sat_un (saturation flags).
+    Each entry is taken at the start of a control step: the state the controller saw and the
+    command it then held over the step's physics substeps.
+
+    t (s); p, v (3,) NED, m and m/s; R, R_d (3, 3) body FRD -> NED; Omega, Omega_d (3,) body,
+    rad/s; ref (`Reference`, NED); s_n (3,) m/s and s_a (3,) rad/s, the sliding variables (or
+    a baseline's error combinations); u_n (3,) m/s^2 NED, u_a (3,) rad/s^2 body; thrust (N);
+    rotor (4,) commanded and clipped rotor thrusts (N); yaw (rad); wind (3,) NED m/s, at the
+    vehicle; sat_rotor, sat_un (bool: a rotor clipped; u_n saturated by the Theorem 1 guard).
     """
 
     t: Array
@@ -217,7 +224,18 @@ def initial_state(scenario, params: VehicleParams, dtype=None,
                   heading: str = "tangent") -> dynamics.State:
     """Initial state: at rest at the reference's start plus the scenario's offset, facing the
     way the controller's guidance frame will (heading "tangent": the path tangent, or the
-    reference yaw at hover; "fixed": the reference yaw), with the scenario's attitude error."""
+    reference yaw at hover; "fixed": the reference yaw), with the scenario's attitude error.
+
+    Args:
+      scenario: a `Scenario` (its trajectory at t = 0, `initial_offset` (3,) m NED and
+        `initial_attitude_error` (3,) rad, a rotation vector applied body-side:
+        R = R_yaw exp(hat(err))).
+      params: `VehicleParams` (the rotors start at hover thrust).
+      dtype: float dtype of the state (default: JAX's default float).
+      heading: "tangent" or "fixed", as the controller's `Controller.heading`.
+
+    Returns a `dynamics.State` (p, v NED; R body FRD -> NED; Omega body; rotor forces, N).
+    """
     dtype = dtype or jnp.zeros(()).dtype
     ref = scenario.trajectory(jnp.zeros((), dtype))
     if heading == "fixed":
@@ -476,7 +494,16 @@ def _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n) -> R
 
 
 def sample_draws(family, key: Array, n: int | None = None):
-    """n disturbance draws from `key` (None: one draw, no batch axis)."""
+    """n disturbance draws from `key`.
+
+    Args:
+      family: a `disturbances.Disturbance` (a scenario's `.disturbance`).
+      key: a JAX PRNG key.
+      n: the number of draws, or None for one draw.
+
+    Returns the family's draw pytree, its leaves with a leading axis n (none when n is None),
+    for `rollout_batch` / `rollout`.
+    """
     if n is None:
         return family.sample(key)
     return jax.vmap(family.sample)(jax.random.split(key, n))
@@ -587,7 +614,10 @@ def simulate(scenario="circle", controller="st", gains=None, params=None, key=No
       params: `VehicleParams` (default AR.Drone 2.0).
       key: PRNG key for the disturbance draw; None for the nominal (paper) draw.
       wind: override the scenario's disturbance ("none", "persistent", "gust", "fan", ...).
-      duration, dt, control_dt, integrator, log: see `RolloutConfig`.
+      duration: fly the scenario for this long, s (None: the preset's).  As
+        `scenarios.with_duration`: the metrics' transient is capped at half the flight and a
+        Gaussian gust window moves inside it.
+      dt, control_dt, integrator, log: see `RolloutConfig`.
 
     Returns:
       `Result(log, metrics)` of the run.

@@ -100,7 +100,17 @@ def names() -> list[str]:
 
 
 def get(name: str, wind: str | None = None, duration: float | None = None) -> Scenario:
-    """A preset by name, optionally with another disturbance and duration."""
+    """A preset by name, optionally with another disturbance and duration.
+
+    Args:
+      name: a preset (`SCENARIOS`; `jaxquad scenarios` lists them).
+      wind: None (the preset's), a name from `WINDS` ("none", "persistent", "gust", ...) or a
+        `disturbances.Disturbance` family.
+      duration: s (None: the preset's); applied with `with_duration` (the metrics' transient
+        capped at half the flight, a Gaussian gust window moved inside it).
+
+    Returns the `Scenario`; an unknown name or wind, or a bad duration, is a `JaxquadError`.
+    """
     if name not in SCENARIOS:
         raise JaxquadError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
     sc = SCENARIOS[name]

@@ -8,8 +8,10 @@ code with `@`).  Changing the layout later means changing this file only.  The h
 entries of their operands once each, with `components` / `entries` (one `split`), never by
 indexing entry by entry: see `components` for what indexing costs a reverse-mode gradient.
 
-Conventions: vectors are arrays of shape (..., 3) only at the API boundary of a single vehicle,
-i.e. shape (3,); matrices (3, 3).  `R` maps body (FRD) to inertial (NED).
+Conventions: one vehicle's vectors have shape (3,) and its matrices (3, 3); batch with
+`jax.vmap`.  The helpers read entries along the *first* axes (`components`), so they also take
+component-first arrays, (3, ...) and (3, 3, ...), never (..., 3).  `R` maps body (FRD) to
+inertial (NED).
 
 NaN safety: where a norm or an angle meets zero (normalize, exp, log), the double-`where` pattern
 is used: the unsafe branch is evaluated on a harmless substitute input, so that neither its value

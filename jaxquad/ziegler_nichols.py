@@ -122,6 +122,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dynamics, so3
+from .errors import JaxquadError
 from .params import VehicleParams, ardrone2
 from .trajectories import Reference
 
@@ -271,8 +272,22 @@ def _ultimate(sim, k_lo: float, k_hi: float, dt: float, iters: int = 40) -> tupl
 
 def loop_sims(params: VehicleParams | None = None, dt: float = 1e-3, control_dt: float = 5e-3,
               K_rate=None, K_att=None, K_vel=None, amp=STEPS):
-    """The four ZN experiments as functions K -> error series (jitted), inner loops closed with
-    the given gains (for tests and for `tune`)."""
+    """The four small-step ZN experiments (hover), as jitted functions K -> error series, each
+    with the loops inside it closed with the given gains (for tests and for `tune`).
+
+    Args:
+      params: the vehicle (default AR.Drone 2.0); dt, control_dt: physics and control steps, s.
+      K_rate: the rate loop's gain, rad/s^2 per rad/s: adds "att".
+      K_att: the angle loop's gain, rad/s per rad (needs K_rate): adds "vel".
+      K_vel: the velocity loop's gain, m/s^2 per m/s (needs K_rate and K_att): adds "pos".
+      amp: step sizes (rate rad/s, angle rad, velocity m/s, position m).
+
+    Returns:
+      {"rate": ..., "att": ..., "vel": ..., "pos": ...}, those the given gains allow.
+    """
+    if K_att is not None and K_rate is None or K_vel is not None and K_att is None:
+        raise JaxquadError("loop_sims: K_att needs K_rate, and K_vel needs K_rate and K_att "
+                           "(the loops inside each experiment)")
     params = ardrone2() if params is None else params
     n = int(round(2.0 / control_dt))
     sims = {"rate": jax.jit(lambda K: _rate_loop(params, K, dt, control_dt, n, amp[0]))}
@@ -307,7 +322,8 @@ def flight_sims(kp_a: float, kd_a: float, params: VehicleParams | None = None,
                 integrator: str = "euler"):
     """The navigation ZN experiments on the flight loop itself (module docstring): the
     `scenario`'s first `duration` s (`jaxquad.rollout`, the `controllers.pd` controller with the
-    attitude PD (kp_a, kd_a), the comparison's integrator, every saturation), with kp_n = 0,
+    attitude PD (kp_a, kd_a), `integrator` (euler by default, as `tune()` measured its
+    numbers; `jaxquad compare` flies rk4), every saturation), with kp_n = 0,
     kd_n = K ("vel") or kp_n = K_vel K, kd_n = K_vel ("pos").  Each is a jitted function
     K -> (speed error |v - v_ref| series, north velocity error series)."""
     from . import controllers, rollout, scenarios
@@ -415,7 +431,19 @@ def classic_pd_from_cascade(K_inner: float, Ku: float, Tu: float) -> tuple[float
 
 def tune(params: VehicleParams | None = None, dt: float = 1e-3, control_dt: float = 5e-3,
          rule: float = ZN_P_RULE, vel_rule: float = ZN_VEL_RULE, iters: int = 30) -> ZNResult:
-    """Run the cascade Ziegler-Nichols procedure on the simulated vehicle (module docstring)."""
+    """Run the cascade Ziegler-Nichols procedure on the simulated vehicle (module docstring).
+
+    Args:
+      params: the vehicle (default AR.Drone 2.0); dt, control_dt: physics and control steps, s.
+      rule: K = rule Ku on the rate, angle and position loops (the classic P rule, 0.5).
+      vel_rule: K = vel_rule Ku on the velocity loop (the "no overshoot" 0.2).
+      iters: bisection steps of the attitude searches (the navigation searches keep
+        `tune_navigation`'s own).
+
+    Returns:
+      `ZNResult`: every loop's Ku and Tu (nan where the loop latches instead of oscillating)
+      and the PD gains kp_n (1/s^2), kd_n (1/s), kp_a (1/s^2), kd_a (1/s).
+    """
     Ku_r, Tu_r, Ku_t, Tu_t, K_r, K_t = tune_attitude(params, dt, control_dt, rule, iters)
     Ku_v, Tu_v, Ku_p, Tu_p, K_v, K_p = tune_navigation(
         K_r * K_t, K_r, params, vel_rule, rule, dt=dt, control_dt=control_dt)

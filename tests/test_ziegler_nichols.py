@@ -94,3 +94,13 @@ def test_relay_experiment_and_why_the_classic_pd_rule_is_not_used():
     m = simulate("sim-wind", "pd", gains=PDGains(kp_n=kp_n, kd_n=kd_n), duration=5.0,
                  integrator="euler", log=False).metrics
     assert bool(m.failed)
+
+
+def test_loop_sims_needs_the_inner_loops_gains():
+    """An experiment needs the gains of every loop inside it: one line, not a NameError."""
+    from jaxquad.errors import JaxquadError
+
+    with pytest.raises(JaxquadError, match="K_vel needs K_rate and K_att"):
+        Z.loop_sims(K_rate=100.0, K_vel=4.0)
+    with pytest.raises(JaxquadError, match="K_att needs K_rate"):
+        Z.loop_sims(K_att=40.0)

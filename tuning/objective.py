@@ -34,7 +34,17 @@ AGGREGATES = ("mean", "cvar", "smoothmax")
 
 @dataclasses.dataclass(frozen=True)
 class CostWeights:
-    """Weights of the objective's terms (position MSE in m^2 is the reference unit)."""
+    """Weights of the objective's terms: per draw, cost = sum of weight x metric (position
+    MSE in m^2 is the reference unit; a zero weight leaves its metric out).
+
+    Attributes (each multiplies the `metrics.Metrics` field named):
+      position: mse_m2 (m^2).
+      attitude: attitude_error_mean (1/2 tr(I - R R_d^T), unitless).
+      effort: effort (mean sum of rotor forces squared, N^2).
+      chattering: chattering_index (N/s).
+      saturation: saturation_excess (N^2, the smooth saturation penalty).
+      failure: both failed (0/1) and failure_proximity (s, the smooth approach to a failure).
+    """
 
     position: float = 1.0
     attitude: float = 0.0
@@ -281,6 +291,10 @@ def make_objective(cfg: ro.RolloutConfig, space: GainSpace, params, weights: Cos
                    chunk: int | None = None):
     """theta, draws -> (objective, per-draw metrics); pure, so jit / grad it.
 
+    cfg: the rollout's static `RolloutConfig`; space: the `GainSpace` theta lives in (theta
+    (n,) -> gains); params: `VehicleParams` of every draw; weights: `CostWeights`.
+    kind, alpha: how the per-draw costs aggregate (`aggregate`: "mean", "cvar" at level alpha,
+    or "smoothmax").  draws: disturbance draws with a leading axis (`rollout.sample_draws`).
     measure: "all" (every metric), or "cost": the rollouts compute only the objective's terms
     (`cost_metrics`; the other metrics come out NaN) -- the same objective, whose gradient
     carries no tangents for the unused metrics (`metrics.accumulate`).  The tuner

@@ -257,7 +257,7 @@ def simulate(duration: float, params: dict | None = None) -> dict:
     n = int(round(duration / CONTROL_DT))
     transient = min(SCENARIO_TRANSIENT, 0.5 * duration)
     log_p = np.empty((n, 3))
-    sq_err, count, failed = 0.0, 0, False
+    sq_err, count, failed, taken = 0.0, 0, False, n
     for k in range(n):
         t = k * CONTROL_DT
         p_d, v_d, a_d = reference(t)
@@ -341,6 +341,7 @@ def simulate(duration: float, params: dict | None = None) -> dict:
             # the rollout freezes a failed run at its last finite state; nothing more counts
             failed = True
             log_p[k + 1:] = state0[0]
+            taken = k + 1
             break
         if t >= transient:
             sq_err += err2
@@ -348,7 +349,7 @@ def simulate(duration: float, params: dict | None = None) -> dict:
 
     mse = sq_err / max(count, 1)
     return {"p": log_p, "t": np.arange(n) * CONTROL_DT, "rmse_m": math.sqrt(mse),
-            "failed": failed, "steps": n * SUBSTEPS}
+            "failed": failed, "steps": taken * SUBSTEPS}
 
 
 def steps_per_second(duration: float = 2.0) -> float:
