@@ -346,6 +346,15 @@ def _c_times(Q: Array, e_W: Array) -> Array:
 # --- super-twisting ----------------------------------------------------------------------------
 
 
+def _check_options(rates: str, heading: str) -> None:
+    """A factory's options, checked where the controller is built (not deep in a trace)."""
+    if rates not in ("fd", "jvp"):
+        raise JaxquadError(f"unknown desired-rate method rates={rates!r}; use 'fd' or 'jvp'")
+    if heading not in ("tangent", "fixed"):
+        raise JaxquadError(f"unknown heading mode heading={heading!r}; use 'tangent' or "
+                           f"'fixed'")
+
+
 @functools.lru_cache(maxsize=None)
 def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str = "tangent",
                    anti_windup: bool = True) -> Controller:
@@ -376,7 +385,8 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
       anti_windup: freeze the position integrator w_n while u_n is saturated.
     """
     if surface not in ("corrected", "paper"):
-        raise ValueError(f"unknown attitude surface {surface!r}; use 'corrected' or 'paper'")
+        raise JaxquadError(f"unknown attitude surface {surface!r}; use 'corrected' or 'paper'")
+    _check_options(rates, heading)
 
     def un_law(gains: STGains):
         c_n = gains.coefficients()[0]
@@ -452,6 +462,7 @@ def pd(rates: str = "fd", heading: str = "tangent") -> Controller:
 
     Returns a `Controller` (its gains: `PDGains`).
     """
+    _check_options(rates, heading)
 
     def un_fn_of(gains):
         def un_fn(p, v, ref, _):
@@ -494,6 +505,7 @@ def smc(rates: str = "fd", heading: str = "tangent") -> Controller:
 
     Returns a `Controller` (its gains: `SMCGains`).
     """
+    _check_options(rates, heading)
 
     def un_fn_of(gains):
         def un_fn(p, v, ref, _):
@@ -532,6 +544,7 @@ def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
 
     Returns a `Controller` (its gains: `LeeGains`).
     """
+    _check_options(rates, heading)
 
     def un_fn_of(gains):
         def un_fn(p, v, ref, _):

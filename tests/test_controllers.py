@@ -112,3 +112,13 @@ def test_exact_desired_rates_start_without_a_spike():
     sc, p = scn.get("circle"), ro.default_params()
     cs = C.lee(rates="fd").init(C.LeeGains(), p, ro.initial_state(sc, p), sc.trajectory(0.0))
     np.testing.assert_array_equal(cs.Omega_d, 0.0)
+
+
+@pytest.mark.parametrize("factory", ["st", "pd", "smc", "lee"])
+def test_bad_controller_options_are_refused_where_the_controller_is_built(factory):
+    """rates / heading are checked by the factory, a one-line JaxquadError, not later inside
+    the first rollout's trace."""
+    with pytest.raises(JaxquadError, match="rates='exact'"):
+        C.make(factory, rates="exact")
+    with pytest.raises(JaxquadError, match="heading='north'"):
+        C.make(factory, heading="north")
