@@ -7,8 +7,11 @@ from matplotlib.text import Text
 
 from jaxquad import figures
 
-# every figure with a 2D legend (the 3D paths' legends sit beside their box; Fig. 28 has none)
-CHECKED = [n for n in figures.names() if not n.endswith("-3d") and not n.startswith("fig28")]
+# one figure of each 2D layout (the others share these builders): Fig. 5's 2x2 panels, the
+# comparison, yaw, two flights, per-axis tracking, control vectors, sliding variables
+CHECKED = ["fig05-st-wind-vectors", "fig08-comparison-wind", "fig12-circle-yaw",
+           "fig20-circle-with-without-fan", "fig22-lemniscate-axes", "fig24-lemniscate-vectors",
+           "fig29-hover-fan-sliding"]
 
 
 @pytest.fixture(scope="module")
