@@ -87,15 +87,16 @@ def test_per_axis_entries_tune_one_axis_each_and_their_gradients_sum_to_the_whol
         with pytest.raises(JaxquadError, match=match):
             GainSpace.build(base, names)
 
-    sc = scn.get("sim-wind", duration=0.5)
+    sc = scn.get("sim-wind", duration=0.3)
     cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler")
     draws = ro.sample_draws(sc.disturbance, jax.random.key(5), 2)
     grads = []
-    for names in (("k_n",), ("k_n.x", "k_n.y", "k_n.z")):
+    for names in (("k_n",), ("k_n.x", "k_n.y", "k_n.z")):  # forward mode: the cheaper compile
         space = GainSpace.build(C.STGains(), names, {"k_n": (0.5, 10.0)})
         obj = make_objective(cfg, space, ro.default_params(), CostWeights(), measure="cost")
         th = space.theta_of(np.full(len(names), 1.7))
-        grads.append(np.asarray(jax.jit(jax.grad(lambda t: obj(t, draws)[0]))(th)))
+        vg = value_and_grad_forward(lambda t, d: obj(t, d)[0])
+        grads.append(np.asarray(jax.jit(vg)(th, draws)[1]))
     assert np.all(grads[1] != 0) and len(set(grads[1].tolist())) == 3  # the axes differ
     np.testing.assert_allclose(grads[1].sum(), grads[0][0], rtol=1e-3)
 
