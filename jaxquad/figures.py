@@ -458,17 +458,11 @@ def _fig28(F: Flights):
     ax.bar_label(bars, fmt="%.2f cm")
     ax.set_ylabel("maximum |error| (cm)")
     ax.set_ylim(0, 1.25 * max(m.max(), 1e-3))
-    ax.set_title(f"after the {float(_transient('hover-fan', F)):.0f} s transient; "
+    ax.set_title(f"after the {f.transient:.0f} s transient; "
                  "set point (0, 0) m, altitude 1.5 m", loc="left")
     fig.suptitle("Fig. 28: hover in the fan's jet, maximum error per axis")
     fig.tight_layout()
     return fig
-
-
-def _transient(scenario: str, F: Flights) -> float:
-    from .scenarios import get
-
-    return get(scenario, duration=F.duration).transient
 
 
 @dataclasses.dataclass(frozen=True)

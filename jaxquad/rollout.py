@@ -599,7 +599,7 @@ def _per_run_gains(con, gains, n: int):
         if len(gains) != n:
             raise JaxquadError(f"gains: {len(gains)} per-run values for n = {n} runs")
         gains = [ctl.gains_from_dict(con, g) if isinstance(g, dict) else g for g in gains]
-    return _per_run(gains, n, "gains", lambda items: ctl.stack_gains(items))
+    return _per_run(gains, n, "gains", ctl.stack_gains)
 
 
 def simulate(scenario="circle", controller="st", gains=None, params=None, key=None, *,

@@ -1,6 +1,6 @@
 """The paper's figures: no legend covers plotted data or a title (built from short flights)."""
 
-import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 from matplotlib.text import Text
@@ -25,7 +25,6 @@ def _overlaps(a, b) -> bool:
 
 @pytest.mark.parametrize("name", CHECKED)
 def test_no_legend_covers_data_or_a_title(name, flights):
-    matplotlib.use("Agg")
     fig = figures.FIGURES[name].build(flights)
     fig.canvas.draw()
     r = fig.canvas.get_renderer()
@@ -50,6 +49,4 @@ def test_no_legend_covers_data_or_a_title(name, flights):
             assert not _overlaps(box, t.get_window_extent(r)), (name, t.get_text())
         checked += 1
     assert checked >= 1, name
-    import matplotlib.pyplot as plt
-
     plt.close(fig)
