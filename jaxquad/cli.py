@@ -154,6 +154,9 @@ _PLUGINS = (("tuning.cli", "add_tune_parser"),
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="jaxquad", description="Differentiable quadrotor navigation on SE(3): "
                 "simulate, compare and tune the paper's super-twisting controllers.")
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"jaxquad {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     s = sub.add_parser("scenarios", help="list the scenario presets")

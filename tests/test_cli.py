@@ -123,3 +123,17 @@ def test_console_script_scenarios():
     for name in ["sim-nominal", "sim-gust", "sim-wind", "circle", "circle-fan", "lemniscate",
                  "hover-fan"]:
         assert name in r.stdout
+
+
+def test_module_entry_point_and_version(tmp_path):
+    """`python -m jaxquad` is the same command line as the script, and --version prints the
+    package's version."""
+    import jaxquad
+
+    r = subprocess.run([sys.executable, "-m", "jaxquad", "--version"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == f"jaxquad {jaxquad.__version__}", r
+    r = subprocess.run([sys.executable, "-m", "jaxquad", "simulate", "no-such-scenario",
+                        "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r
+    assert "unknown scenario 'no-such-scenario'" in r.stderr and not (tmp_path / "out").exists()
