@@ -40,7 +40,11 @@ def check_number(name: str, value: Any) -> float:
     """A finite int or float (not a bool), as float."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise JaxquadError(f"config key {name} must be a number (got {value!r})")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # TOML integers have no size limit
+        raise JaxquadError(f"config key {name} must be finite (got an integer too large for a "
+                           f"float)") from None
     if not math.isfinite(value):
         raise JaxquadError(f"config key {name} must be finite (got {value})")
     return value

@@ -16,6 +16,12 @@ import numpy as np
 from .errors import JaxquadError
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)  # reading the umask means setting it: put it straight back
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | os.PathLike, writer: Callable[[Any], None], mode: str = "wb") -> None:
     """Call writer(file) on a temporary file beside `path`, then rename it over `path`."""
     path = Path(path)
@@ -25,6 +31,8 @@ def atomic_write(path: str | os.PathLike, writer: Callable[[Any], None], mode: s
         with os.fdopen(fd, mode) as f:
             writer(f)
             f.flush()
+            # mkstemp creates the file 0600; give it the mode open() would (0666 less the umask)
+            os.fchmod(f.fileno(), 0o666 & ~_umask())
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:

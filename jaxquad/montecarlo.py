@@ -199,6 +199,9 @@ class Study:
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
 
 
+LABEL_MAX = 100  # characters of a controller's label
+
+
 def _controllers(value: list, base_dir: Path | None) -> tuple[ControllerSpec, ...]:
     if not value:
         raise JaxquadError("config key controllers must list at least one controller")
@@ -222,6 +225,12 @@ def _controllers(value: list, base_dir: Path | None) -> tuple[ControllerSpec, ..
         label = c.get("label", name)
         if not isinstance(label, str) or not label:
             raise JaxquadError(f"config key {where}.label must be a non-empty string")
+        # a label names draws.npz's arrays (LABEL/field) and the figures' legends: printable,
+        # without the "/" that separates the names, and short (a zip entry's name is < 64 KiB)
+        if len(label) > LABEL_MAX or not label.isprintable() or "/" in label:
+            raise JaxquadError(f"config key {where}.label must be at most {LABEL_MAX} printable "
+                               f"characters without '/' (got {label[:40]!r}"
+                               f"{'...' if len(label) > 40 else ''})")
         gpath, gains = c.get("gains"), None
         if gpath is not None:
             if not isinstance(gpath, str):

@@ -105,7 +105,8 @@ VALID_TUNE = {
     ("tune", "gradient"): st.sampled_from(["auto", "forward", "reverse"]),
     ("tune", "remat_chunk"): st.integers(0, 10 ** 4),
     ("tune", "remat_steps"): st.booleans(),
-    ("tune", "start_scale"): _num(1e-6, 1e6),
+    # the default bounds hold the scaled start (a gain with tune.bounds starts at the nearest one)
+    ("tune", "start_scale"): _num(0.05, 20.0),
     **{("cost", k): _num(0.0, 1e6) for k in ("position", "attitude", "effort", "chattering",
                                             "saturation", "failure")},
     ("cost", "aggregate"): st.sampled_from(["mean", "cvar", "smoothmax"]),

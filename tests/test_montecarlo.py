@@ -243,6 +243,12 @@ def _write(tmp_path, text):
     ("duration = 1e-30\n", "at least one control period"),
     ("dt = 1e-300\n", "dt must be in"),
     ("[sensing]\nlatency_max = 1000000\n", "sensing.latency_max must be in [0, 1000]"),
+    ("[uncertainty]\nmass = 1" + "0" * 400 + "\n", "uncertainty.mass must be finite"),
+    # labels name draws.npz's arrays: a NUL truncated them all to one name, a 70k-character
+    # one failed after the whole study (the zip format's name limit)
+    ('controllers = [{name = "st", label = "a\\u0000b"}]\n', "label must be at most 100"),
+    ('controllers = [{name = "st", label = "' + "L" * 70000 + '"}]\n', "label must be at most"),
+    ('controllers = [{name = "st", label = "a/b"}]\n', "without '/'"),
 ])
 def test_bad_config_one_line_exit_2_nothing_written(tmp_path, capsys, text, needle):
     (tmp_path / "null.json").write_text('{"k_n": null}')

@@ -215,6 +215,8 @@ def test_aggregates(x64):
     assert float(aggregate(c, "cvar", alpha=0.5)) == 6.5
     assert float(aggregate(c, "cvar", alpha=1.0)) == 4.0
     assert float(aggregate(c, "cvar", alpha=0.1)) == 10.0  # less than one draw: the worst
+    # a fraction of a draw float32 cannot hold (1e-40 * 4): still the worst (it was 0/0, NaN)
+    assert float(aggregate(c.astype(jnp.float32), "cvar", alpha=1e-40)) == 10.0
     sm = float(aggregate(c, "smoothmax", temperature=0.05))
     assert 4.0 < sm <= 10.0 + 1e-6 and sm > 9.0
     # CVaR of the empirical distribution: alpha n = 2.5 worst of 0..9 -> (9 + 8 + 0.5 7) / 2.5
@@ -290,6 +292,19 @@ def test_tune_improves_and_resume_matches_uninterrupted(tmp_path):
     # optimizers whose update needs more than (gradient, state, params) and a schedule
     ('[optimizer]\nname = "lbfgs"\n', "optax.lbfgs does not run in the tuner's loop"),
     ('[optimizer]\nname = "rprop"\n', "optax.rprop does not run in the tuner's loop"),
+    # refuses a schedule with a ValueError (it was a traceback)
+    ('[optimizer]\nname = "optimistic_adam"\n', "optax.optimistic_adam does not run"),
+    # each was a traceback: an int past float's range, an exponential schedule's step count
+    # past int32, and an axis "xy" taken as x (a substring test)
+    ("duration = 1" + "0" * 400 + "\n", "duration must be finite"),
+    ('[tune]\ngains = ["k_n"]\nbounds = { k_n = [1, 1' + "0" * 400 + '] }\n',
+     "tune.bounds.k_n must be finite"),
+    ('iterations = 2147483648\n[optimizer]\nschedule = "exponential"\n',
+     "iterations must be in [1, 1000000]"),
+    ('[tune]\ngains = ["k_n.x", "k_n.xy"]\n', "the axis after the dot must be x, y or z"),
+    # a start the default bounds (initial / 20 .. x 20) would have clipped silently to 1/20
+    ('[tune]\nstart_scale = 0.01\n', "tune.start_scale: the start k_n = 0.025 is outside"),
+    ('[tune]\nstart_scale = 25.0\nbounds = { k_n = [1, 100] }\n', "the start H_n = 100 is"),
 ])
 def test_bad_configs_one_line_exit_2_nothing_written(tmp_path, capsys, text, word):
     p = tmp_path / "c.toml"
@@ -341,3 +356,32 @@ def test_damaged_checkpoints_refused_in_one_line(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "cannot resume from" in err, (name, err)
         assert sorted(p.name for p in out.iterdir()) == before, name
+
+
+
+def test_an_optimizer_with_a_prng_key_in_its_state_checkpoints_and_resumes(tmp_path):
+    """noisy_sgd keeps a typed PRNG key in its state: its checkpoint failed to save (a
+    traceback at the first checkpoint, the run lost). It now resumes to the same gains. The
+    outputs get the mode open() gives (0666 less the umask), not mkstemp's 0600."""
+    import os
+    import stat
+
+    from jaxquad.errors import JaxquadError
+    from tuning.loop import Tuner
+
+    cfg = tc.from_dict({"scenario": "sim-wind", "duration": 0.2, "iterations": 4,
+                        "draws": {"train": 2, "validation": 2},
+                        "optimizer": {"name": "noisy_sgd"},
+                        "tune": {"gains": ["k_n"], "checkpoint_every": 2, "validate_every": 2}})
+    try:
+        Tuner(cfg)
+    except JaxquadError as e:  # an optax whose noisy_sgd requires a key argument refuses it
+        pytest.skip(str(e))
+    full = run(cfg, tmp_path / "a", progress=False)
+    assert run(cfg, tmp_path / "b", progress=False, stop_after=2) is None
+    resumed = run(cfg, tmp_path / "b", resume=True, progress=False)
+    assert resumed["tuned"] == full["tuned"] and resumed["tuned"] != full["initial"]
+    mask = os.umask(0o022)
+    os.umask(mask)
+    for name in ("gains.json", "history.csv", "report.png", "checkpoint.npz"):
+        assert stat.S_IMODE((tmp_path / "a" / name).stat().st_mode) == 0o666 & ~mask, name

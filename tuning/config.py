@@ -7,7 +7,6 @@ with one line naming the key.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 from jaxquad import _config
@@ -23,6 +22,7 @@ _ANY = ("", lambda v: True)
 # of 2**40 or a seed beyond 64 bits would otherwise fail deep inside JAX with a traceback.
 _DRAWS = ("in [1, 65536]", lambda v: 1 <= v <= 65536)
 _SEED = ("in [0, 2**63 - 1]", lambda v: 0 <= v <= 2 ** 63 - 1)
+_ITERATIONS = ("in [1, 1000000]", lambda v: 1 <= v <= 1_000_000)
 _DURATION = ("in [0.005, 1e5] s (at least one 5 ms control step)", lambda v: 5e-3 <= v <= 1e5)
 
 SCHEMA: dict[str, dict[str, tuple]] = {
@@ -31,7 +31,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "wind": (str, None, _ANY, "override the preset's disturbance"),
         "controller": (str, "st", _ANY, "st | pd | smc | lee"),
         "duration": (float, 30.0, _DURATION, "seconds per rollout"),
-        "iterations": (int, 50, _POS, "optimizer steps"),
+        "iterations": (int, 50, _ITERATIONS, "optimizer steps"),
         "integrator": (str, "euler", _ANY, "euler | rk4 (physics integrator while tuning)"),
     },
     "draws": {
@@ -112,7 +112,8 @@ def from_dict(data: dict[str, Any]) -> TuneConfig:
         if (not isinstance(b, list) or len(b) != 2
                 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in b)):
             raise JaxquadError(f"config key tune.bounds.{g} must be [lo, hi] (got {b!r})")
-        if not (0 < b[0] < b[1] and math.isfinite(b[1])):
+        b = [_config.check_number(f"tune.bounds.{g}", x) for x in b]
+        if not (0 < b[0] < b[1]):
             raise JaxquadError(f"config key tune.bounds.{g} must satisfy 0 < lo < hi (got {b})")
     return TuneConfig(sections)
 

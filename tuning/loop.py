@@ -54,6 +54,9 @@ def _optimizer(name: str, schedule) -> optax.GradientTransformation:
         tx = factory(learning_rate=schedule)
     except TypeError:
         raise JaxquadError(f"optax.{name} is not an optimizer taking a learning rate")
+    except ValueError as e:  # e.g. optimistic_adam: "does not support learning rate schedules"
+        raise JaxquadError(f"optax.{name} does not run in the tuner's loop: "
+                           f"{str(e).splitlines()[0] if str(e) else type(e).__name__}")
     if not isinstance(tx, optax.GradientTransformation):
         raise JaxquadError(f"optax.{name} is not an optimizer")
     # The loop gives an update the gradient and the parameters only, and the learning rate is
@@ -99,7 +102,20 @@ class Tuner:
         for k in bounds:
             if k not in names and k not in fields:
                 raise JaxquadError(f"config key tune.bounds.{k}: {k} is not a tuned gain")
-        self.theta0 = self.space.theta_of(self.space.entry_values(defaults) * t["start_scale"])
+        start = self.space.entry_values(defaults) * t["start_scale"]
+        lo = np.exp(np.asarray(self.space.log_lo, np.float64))
+        hi = np.exp(np.asarray(self.space.log_hi, np.float64))
+        for n, v, a, b in zip(self.space.names, start, lo, hi):
+            # the default bounds (g0 / 20 .. g0 * 20) hold any start_scale in [1/20, 20]: past
+            # them the start was clipped silently.  A gain with tune.bounds starts at the
+            # nearest bound (README), so that bounds away from the default can be tuned
+            user = n in bounds or split_entry(n)[0] in bounds
+            if not user and not a * (1 - 1e-6) <= v <= b * (1 + 1e-6):
+                raise JaxquadError(f"config key tune.start_scale: the start {n} = {v:.6g} is "
+                                   f"outside its default bounds [{a:.6g}, {b:.6g}] (a "
+                                   f"start_scale in [0.05, 20], or set "
+                                   f"tune.bounds.{split_entry(n)[0]})")
+        self.theta0 = self.space.theta_of(start)
         # auto: forward mode costs one tangent per tuned gain, reverse mode the same for any
         # number. Measured at 32 draws x 30 s: 4 gains 0.186 s forward / 0.182 s reverse
         # (forward compiles in 9 s, reverse in 13 s); 6 gains 0.41 / 0.30 s.
@@ -173,6 +189,23 @@ def _checkpoint_paths(out: Path) -> tuple[Path, Path]:
     return out / "checkpoint.npz", out / "checkpoint.json"
 
 
+def _is_key(x) -> bool:
+    return jnp.issubdtype(jnp.result_type(x), jax.dtypes.prng_key)
+
+
+def _leaf_array(x) -> np.ndarray:
+    """An optimizer-state leaf as a NumPy array (a PRNG key, e.g. noisy_sgd's: its key data)."""
+    return np.asarray(jax.random.key_data(x) if _is_key(x) else x)
+
+
+def _leaf_like(a: np.ndarray, template):
+    """A saved leaf back in the template leaf's type (inverse of `_leaf_array`)."""
+    if _is_key(template):
+        return jax.random.wrap_key_data(jnp.asarray(a, jax.random.key_data(template).dtype),
+                                        impl=jax.random.key_impl(template))
+    return jnp.asarray(a, dtype=jnp.asarray(template).dtype)
+
+
 def _save_checkpoint(out: Path, it: int, theta, opt_state, state: dict) -> None:
     leaves = jax.tree_util.tree_leaves(opt_state)
     npz, js = _checkpoint_paths(out)
@@ -183,7 +216,7 @@ def _save_checkpoint(out: Path, it: int, theta, opt_state, state: dict) -> None:
     # resume then repeated an optimizer step (issue 8; tests/test_reliability.py injects that crash).
     # checkpoint.json is a readable copy, written after; resume reads the npz only.
     _io.write_npz(npz, theta=np.asarray(theta), state_json=np.asarray(text),
-                  **{f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)})
+                  **{f"opt_{i}": _leaf_array(x) for i, x in enumerate(leaves)})
     _io.write_json(js, state)
 
 
@@ -200,8 +233,7 @@ def _load_checkpoint(out: Path, tuner: Tuner):
         tleaves = jax.tree_util.tree_leaves(template)
         if state["n_opt_leaves"] != len(tleaves):
             raise ValueError("optimizer state does not match the config")
-        leaves = [jnp.asarray(data[f"opt_{i}"], dtype=jnp.asarray(x).dtype)
-                  for i, x in enumerate(tleaves)]
+        leaves = [_leaf_like(data[f"opt_{i}"], x) for i, x in enumerate(tleaves)]
         theta = jnp.asarray(data["theta"])
         _check_checkpoint(state, theta, leaves, tleaves, tuner)
         return (state, theta, jax.tree_util.tree_unflatten(treedef, leaves))

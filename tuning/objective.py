@@ -62,7 +62,7 @@ def split_entry(entry: str) -> tuple[str, int | None]:
     name, dot, ax = entry.partition(".")
     if not dot:
         return name, None
-    if ax not in AXES or not ax:
+    if len(ax) != 1 or ax not in AXES:  # one of x, y, z (not "xy": a substring of AXES)
         raise JaxquadError(f"tuned gain {entry!r}: the axis after the dot must be x, y or z")
     return name, AXES.index(ax)
 
@@ -228,7 +228,9 @@ def aggregate(costs, kind: str = "mean", alpha: float = 0.25, temperature: float
         frac = min(max(m - (k - 1), 0.0), 1.0)  # the k-th worst draw's weight, in (0, 1]
         weights = np.ones(k)
         weights[-1] = frac
-        return jnp.sum(worst * jnp.asarray(weights, costs.dtype)) / (k - 1 + frac)
+        # normalised here, in float64: a tiny alpha's frac (1e-40) is 0 in float32, and the
+        # quotient taken there was 0/0
+        return jnp.sum(worst * jnp.asarray(weights / weights.sum(), costs.dtype))
     if kind == "smoothmax":
         t = temperature * jnp.mean(costs) + 1e-12
         return t * (jax.nn.logsumexp(costs / t) - jnp.log(costs.shape[0]))
