@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -268,7 +269,7 @@ class _CascadeState(NamedTuple):
 
 def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, state,
              ref: Reference, R_d_prev: Array, Omega_d_prev: Array, dt, extra=None,
-             extra_rate=None):
+             extra_rate=None, freeze_extra: bool = False):
     """Desired attitude and rates for a position law `un_fn(p, v, ref, extra) -> u_n`.
 
     Returns (R_d, Omega_d, dOmega_d, u_n saturated, saturated flag).
@@ -277,27 +278,35 @@ def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, s
     of the guidance map along the motion (dp = v; dv = the acceleration the current thrust
     axis produces, g e3 - ((g e3 - u_n) . R e3) R e3, not u_n itself: a level vehicle does not
     yet accelerate sideways, and assuming it does flips the sign of Omega_d in transients; the
-    reference's own derivatives; d extra = extra_rate; exact for that estimated acceleration,
-    which leaves out drag); dOmega_d by a backward difference of that Omega_d.  rates = "fd"
+    reference's own derivatives, its yaw rate included; d extra = extra_rate, or 0 while u_n
+    is saturated with `freeze_extra` (an anti-windup integrator stands still then); exact for
+    that estimated acceleration, which leaves out drag); dOmega_d by a backward difference of that Omega_d.  rates = "fd"
     (the controllers' default): the paper's finite difference of R_d (experiments, §4) with
     dOmega_d = 0, the ST absorbing the rest (DESIGN §3e).
     """
     g = params.gravity
     lim = limits(params)
 
-    def frame(p, v, rp, rv, ra, ex):
-        r = ref._replace(p=rp, v=rv, a=ra)
+    def frame(p, v, rp, rv, ra, yaw, ex):
+        r = ref._replace(p=rp, v=rv, a=ra, yaw=yaw)
         u_n, sat = saturate_un(un_fn(p, v, r, ex), g, lim)
-        R_d = guidance_frame(u_n, g, heading_vector(rv, ref.yaw, heading))
+        R_d = guidance_frame(u_n, g, heading_vector(rv, yaw, heading))
         return R_d, (u_n, sat)
 
-    primals = (state.p, state.v, ref.p, ref.v, ref.a, extra)
+    yaw = jnp.asarray(ref.yaw)
+    primals = (state.p, state.v, ref.p, ref.v, ref.a, yaw, extra)
     if rates == "jvp":
-        _, (u_n0, _) = frame(*primals)
+        _, (u_n0, sat0) = frame(*primals)
+        if freeze_extra:
+            extra_rate = jnp.where(sat0, 0.0, extra_rate)
         e3 = jnp.stack([jnp.zeros_like(g), jnp.zeros_like(g), jnp.ones_like(g)])
         Re3 = so3.column(state.R, 2)
         a_est = g * e3 - so3.dot(g * e3 - u_n0, Re3) * Re3
-        tangents = (state.v, jax.lax.stop_gradient(a_est), ref.v, ref.a, ref.j, extra_rate)
+        # the yaw moves at the reference's yaw rate (a fixed heading that turns, or the hover
+        # fallback's; without it Omega_d missed that rate)
+        yaw_rate = jnp.broadcast_to(jnp.asarray(ref.yaw_rate, yaw.dtype), yaw.shape)
+        tangents = (state.v, jax.lax.stop_gradient(a_est), ref.v, ref.a, ref.j, yaw_rate,
+                    extra_rate)
         R_d, dR_d, (u_n, sat) = jax.jvp(frame, primals, tangents, has_aux=True)
         Omega_d = so3.skew_vee(so3.matTmul(R_d, dR_d))
         dOmega_d = (Omega_d - Omega_d_prev) / dt
@@ -317,14 +326,16 @@ def _initial_frame(un_fn, params, heading, state, ref, extra):
     return guidance_frame(u_n, g, heading_vector(ref.v, ref.yaw, heading))
 
 
-def _initial_rates(un_fn, params, heading, rates, state, ref, R_d, extra=None, extra_rate=None):
+def _initial_rates(un_fn, params, heading, rates, state, ref, R_d, extra=None, extra_rate=None,
+                   freeze_extra: bool = False):
     """Omega_d before the first step: 0 for rates="fd"; for "jvp" the exact Omega_d of the first
     step itself, so that its backward difference dOmega_d starts at 0 (from 0 it was a one-step
     spike of Omega_d / dt: 50 rad/s^2 in yaw at the circle's start, past the rotors' range)."""
     z = jnp.zeros_like(state.p)
     if rates != "jvp":
         return z
-    return _desired(un_fn, params, heading, rates, state, ref, R_d, z, 1.0, extra, extra_rate)[1]
+    return _desired(un_fn, params, heading, rates, state, ref, R_d, z, 1.0, extra, extra_rate,
+                    freeze_extra)[1]
 
 
 def _cascade_init(un_fn_of: Callable, heading: str, rates: str) -> Callable:
@@ -377,8 +388,8 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
       surface: "corrected" (default) or "paper".
       rates: "fd" (default) -- the paper's finite difference of R_d with dOmega_d = 0 -- or
         "jvp" (Omega_d exact by forward-mode differentiation of the guidance map).  "fd" is the
-        default because it measured better in every preset (circle with the persistent wind:
-        RMSE 2.6 vs 5.3 mm, chattering 0.07 vs 0.33 N/s): the exact derivative also carries
+        default because it measured better in every preset (circle with the persistent wind,
+        rk4: RMSE 1.0 vs 2.4 mm, chattering 0.09 vs 0.47 N/s): the exact derivative also carries
         the fast ST switching term into Omega_d, and its backward-differenced dOmega_d adds
         noise, while the one-step lag of "fd" is absorbed by the ST.
       heading: "tangent" (default; yaw along the path) or "fixed" (the reference's yaw).
@@ -407,7 +418,8 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
         z = jnp.zeros_like(state.p)
         R_d = _initial_frame(un_law(gains), params, heading, state, ref, z)
         dw_n = position_surface(gains, state, ref)[1]  # as in the first update
-        Omega_d = _initial_rates(un_law(gains), params, heading, rates, state, ref, R_d, z, dw_n)
+        Omega_d = _initial_rates(un_law(gains), params, heading, rates, state, ref, R_d, z, dw_n,
+                                 anti_windup)
         return _STState(w_n=z, w_a=z, R_d=R_d, Omega_d=Omega_d)
 
     def update(gains, params, cs: _STState, state, ref, dt):
@@ -415,7 +427,7 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
         s_n, dw_n = position_surface(gains, state, ref)
         R_d, Omega_d, dOmega_d, u_n, sat = _desired(
             un_law(gains), params, heading, rates, state, ref, cs.R_d, cs.Omega_d, dt,
-            extra=cs.w_n, extra_rate=dw_n)
+            extra=cs.w_n, extra_rate=dw_n, freeze_extra=anti_windup)
         if anti_windup:
             dw_n = jnp.where(sat, 0.0, dw_n)
         w_n = cs.w_n + dt * dw_n
@@ -577,7 +589,13 @@ def make(name: str, **options: Any) -> Controller:
     """A controller by name: st | pd | smc | lee (options go to its factory)."""
     if name not in CONTROLLERS:
         raise JaxquadError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
-    return CONTROLLERS[name](**options)
+    factory = CONTROLLERS[name]
+    known = inspect.signature(factory).parameters
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise JaxquadError(f"controller {name!r} has no option {unknown[0]!r}; its options: "
+                           f"{', '.join(known) or 'none'}")
+    return factory(**options)
 
 
 def gains_from_dict(controller: Controller, values: dict[str, Any], base: Any = None) -> Any:

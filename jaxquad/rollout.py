@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -22,7 +23,7 @@ import numpy as np
 from jax import Array
 
 from . import controllers as ctl
-from . import dynamics, metrics, so3, soa
+from . import dynamics, guidance, metrics, so3, soa
 from . import scenarios as scn
 from .errors import JaxquadError
 from .params import VehicleParams, ardrone2
@@ -56,7 +57,8 @@ class RolloutConfig:
     Attributes:
       scenario: a `scenarios.Scenario`.
       controller: a `controllers.Controller`.
-      duration: s (None: the scenario's).
+      duration: s (None: the scenario's); as `scenarios.with_duration`, the metrics'
+        transient is capped at half of it and Gaussian gusts moved into the flight.
       dt: physics step, s (1 kHz by default).
       control_dt: control period, s (200 Hz); a whole multiple of dt.
       integrator: "rk4" (RKMK-4) or "euler" (semi-implicit Euler with exp).
@@ -126,8 +128,9 @@ class RolloutConfig:
     measure: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
-        if not (self.dt > 0 and self.control_dt > 0):
-            raise JaxquadError("dt and control_dt must be > 0")
+        if not (0 < self.dt < math.inf and 0 < self.control_dt < math.inf):  # NaN fails too
+            raise JaxquadError(f"dt and control_dt must be finite and > 0 (got {self.dt}, "
+                               f"{self.control_dt})")
         r = self.control_dt / self.dt
         if abs(r - round(r)) > 1e-6 or round(r) < 1:
             raise JaxquadError(f"control_dt ({self.control_dt}) must be a whole multiple of dt "
@@ -150,8 +153,16 @@ class RolloutConfig:
         if self.physics == "soa" and self.unroll_substeps:
             raise JaxquadError("unroll_substeps=True needs physics='reference' or 'auto': the "
                                "soa substeps run in a loop (written out they are ~25x slower)")
-        if self.total_time <= 0:
-            raise JaxquadError("duration must be > 0")
+        if not 0 < self.total_time < math.inf:
+            raise JaxquadError(f"duration must be finite and > 0 (got {self.total_time})")
+        if self.duration is not None and self.duration != self.scenario.duration:
+            # as simulate(duration=...): the metrics' transient capped at half the flight (a
+            # flight shorter than it measured nothing and reported RMSE 0), gusts moved in
+            object.__setattr__(self, "scenario", scn.with_duration(self.scenario,
+                                                                   self.duration))
+        if self.n_control < 1:
+            raise JaxquadError(f"duration {self.total_time} s is shorter than one control step "
+                               f"({self.control_dt} s)")
         if self.measure is not None:
             m = (self.measure,) if isinstance(self.measure, str) else tuple(self.measure)
             metrics.sums_for(m)  # names checked here
@@ -223,8 +234,9 @@ def default_params(dtype=None) -> VehicleParams:
 def initial_state(scenario, params: VehicleParams, dtype=None,
                   heading: str = "tangent") -> dynamics.State:
     """Initial state: at rest at the reference's start plus the scenario's offset, facing the
-    way the controller's guidance frame will (heading "tangent": the path tangent, or the
-    reference yaw at hover; "fixed": the reference yaw), with the scenario's attitude error.
+    way the controller's guidance frame will (heading "tangent": the path tangent from
+    `START_TANGENT_SPEED` up, below it `guidance.heading_vector`'s blend into the reference yaw,
+    the yaw itself at hover; "fixed": the reference yaw), with the scenario's attitude error.
 
     Args:
       scenario: a `Scenario` (its trajectory at t = 0, `initial_offset` (3,) m NED and
@@ -238,16 +250,23 @@ def initial_state(scenario, params: VehicleParams, dtype=None,
     """
     dtype = dtype or jnp.zeros(()).dtype
     ref = scenario.trajectory(jnp.zeros((), dtype))
-    if heading == "fixed":
-        yaw = ref.yaw
-    else:
-        speed = jnp.hypot(ref.v[0], ref.v[1])
-        yaw = jnp.where(speed > 1e-6, jnp.arctan2(ref.v[1], ref.v[0]), ref.yaw)
+    # The guidance frame's own heading, its hover blend included, on a slow path: a plain
+    # tangent started a 9 mm/s circle 79 deg off R_d.  From START_TANGENT_SPEED up the tangent
+    # itself, as the presets' recorded results were flown (the blend leans it < 0.9 deg there;
+    # a 0.2 deg change in the helix's start moved the ZN flight experiment's Ku by 8 %).
+    h = guidance.heading_vector(ref.v, ref.yaw, heading)
+    speed = jnp.hypot(ref.v[0], ref.v[1])
+    tangent = heading != "fixed"
+    yaw = jnp.where(tangent & (speed >= START_TANGENT_SPEED), jnp.arctan2(ref.v[1], ref.v[0]),
+                    jnp.arctan2(h[1], h[0]))
     R = so3.from_euler_zyx(yaw, jnp.zeros((), dtype), jnp.zeros((), dtype))
     R = so3.matmul(R, so3.exp(jnp.asarray(scenario.initial_attitude_error, dtype)))
     f0 = jnp.full(4, params.mass * params.gravity / 4.0, dtype)
     return dynamics.State(p=ref.p + jnp.asarray(scenario.initial_offset, dtype),
                           v=jnp.zeros(3, dtype), R=R, Omega=jnp.zeros(3, dtype), rotor=f0)
+
+
+START_TANGENT_SPEED = 0.2  # m/s: `initial_state` faces the plain tangent from this path speed
 
 
 def _finite(state: dynamics.State) -> Array:

@@ -18,6 +18,16 @@ from .errors import JaxquadError
 __all__ = ["Scenario", "SCENARIOS", "get", "with_duration", "names", "WINDS"]
 
 
+def _seconds(x: Any) -> float:
+    """x as a float (NaN for a bool or a non-number, which every range check then refuses)."""
+    if isinstance(x, bool):
+        return math.nan
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return math.nan
+
+
 @dataclasses.dataclass(frozen=True)
 class Scenario:
     """A flight to simulate.
@@ -43,6 +53,29 @@ class Scenario:
     initial_attitude_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
     description: str = ""
     paper: str = ""
+
+    def __post_init__(self) -> None:
+        d, tr = _seconds(self.duration), _seconds(self.transient)
+        if not 0 < d < math.inf:  # NaN fails it too
+            raise JaxquadError(f"Scenario {self.name}: duration must be finite and > 0 (got "
+                               f"{self.duration!r})")
+        if not 0 <= tr < d:
+            # metrics count after the transient: none at all left every metric at 0 (a perfect
+            # run) whatever the flight did
+            raise JaxquadError(f"Scenario {self.name}: transient must be in [0, duration = {d}) "
+                               f"s (got {self.transient!r}; scenarios.with_duration caps it)")
+        object.__setattr__(self, "duration", d)
+        object.__setattr__(self, "transient", tr)
+        for field in ("initial_offset", "initial_attitude_error"):
+            v = getattr(self, field)
+            try:
+                t = tuple(float(x) for x in v)
+            except (TypeError, ValueError):
+                t = ()
+            if len(t) != 3 or not all(math.isfinite(x) for x in t):
+                raise JaxquadError(f"Scenario {self.name}: {field} must be 3 finite numbers "
+                                   f"(got {v!r})")
+            object.__setattr__(self, field, t)
 
     def with_wind(self, wind: str | Any) -> "Scenario":
         """The same flight under another disturbance family (a name from `WINDS` or a family)."""

@@ -54,6 +54,7 @@ class Reference(NamedTuple):
       j: (3,) desired jerk, m/s^3.
       yaw: () the trajectory's own yaw, rad: the heading when a fixed-yaw mode is chosen, or the
         fallback heading when |v| is ~0 (hover; DESIGN §3c).
+      yaw_rate: () d yaw / dt, rad/s (the exact desired rates, rates="jvp", need it; default 0).
     """
 
     p: Array
@@ -61,6 +62,7 @@ class Reference(NamedTuple):
     a: Array
     j: Array
     yaw: Array
+    yaw_rate: Array | float = 0.0
 
 
 # --- helpers ----------------------------------------------------------------------------------
@@ -134,6 +136,11 @@ class Trajectory:
         """The trajectory's yaw () in rad at time t (default: the constant field `yaw`)."""
         return _const_like(_as_time(t), self.yaw)
 
+    def yaw_and_rate(self, t: Array) -> tuple[Array, Array]:
+        """(yaw, d yaw / dt) at time t, rad and rad/s: the rate by forward-mode `jax.jvp`."""
+        t = _as_time(t)
+        return jax.jvp(self.yaw_at, (t,), (jnp.ones_like(t),))
+
     @property
     def period(self) -> float | None:
         """Period in s of a periodic trajectory (None if not periodic)."""
@@ -162,7 +169,7 @@ class Trajectory:
             return p, v, a
 
         (p, v, a), (_, _, j) = jax.jvp(pva, (t,), (one,))
-        return Reference(p, v, a, j, self.yaw_at(t))
+        return Reference(p, v, a, j, *self.yaw_and_rate(t))
 
     def __call__(self, t: Array) -> Reference:
         """Reference (p, v, a, j, yaw) at scalar time t (s); see `Reference`."""
@@ -203,7 +210,7 @@ class Hover(Trajectory):
     def __call__(self, t: Array) -> Reference:
         t = _as_time(t)
         z = jnp.zeros((3,), t.dtype)
-        return Reference(self.position(t), z, z, z, self.yaw_at(t))
+        return Reference(self.position(t), z, z, z, *self.yaw_and_rate(t))
 
 
 # --- circle and helix -------------------------------------------------------------------------
@@ -308,7 +315,7 @@ class Circle(_Orbit):
         z0 = jnp.zeros_like(t)
         return Reference(jnp.stack([x, y, _const_like(t, -self.altitude)]),
                          jnp.stack([vx, vy, z0]), jnp.stack([ax, ay, z0]),
-                         jnp.stack([jx, jy, z0]), self.yaw_at(t))
+                         jnp.stack([jx, jy, z0]), *self.yaw_and_rate(t))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -352,7 +359,8 @@ class Helix(_Orbit):
         z0 = jnp.zeros_like(t)
         return Reference(jnp.stack([x, y, -(self.altitude + self.climb_rate * t)]),
                          jnp.stack([vx, vy, _const_like(t, -self.climb_rate)]),
-                         jnp.stack([ax, ay, z0]), jnp.stack([jx, jy, z0]), self.yaw_at(t))
+                         jnp.stack([ax, ay, z0]), jnp.stack([jx, jy, z0]),
+                         *self.yaw_and_rate(t))
 
 
 # --- lemniscate -------------------------------------------------------------------------------

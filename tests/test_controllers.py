@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from jaxquad import controllers as C
+from jaxquad import disturbances as D
 from jaxquad import scenarios as scn
 from jaxquad import so3
+from jaxquad import trajectories as T
 from jaxquad.errors import JaxquadError
 from jaxquad.rollout import simulate
 
@@ -112,6 +114,35 @@ def test_exact_desired_rates_start_without_a_spike():
     sc, p = scn.get("circle"), ro.default_params()
     cs = C.lee(rates="fd").init(C.LeeGains(), p, ro.initial_state(sc, p), sc.trajectory(0.0))
     np.testing.assert_array_equal(cs.Omega_d, 0.0)
+
+
+def _body_rates_of(R_d, dt):
+    """(R_d^T dR_d/dt)^vee by central differences of a logged R_d series (n, 3, 3)."""
+    M = (np.einsum("kji,kjl->kil", R_d[1:-1], R_d[2:])
+         - np.einsum("kji,kjl->kil", R_d[1:-1], R_d[:-2])) / (2 * dt)
+    return 0.5 * np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0],
+                           M[:, 1, 0] - M[:, 0, 1]], axis=-1)
+
+
+def test_exact_desired_rates_follow_a_turning_yaw_and_a_frozen_integrator():
+    """rates="jvp" is R_d's own rate, also (a) while u_n saturates and the anti-windup holds the
+    position integrator (the jvp moved it at -b tanh(k s): 90 % off the true rate) and (b) when
+    the reference's yaw turns (the jvp took the yaw as constant: Omega_d_z 0 for a 0.5 rad/s
+    fixed-heading turn). Hover 2.5 m off the point, yaw = 0.5 t, heading="fixed"."""
+    from jaxquad import rollout as ro
+
+    path = T.FromFunction(lambda t: jnp.stack([0.0 * t, 0.0 * t, -1.5 + 0.0 * t]),
+                          yaw_fn=lambda t: 0.5 * t)
+    sc = scn.Scenario("turning-hover", path, D.NoWind(), 3.0, 1.0,
+                      initial_offset=(2.0, -1.5, 0.0))
+    log = ro.simulate(sc, C.super_twisting(rates="jvp", heading="fixed"),
+                      integrator="euler").log
+    fd = _body_rates_of(np.asarray(log.R_d), 0.005)
+    err = np.linalg.norm(np.asarray(log.Omega_d)[1:-1] - fd, axis=1)
+    sat = np.asarray(log.sat_un)[1:-1]
+    assert sat.sum() > 20  # the start saturates u_n
+    assert np.median(err[sat]) < 2e-3, np.median(err[sat])
+    np.testing.assert_allclose(np.median(np.asarray(log.Omega_d)[300:, 2]), 0.5, atol=0.01)
 
 
 @pytest.mark.parametrize("factory", ["st", "pd", "smc", "lee"])

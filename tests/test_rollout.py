@@ -133,13 +133,44 @@ def test_gradient_through_rollout_is_finite():
 
 def test_config_validation():
     sc = scn.get("circle")
-    for kw, match in [(dict(dt=0.0), "dt and control_dt must be > 0"),
+    for kw, match in [(dict(dt=0.0), "dt and control_dt must be finite and > 0"),
+                      (dict(control_dt=float("inf")), "dt and control_dt must be finite"),
+                      (dict(duration=float("inf")), "duration must be finite"),
+                      (dict(duration=0.002), "shorter than one control step"),
                       (dict(control_dt=0.0015), r"control_dt \(0.0015\) must be a whole multiple"),
                       (dict(integrator="verlet"), "unknown integrator 'verlet'"),
                       (dict(measure=("rmse_m", "rms")), r"unknown metric\(s\) rms;")]:
         with pytest.raises(JaxquadError, match=match):
             ro.RolloutConfig(sc, C.super_twisting(), **kw)
+    # a flight shorter than the transient measured nothing and reported RMSE 0 (a perfect run):
+    # the duration override caps the transient as simulate(duration=) does
+    cfg = ro.RolloutConfig(scn.get("sim-nominal"), C.super_twisting(), duration=1.0,
+                           log=False, integrator="euler")
+    assert cfg.scenario.transient == 0.5 and cfg.total_time == 1.0
+    m = ro.rollout(cfg, C.STGains(), ro.default_params(), cfg.scenario.disturbance.nominal())
+    assert float(m.metrics.rmse_m) > 0.1  # it starts 0.47 m off the helix
+    for kw, match in [(dict(duration=3.0), r"transient must be in \[0, duration = 3.0\)"),
+                      (dict(transient=-1.0), "transient must be in"),
+                      (dict(duration=float("nan")), "duration must be finite and > 0"),
+                      (dict(initial_offset=(0.0, 0.0)), "initial_offset must be 3 finite"),
+                      (dict(initial_attitude_error=(float("nan"), 0, 0)),
+                       "initial_attitude_error must be 3 finite")]:
+        with pytest.raises(JaxquadError, match=match):
+            sc.replace(**kw)
 
+
+def test_the_start_faces_the_guidance_frame_on_a_slow_path():
+    """initial_state's yaw is the guidance frame's heading, blend included: a hard switch to the
+    tangent started a 9 mm/s circle 79 deg off its first R_d."""
+    import jaxquad.trajectories as T
+
+    slow = scn.get("circle").replace(trajectory=T.Circle(radius=1.5, period=1000.0))
+    p = ro.default_params()
+    x0 = ro.initial_state(slow, p)
+    con = C.super_twisting()
+    cs = con.init(con.default_gains(), p, x0, slow.trajectory(0.0))
+    cos = float(np.trace(np.asarray(x0.R).T @ np.asarray(cs.R_d)) - 1) / 2
+    assert np.degrees(np.arccos(min(cos, 1.0))) < 0.5
 
 def test_a_run_measuring_some_metrics_gives_their_values_and_nan_for_the_rest():
     """RolloutConfig.measure: the measured metrics (and the failure flag and time, always)
@@ -266,7 +297,7 @@ def test_simulate_overrides_apply_to_scenario_objects_and_the_start_faces_the_he
     controller's heading mode asks for (heading="fixed" started 90 deg off on the circle)."""
     from jaxquad import disturbances as D
 
-    obj = scn.get("circle").replace(duration=0.3)
+    obj = scn.get("circle").replace(duration=0.3, transient=0.1)
     assert ro.simulate(obj, duration=0.1, integrator="euler").log.t.shape == (20,)
     with pytest.raises(JaxquadError, match="duration must be a positive number"):
         ro.simulate(obj, duration=-1.0)

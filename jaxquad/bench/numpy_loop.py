@@ -202,8 +202,8 @@ def simulate(duration: float, params: dict | None = None) -> dict:
     c_a, b_a = 1.5 * math.sqrt(GAINS["H_a"]), 1.1 * GAINS["H_a"]
     # motor lag over one physics step (exact first-order response)
     if tau_m > 0:
-        decay = math.exp(-DT / tau_m)
-        mean_w = tau_m / DT * (1.0 - math.exp(-DT / tau_m))
+        m_w = -math.expm1(-DT / tau_m)  # as dynamics.motor_coefficients
+        decay, mean_w = 1.0 - m_w, tau_m / DT * m_w
     else:
         decay = mean_w = 0.0
     e3g = np.array([0.0, 0.0, g])
@@ -246,7 +246,12 @@ def simulate(duration: float, params: dict | None = None) -> dict:
 
     # --- initial state (rollout.initial_state) and controller state (init) ---
     p_d, v_d, a_d = reference(0.0)
-    yaw = math.atan2(v_d[1], v_d[0]) if math.hypot(v_d[0], v_d[1]) > 1e-6 else PATH_YAW
+    speed = math.hypot(v_d[0], v_d[1])
+    if speed >= 0.2:  # rollout.START_TANGENT_SPEED: the tangent
+        yaw = math.atan2(v_d[1], v_d[0])
+    else:  # below it the guidance frame's heading, blend included
+        sigma = 0.05 * blend2 / (blend2 + speed * speed)
+        yaw = math.atan2(v_d[1] + sigma * e_yaw[1], v_d[0] + sigma * e_yaw[0])
     cy, sy = math.cos(yaw), math.sin(yaw)
     R = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
     p, v, Omega = p_d.copy(), np.zeros(3), np.zeros(3)
