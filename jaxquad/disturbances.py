@@ -645,7 +645,8 @@ class Dryden(Disturbance):
     Axes: u along e = (cos heading, sin heading, 0), v along e3 x e (horizontal), w along NED z.
 
     Attributes:
-      altitude_m: altitude h, m (> 0).
+      altitude_m: altitude h, m, in (0, 304.8] (the low-altitude form's h <= 1000 ft; above it
+        L_u falls below L_w and sigma_u below sigma_w).
       intensity: "light", "moderate" or "severe" (W20 = 15, 30, 45 kn).
       w20: W20 in m/s; overrides intensity when given.
       airspeed: convection speed V of the frozen field, m/s (the airspeed; for a slow vehicle,
@@ -667,11 +668,15 @@ class Dryden(Disturbance):
     max_frequency_hz: float = 20.0
 
     def __post_init__(self) -> None:
+        h = _float("Dryden.altitude_m", self.altitude_m, 0.0, strict=True)
+        if h > 1000 * FOOT:
+            raise JaxquadError(f"Dryden.altitude_m must be at most {1000 * FOOT:g} m (1000 ft: "
+                               f"the low-altitude form of MIL-F-8785C), got {self.altitude_m!r}")
         if self.w20 is None and self.intensity not in _W20:
             raise JaxquadError(f"Dryden.intensity must be one of {', '.join(_W20)}, "
                                f"got {self.intensity!r}")
         _set(self,
-             altitude_m=_float("Dryden.altitude_m", self.altitude_m, 0.0, strict=True),
+             altitude_m=h,
              w20=None if self.w20 is None else _float("Dryden.w20", self.w20, 0.0),
              airspeed=_float("Dryden.airspeed", self.airspeed, 0.0, strict=True),
              heading=_float("Dryden.heading", self.heading),

@@ -300,8 +300,9 @@ def motor_coefficients(params: VehicleParams, dt: float) -> tuple[Array, Array]:
     tau = params.motor_tau
     pos = tau > 0
     tau_s = jnp.where(pos, tau, 1.0)  # double where: no division by tau = 0 in value or gradient
-    e = jnp.exp(-dt / tau_s)
-    return jnp.where(pos, e, 0.0), jnp.where(pos, tau_s / dt * (1.0 - e), 0.0)
+    m = -jnp.expm1(-dt / tau_s)  # 1 - exp(-dt / tau) without the cancellation: in float32,
+    # 1 - exp took the mean weight past 1 (1.0014 at dt / tau = 5e-6), an overshooting mean
+    return jnp.where(pos, 1.0 - m, 0.0), jnp.where(pos, tau_s / dt * m, 0.0)
 
 
 def motor_response(params: VehicleParams, rotor: Array, command: Array, dt: float,

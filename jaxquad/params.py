@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from ._pytree import concrete_array, pytree_dataclass
+from ._pytree import concrete_array, is_concrete, pytree_dataclass
 from .errors import JaxquadError
 
 __all__ = ["VehicleParams", "ardrone2", "GRAVITY"]
@@ -114,6 +114,24 @@ def _validate(p: VehicleParams) -> None:
         if not cond:
             raise JaxquadError(f"vehicle parameter {name}: {msg}")
 
+    for f in dataclasses.fields(p):
+        x = getattr(p, f.name)
+        if not is_concrete(x):
+            continue
+        # a value that is not numeric was let through and failed in the first physics call
+        # (a str, a bool, None); a list or tuple (inertia as nested lists) becomes an array,
+        # which the physics needs (it reads .shape)
+        bad = isinstance(x, (str, bytes, bool, np.bool_)) or x is None
+        if not bad and isinstance(x, (list, tuple)):
+            try:
+                x = np.asarray(x, np.float64)
+            except (TypeError, ValueError):
+                bad = True
+            else:
+                object.__setattr__(p, f.name, x)
+        if bad or concrete_array(x) is None:
+            raise JaxquadError(f"vehicle parameter {f.name}: must be a number or an array of "
+                               f"numbers (got {x!r})")
     vals = {f.name: concrete_array(getattr(p, f.name)) for f in dataclasses.fields(p)}
     for name, v in vals.items():
         if v is not None:

@@ -9,9 +9,11 @@ entries of their operands once each, with `components` / `entries` (one `split`)
 indexing entry by entry: see `components` for what indexing costs a reverse-mode gradient.
 
 Conventions: one vehicle's vectors have shape (3,) and its matrices (3, 3); batch with
-`jax.vmap`.  The helpers read entries along the *first* axes (`components`), so they also take
-component-first arrays, (3, ...) and (3, 3, ...), never (..., 3).  `R` maps body (FRD) to
-inertial (NED).
+`jax.vmap`.  The component-form helpers (`dot`, `cross`, `matvec`, `matmul`, `hat`, ...) read
+entries along the *first* axes (`components`), so they also take component-first arrays, (3, ...)
+and (3, 3, ...), never (..., 3); `exp`, `exp_small`, `log`, `normalize` and `reorthonormalize`
+take one (3,) vector or one (3, 3) matrix only (a (3, 3) batch of three vectors would be read as
+one matrix: vmap them).  `R` maps body (FRD) to inertial (NED).
 
 NaN safety: where a norm or an angle meets zero (normalize, exp, log), the double-`where` pattern
 is used: the unsafe branch is evaluated on a harmless substitute input, so that neither its value

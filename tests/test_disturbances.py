@@ -475,6 +475,7 @@ def test_registry_and_make():
     (lambda: D.FanJet(core_radius=0.0), r"FanJet\.core_radius .*> 0"),
     (lambda: D.Dryden(intensity="hurricane"), r"Dryden\.intensity .*light, moderate"),
     (lambda: D.Dryden(airspeed=0.0), r"Dryden\.airspeed .*> 0"),
+    (lambda: D.Dryden(altitude_m=1000.0), r"Dryden\.altitude_m .*at most 304.8 m"),
     (lambda: D.ConstantWind(velocity="fast"), r"ConstantWind\.velocity .*numbers"),
     (lambda: D.Combined((D.NoWind(), "wind")), r"Combined\.parts .*'wind'"),
 ])

@@ -22,6 +22,15 @@ def test_params_validation_messages():
             ardrone2(**kw)
     with pytest.raises(JaxquadError, match="unknown vehicle parameter"):
         ardrone2(wingspan=1.0)
+    # accepted before and failed in the first physics call (a str, None, a bool)
+    for bad in ("0.42", None, True, [0.4, "a"]):
+        with pytest.raises(JaxquadError, match="mass: must be a number or an array"):
+            ardrone2(mass=bad)
+    # nested lists (an AttributeError in the physics) are arrays, and fly
+    J = [[2.2376e-3, 0, 0], [0, 2.9852e-3, 0], [0, 0, 4.8037e-3]]
+    q = ardrone2(inertia=J, aero_moment=[0.0, 0.0, 1e-4])
+    assert isinstance(q.inertia, np.ndarray) and q.inertia.shape == (3, 3)
+    np.testing.assert_array_equal(D.wrench(q, jnp.ones(4))[0], D.wrench(ardrone2(), jnp.ones(4))[0])
     p = ardrone2(mass=0.4)
     assert p.mass == 0.4 and p.replace(arm=0.2).arm == 0.2
     with pytest.raises(JaxquadError):
@@ -167,6 +176,14 @@ def test_motor_lag(x64):
     end, mean = D.motor_response(p, jnp.zeros(4), jnp.ones(4), 0.02)
     np.testing.assert_allclose(end, 1 - np.exp(-1), rtol=1e-12)
     np.testing.assert_allclose(mean, 1 - (1 - np.exp(-1)), rtol=1e-12)
+    # float32, steps much shorter than the lag: the mean weight stays in (0, 1] (1 - exp(-x)
+    # cancelled and gave 1.0014 at dt / tau = 5e-6, a mean thrust past the command)
+    for tau, dt in ((0.2, 1e-5), (0.02, 1e-7), (0.05, 1e-4)):
+        decay, w = D.motor_coefficients(ardrone2(motor_tau=tau), jnp.float32(dt))
+        x = dt / tau
+        np.testing.assert_allclose(float(w), -np.expm1(-x) / x, rtol=1e-6)
+        np.testing.assert_allclose(float(decay), np.exp(-x), rtol=1e-6)
+        assert 0 < float(w) <= 1
     end0, mean0 = D.motor_response(ardrone2(), jnp.zeros(4), jnp.ones(4), 0.001)
     assert np.all(end0 == 1) and np.all(mean0 == 1)
     g = jax.grad(lambda tau: D.motor_response(ardrone2(motor_tau=tau), jnp.zeros(4),
