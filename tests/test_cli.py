@@ -134,6 +134,7 @@ def test_module_entry_point_and_version(tmp_path):
                        text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == f"jaxquad {jaxquad.__version__}", r
     r = subprocess.run([sys.executable, "-m", "jaxquad", "simulate", "no-such-scenario",
-                        "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+                        "--out", str(tmp_path / "out")], capture_output=True, text=True,
+                       timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r
     assert "unknown scenario 'no-such-scenario'" in r.stderr and not (tmp_path / "out").exists()
