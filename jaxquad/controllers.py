@@ -280,9 +280,9 @@ def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, s
     yet accelerate sideways, and assuming it does flips the sign of Omega_d in transients; the
     reference's own derivatives, its yaw rate included; d extra = extra_rate, or 0 while u_n
     is saturated with `freeze_extra` (an anti-windup integrator stands still then); exact for
-    that estimated acceleration, which leaves out drag); dOmega_d by a backward difference of that Omega_d.  rates = "fd"
-    (the controllers' default): the paper's finite difference of R_d (experiments, §4) with
-    dOmega_d = 0, the ST absorbing the rest (DESIGN §3e).
+    that estimated acceleration, which leaves out drag); dOmega_d by a backward difference of
+    that Omega_d.  rates = "fd" (the controllers' default): the paper's finite difference of
+    R_d (experiments, §4) with dOmega_d = 0, the ST absorbing the rest (DESIGN §3e).
     """
     g = params.gravity
     lim = limits(params)

@@ -172,7 +172,7 @@ class Trajectory:
         return Reference(p, v, a, j, *self.yaw_and_rate(t))
 
     def __call__(self, t: Array) -> Reference:
-        """Reference (p, v, a, j, yaw) at scalar time t (s); see `Reference`."""
+        """Reference (p, v, a, j, yaw, yaw_rate) at scalar time t (s); see `Reference`."""
         return self.autodiff(t)
 
 
