@@ -24,7 +24,8 @@ static chunk size; the last chunk is padded, so one compilation); the index axis
 across all JAX devices (`Mesh` over a "draws" axis).  Only per-draw metrics come back, plus the
 tracking-error series of the first `envelope_draws` draws (decimated to at most ~500 samples),
 so memory is bounded for any N.  With `out` every completed chunk is checkpointed atomically;
-`resume=True` reuses the checkpoints and gives bit-identical outputs.
+`resume=True` reuses the checkpoints and gives bit-identical outputs (a checkpoint made with
+another chunk size, device count, jaxlib or XLA_FLAGS is not reused: the run starts afresh).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import jaxlib
 import numpy as np
 
 from . import _config, _io
@@ -428,6 +430,9 @@ def _structure(study: Study) -> str:
     d["sensing"] = (noise, lmax)
     d["initial"] = {k: v > 0 for k, v in study["initial"].items()}
     d["controllers"] = [{"name": c.name, "gains": c.gains} for c in study.controllers]
+    # the float width too: after a float32 study, the same study under x64 was handed the
+    # float32 executable (a TypeError)
+    d["x64"] = bool(jax.config.jax_enable_x64)
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -690,7 +695,10 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
     top = study[""]
     n = top["draws"]
     sharding, ndev = _mesh_sharding()
-    c = int(chunk or top["chunk"])
+    if chunk is not None:  # the override meets the config key's rule (0 fell back to it)
+        _check_value("", "chunk", chunk)
+    asked = top["chunk"] if chunk is None else chunk
+    c = asked
     n_chunks = -(-n // c)
     c = -(-n // n_chunks)  # as many chunks as asked for, as little padding as possible
     c = -(-c // ndev) * ndev  # a multiple of the device count (the draws axis is sharded)
@@ -703,8 +711,10 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
             raise JaxquadError(f"--out {out} exists and is not a folder")
     done: dict[int, dict] = {}
     if ck_dir is not None:
-        # Same chunk size and device count: the same compiled program, bit-identical results.
-        meta = {"fingerprint": fp, "chunk": c, "draws": n, "devices": ndev}
+        # Same chunk size, device count and compiler (jaxlib, XLA settings: they change the
+        # float rounding): the same compiled program, bit-identical results.
+        meta = {"fingerprint": fp, "chunk": c, "draws": n, "devices": ndev,
+                "jaxlib": jaxlib.__version__, "xla_flags": os.environ.get("XLA_FLAGS", "")}
         meta_path = ck_dir / "meta.json"
         if resume and meta_path.exists():
             try:
@@ -712,8 +722,8 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
             except (OSError, json.JSONDecodeError):
                 old = None
             if old != meta:
-                print("jaxquad: the checkpoint in --out is of another study (or chunk size or "
-                      "device count); starting afresh", file=sys.stderr)
+                print("jaxquad: the checkpoint in --out is of another study (or chunk size, "
+                      "device count, jaxlib or XLA_FLAGS); starting afresh", file=sys.stderr)
             else:
                 for i in range(n_chunks):
                     p = ck_dir / f"chunk_{i:06d}.npz"
@@ -793,7 +803,7 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
 
     merged = {k: np.concatenate([results[i][k] for i in range(n_chunks) if k in results[i]])
               for k in results[0]}
-    summary = _summarize(study, merged)
+    summary = _summarize(study, merged, asked, c)
     if out is not None and primary:
         out = Path(out)
         _write_outputs(study, merged, summary, t_series, out)
@@ -809,7 +819,7 @@ def _stats(x: np.ndarray) -> dict:
             "p95": float(p[1]), "p99": float(p[2])}
 
 
-def _summarize(study: Study, merged: dict) -> dict:
+def _summarize(study: Study, merged: dict, chunk: int, chunk_run: int) -> dict:
     top = study[""]
     n = top["draws"]
     out: dict[str, Any] = {
@@ -831,7 +841,8 @@ def _summarize(study: Study, merged: dict) -> dict:
             "success_rate": float(ok.sum() / n),
             "failures": {"count": int(fidx.size), "indices": [int(i) for i in fidx]},
         }
-    out["study"] = study.as_dict()
+    out["study"] = dict(study.as_dict(), chunk=chunk)  # the chunk asked for (an override too)
+    out["chunk_run"] = chunk_run  # draws per compiled chunk as run (a multiple of the devices)
     return out
 
 

@@ -19,6 +19,7 @@ from jaxquad import montecarlo as mc
 from jaxquad import rollout as ro
 from jaxquad import scenarios as scn
 from jaxquad.cli import main
+from jaxquad.errors import JaxquadError
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -61,6 +62,9 @@ def test_summary_statistics_and_failures(base_run):
     assert not (out / ".checkpoint").exists()
     assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(s))
     assert s["draws"] == 12
+    # the chunk asked for, and as run: 8 draws, 2 chunks of 6 (as little padding as possible,
+    # a multiple of the device count)
+    assert s["study"]["chunk"] == 8 and s["chunk_run"] == 6
     c = s["controllers"]["st"]
     assert set(c) >= {"rmse_m", "max_error_m", "success_rate", "failures"}
     for k in ("rmse_m", "max_error_m"):
@@ -113,6 +117,26 @@ def test_resume_after_interruption_is_bit_identical(base_run, tmp_path):
     for f in FILES:
         assert (tmp_path / f).read_bytes() == (out / f).read_bytes(), f
     assert not ck.exists()
+
+
+def test_a_checkpoint_from_other_compiler_settings_is_not_reused(tmp_path, capsys, monkeypatch):
+    """XLA's settings change the float rounding: a checkpoint made under other XLA_FLAGS (or
+    another jaxlib) was resumed silently, and the outputs were no longer an uninterrupted
+    run's. It is now another study's checkpoint: the run starts afresh."""
+    study = dict(BASE, draws=4, chunk=2, envelope_draws=0)
+    with pytest.raises(mc.StopForTest):
+        mc.run_study(study, tmp_path, _stop_after_chunks=1)
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_dump_to=/nowhere")
+    capsys.readouterr()
+    mc.run_study(study, tmp_path, resume=True, progress=False)
+    assert "another study" in capsys.readouterr().err
+    # the study's compiled program depends on the float width (float32 vs x64), its cache key
+    # too: a float32 study's program was handed to the same study under x64 (a TypeError)
+    with jax.enable_x64(True):
+        wide = mc._structure(mc.from_dict(study))
+    assert wide != mc._structure(mc.from_dict(study))
+    with pytest.raises(JaxquadError, match="chunk"):
+        mc.run_study(study, chunk=0)
 
 
 def test_sensing_noise_and_latency_change_results(good_run, tmp_path):
