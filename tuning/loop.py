@@ -117,8 +117,9 @@ class Tuner:
                                    f"tune.bounds.{split_entry(n)[0]})")
         self.theta0 = self.space.theta_of(start)
         # auto: forward mode costs one tangent per tuned gain, reverse mode the same for any
-        # number. Measured at 32 draws x 30 s: 4 gains 0.186 s forward / 0.182 s reverse
-        # (forward compiles in 9 s, reverse in 13 s); 6 gains 0.41 / 0.30 s.
+        # number. Measured at 32 draws x 30 s (session 7): 4 gains 0.186 s forward / 0.182 s
+        # reverse (forward compiles in 9 s, reverse in 13 s); 6 gains 0.41 / 0.30 s. On the
+        # soa physics (session 15, a slow phase): 4 gains 225 / 203 ms.
         self.gradient = (t["gradient"] if t["gradient"] != "auto"
                          else "forward" if self.theta0.shape[0] <= AUTO_FORWARD_MAX else "reverse")
         self.initial_gains = self.space.to_gains(self.theta0)
