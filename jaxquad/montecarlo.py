@@ -697,8 +697,7 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
     sharding, ndev = _mesh_sharding()
     if chunk is not None:  # the override meets the config key's rule (0 fell back to it)
         _check_value("", "chunk", chunk)
-    asked = top["chunk"] if chunk is None else chunk
-    c = asked
+    c = asked = top["chunk"] if chunk is None else chunk
     n_chunks = -(-n // c)
     c = -(-n // n_chunks)  # as many chunks as asked for, as little padding as possible
     c = -(-c // ndev) * ndev  # a multiple of the device count (the draws axis is sharded)

@@ -114,9 +114,11 @@ def _validate(p: VehicleParams) -> None:
         if not cond:
             raise JaxquadError(f"vehicle parameter {name}: {msg}")
 
+    vals = {}
     for f in dataclasses.fields(p):
         x = getattr(p, f.name)
         if not is_concrete(x):
+            vals[f.name] = None  # traced: validation is skipped
             continue
         # a value that is not numeric was let through and failed in the first physics call
         # (a str, a bool, None); a list or tuple (inertia as nested lists) becomes an array,
@@ -129,10 +131,10 @@ def _validate(p: VehicleParams) -> None:
                 bad = True
             else:
                 object.__setattr__(p, f.name, x)
-        if bad or concrete_array(x) is None:
+        vals[f.name] = None if bad else concrete_array(x)
+        if vals[f.name] is None:
             raise JaxquadError(f"vehicle parameter {f.name}: must be a number or an array of "
                                f"numbers (got {x!r})")
-    vals = {f.name: concrete_array(getattr(p, f.name)) for f in dataclasses.fields(p)}
     for name, v in vals.items():
         if v is not None:
             check(name, np.all(np.isfinite(v)), f"must be finite (got {v.tolist()})")
