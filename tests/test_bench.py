@@ -34,6 +34,7 @@ def test_closed_loop_counts_physics_steps():
 @pytest.mark.parametrize("argv, word", [
     (["bench", "--batch", "0"], "--batch"),
     (["bench", "--duration", "-1"], "--duration"),
+    (["bench", "--tuner-batch", "0"], "--tuner-batch"),
     (["bench", "--skip", "everything"], "invalid choice"),
     (["bench", "--integrator", "leapfrog"], "invalid choice"),
 ])

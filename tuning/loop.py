@@ -80,7 +80,7 @@ def _schedule(kind: str, lr: float, steps: int):
     return optax.exponential_decay(lr, transition_steps=max(steps, 1), decay_rate=0.1)
 
 
-AUTO_FORWARD_MAX = 4  # tune.gradient = "auto": forward mode up to this many tuned gains
+AUTO_FORWARD_MAX = 3  # tune.gradient = "auto": forward mode up to this many tuned gains
 
 
 class Tuner:
@@ -117,9 +117,11 @@ class Tuner:
                                    f"tune.bounds.{split_entry(n)[0]})")
         self.theta0 = self.space.theta_of(start)
         # auto: forward mode costs one tangent per tuned gain, reverse mode the same for any
-        # number. Measured at 32 draws x 30 s (session 7): 4 gains 0.186 s forward / 0.182 s
-        # reverse (forward compiles in 9 s, reverse in 13 s); 6 gains 0.41 / 0.30 s. On the
-        # soa physics (session 15, a slow phase): 4 gains 225 / 203 ms.
+        # number.  At the tuner's 32 draws x 30 s (session 20, 2 devices, medians of 7-9
+        # alternating rounds against the objective's rollout): reverse mode 3.4-3.9x a rollout
+        # with 2-4 gains (compiled in 10.6-12.5 s); forward mode 2.6x with 2 gains,
+        # 3.8x with 3, 3.8-4.1x with 4 (compiled in 8.3-9.9 s).  So forward mode up to 3 gains,
+        # where it is as fast and compiles faster, reverse mode from 4 (BENCHMARKS.md).
         self.gradient = (t["gradient"] if t["gradient"] != "auto"
                          else "forward" if self.theta0.shape[0] <= AUTO_FORWARD_MAX else "reverse")
         self.initial_gains = self.space.to_gains(self.theta0)

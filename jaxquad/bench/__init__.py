@@ -286,7 +286,7 @@ def _machine() -> dict:
 def run(batches=DEFAULT_BATCHES, integrators=("euler", "rk4"), duration: float = 2.0,
         repeats: int = 5, grad_batch: int = 256, grad_duration: float = 30.0,
         memory_horizons=(10.0, 30.0, 60.0), memory_batch: int = 64,
-        skip=(), progress=None) -> dict:
+        skip=(), progress=None, tuner_batch: int = 32) -> dict:
     """All benchmarks; the dict `--json` writes."""
     res: dict[str, Any] = {"machine": _machine(), "settings": {
         "scenario": "circle", "wind": "persistent", "controller": "st", "dt_s": 1e-3,
@@ -324,6 +324,11 @@ def run(batches=DEFAULT_BATCHES, integrators=("euler", "rk4"), duration: float =
     if "gradient" not in skip:
         res["gradient"] = gradient_cost(grad_batch, grad_duration, progress=progress,
                                         repeats=max(1, min(repeats, 5)))
+        # the same programs at the tuner's batch (its default 32 training draws), whose
+        # rollout takes the reference physics (`physics="auto"`), as the tuner's does; more
+        # rounds: each call is short, and the host's noise is not
+        res["tuner_gradient"] = gradient_cost(tuner_batch, grad_duration, progress=progress,
+                                              repeats=max(1, min(repeats, 5)) + 4)
     if "memory" not in skip:
         res["gradient_memory"] = gradient_memory(memory_horizons, memory_batch,
                                                  progress=progress)
@@ -345,7 +350,11 @@ def add_bench_parser(sub) -> None:
     s.add_argument("--duration", type=float, default=2.0,
                    help="simulated seconds per closed-loop measurement")
     s.add_argument("--repeats", type=int, default=5)
-    s.add_argument("--grad-batch", type=int, default=256)
+    s.add_argument("--grad-batch", type=int, default=256,
+                   help="draws of the gradient-cost measurement (default 256; JSON \"gradient\")")
+    s.add_argument("--tuner-batch", type=int, default=32,
+                   help="draws of the same measurement at the tuner's batch (default 32, the "
+                   "tuner's draws.train; JSON \"tuner_gradient\")")
     s.add_argument("--grad-duration", type=float, default=30.0)
     s.add_argument("--memory-horizons", type=float, nargs="+", default=[10.0, 30.0, 60.0])
     s.add_argument("--memory-batch", type=int, default=64)
@@ -364,7 +373,8 @@ def cmd_bench(args) -> int:
     # simulates nothing and would report 0 steps/s)
     limits = {"batch": (1, 2 ** 20), "memory_horizons": (MIN_DURATION_S, 3600.0),
               "duration": (MIN_DURATION_S, 3600.0), "grad_duration": (MIN_DURATION_S, 3600.0),
-              "repeats": (1, 1000), "grad_batch": (1, 2 ** 20), "memory_batch": (1, 2 ** 20)}
+              "repeats": (1, 1000), "grad_batch": (1, 2 ** 20), "tuner_batch": (1, 2 ** 20),
+              "memory_batch": (1, 2 ** 20)}
     for name, (lo, hi) in limits.items():
         vals = getattr(args, name)
         for v in (vals if isinstance(vals, list) else [vals]):
@@ -379,7 +389,8 @@ def cmd_bench(args) -> int:
         _io.check_out_dir(target.parent, "--json's folder")  # writable, before the run
     res = run(args.batch, tuple(args.integrator), args.duration, args.repeats, args.grad_batch,
               args.grad_duration, tuple(args.memory_horizons), args.memory_batch,
-              tuple(args.skip), progress=lambda msg: print(msg, flush=True))
+              tuple(args.skip), progress=lambda msg: print(msg, flush=True),
+              tuner_batch=args.tuner_batch)
     if args.json:
         _io.write_json(Path(args.json), res)
         print(f"-> {args.json}")
