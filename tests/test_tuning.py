@@ -51,6 +51,25 @@ def test_gradient_mode_auto_and_checkpointing(tune, mode, remat):
     assert tuner.grad_chunk == (FORWARD_CHUNK if mode == "forward" else None)
 
 
+@pytest.mark.parametrize("train, duration, tune, mode", [
+    (1024, 60.0, {}, "reverse"),       # 1.9 GB of stored carries: under the 2 GB budget
+    (1024, 64.0, {}, "forward"),       # 2.07 GB
+    (1024, 64.0, {"remat_chunk": 100}, "reverse"),  # chunks: memory ~ sqrt(horizon)
+    (128, 60.0, {"remat_steps": False}, "forward"),  # no checkpointing: 2.3 GB
+])
+def test_auto_keeps_forward_mode_where_reverse_mode_would_not_fit(train, duration, tune, mode):
+    """tune.gradient = "auto" with 4 gains takes reverse mode unless its stored carries
+    (`reverse_mode_bytes`) would pass `AUTO_REVERSE_MAX_BYTES`."""
+    from tuning.loop import AUTO_REVERSE_MAX_BYTES, reverse_mode_bytes
+
+    tuner = Tuner(tc.from_dict({"scenario": "sim-wind", "duration": duration,
+                                "draws": {"train": train, "validation": 2}, "tune": tune}))
+    assert tuner.gradient == mode
+    big = reverse_mode_bytes(train, duration, tune.get("remat_chunk", 0),
+                             tune.get("remat_steps", True)) > AUTO_REVERSE_MAX_BYTES
+    assert big == (mode == "forward")
+
+
 def test_an_objective_in_blocks_has_the_same_value_and_forward_gradient():
     """make_objective(chunk=...) (the tuner's forward mode, `FORWARD_CHUNK`): the draws run
     in vmapped blocks, padded, with the same objective and gradient to float32 rounding."""

@@ -81,6 +81,27 @@ def _schedule(kind: str, lr: float, steps: int):
 
 
 AUTO_FORWARD_MAX = 3  # tune.gradient = "auto": forward mode up to this many tuned gains
+# tune.gradient = "auto" also keeps forward mode (whose memory does not grow with the horizon)
+# when reverse mode's stored carries would pass this many bytes.  Its rate, per training draw
+# and simulated second, from the peak memory of one reverse-mode gradient over 64 draws x 60
+# s (BENCHMARKS.md, sessions 15-19): 121 MB with every control step checkpointed, 1,127 MB
+# with no checkpointing; chunks (remat_chunk > 0) store ~10 MB whatever the horizon.
+AUTO_REVERSE_MAX_BYTES = 2e9
+REVERSE_BYTES_PER_DRAW_S = {"steps": 121e6 / (64 * 60), "none": 1127e6 / (64 * 60)}
+
+
+def reverse_mode_bytes(train: int, duration: float, remat_chunk: int, remat_steps: bool
+                       ) -> float:
+    """About how many bytes a reverse-mode gradient stores for its backward pass.
+
+    Args:
+      train: training draws.  duration: simulated s.
+      remat_chunk, remat_steps: the tune.* checkpointing keys.
+    """
+    if remat_chunk > 0:
+        return 0.0  # grows as the square root of the horizon: ~10 MB at 64 draws x 60 s
+    rate = REVERSE_BYTES_PER_DRAW_S["steps" if remat_steps else "none"]
+    return train * duration * rate
 
 
 class Tuner:
@@ -122,8 +143,14 @@ class Tuner:
         # with 2-4 gains (compiled in 10.6-12.5 s); forward mode 2.6x with 2 gains,
         # 3.8x with 3, 3.8-4.1x with 4 (compiled in 8.3-9.9 s).  So forward mode up to 3 gains,
         # where it is as fast and compiles faster, reverse mode from 4 (BENCHMARKS.md).
-        self.gradient = (t["gradient"] if t["gradient"] != "auto"
-                         else "forward" if self.theta0.shape[0] <= AUTO_FORWARD_MAX else "reverse")
+        # And forward mode when reverse mode would store more than AUTO_REVERSE_MAX_BYTES
+        # (with the default checkpointing: past ~4,096 training draws x 15 s, 1,024 x 60 s).
+        self.gradient = t["gradient"]
+        if self.gradient == "auto":
+            big = reverse_mode_bytes(d["train"], self.scenario.duration, t["remat_chunk"],
+                                     t["remat_steps"]) > AUTO_REVERSE_MAX_BYTES
+            self.gradient = ("forward" if self.theta0.shape[0] <= AUTO_FORWARD_MAX or big
+                             else "reverse")
         self.initial_gains = self.space.to_gains(self.theta0)
         self.params = ro.default_params()
         self.rollout_cfg = ro.RolloutConfig(self.scenario, self.controller, log=False,
