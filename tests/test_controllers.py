@@ -94,10 +94,18 @@ def test_both_desired_rate_methods_converge():
         assert float(m.rmse_m) < 0.01, (rates, float(m.rmse_m))
 
 
-def test_per_axis_gains_are_accepted():
-    g = dataclasses.replace(C.STGains(), k_n=jnp.array([2.5, 2.5, 3.0]))
-    m = simulate("circle", "st", g, duration=8.0).metrics
-    assert float(m.rmse_m) < 0.01
+def test_per_axis_gains_are_accepted_and_act_per_axis():
+    """Per-axis k_n flies, and each axis' sliding variable uses its own gain: the logged s_n
+    is e_v + k_n * e_p component by component (eq. 18)."""
+    k = np.array([1.5, 2.5, 4.0])
+    g = dataclasses.replace(C.STGains(), k_n=jnp.asarray(k, jnp.float32))
+    res = simulate("circle", "st", g, duration=8.0)
+    assert float(res.metrics.rmse_m) < 0.01
+    L = res.log
+    e_p = np.asarray(L.p, np.float64) - np.asarray(L.ref.p, np.float64)
+    e_v = np.asarray(L.v, np.float64) - np.asarray(L.ref.v, np.float64)
+    assert np.abs(e_p).max(axis=0).min() > 1e-4  # every axis has an error to weigh
+    np.testing.assert_allclose(np.asarray(L.s_n), e_v + k * e_p, rtol=1e-3, atol=2e-6)
 
 
 def test_exact_desired_rates_start_without_a_spike():

@@ -195,8 +195,14 @@ def test_gyroscopic_moment_vanishes_when_balanced(x64):
     p = ardrone2()
     W = jnp.array([0.5, -0.3, 0.1])
     assert np.abs(D.gyroscopic_moment(p, W, jnp.full(4, 1.0))).max() < 1e-15
-    g = D.gyroscopic_moment(p, W, jnp.array([1.2, 1.0, 1.0, 1.2]))  # rotors 1, 4 faster
-    assert np.abs(g).max() > 0 and abs(g[2]) < 1e-15
+    f = np.array([1.2, 1.0, 1.0, 1.2])  # rotors 1, 4 (spin +e3, the yaw mixing's) faster
+    g = D.gyroscopic_moment(p, W, jnp.asarray(f))
+    # -Omega x (I_r sum_i sigma_i omega_i e3), omega_i = sqrt(f_i / k_T), sigma = (+, -, -, +)
+    h = float(p.rotor_inertia) * np.sum(np.array([1, -1, -1, 1]) * np.sqrt(
+        f / float(p.thrust_coeff)))
+    assert h > 0
+    np.testing.assert_allclose(np.asarray(g), -np.cross(np.asarray(W), [0.0, 0.0, h]),
+                               rtol=1e-12, atol=1e-18)
 
 
 def test_jit_vmap_grad_open_loop():

@@ -14,7 +14,8 @@ def test_circle_tracking_numbers():
     """Issue numbers, small version: circle RMSE after 5 s < 1 cm, yaw within 5 deg of the
     path tangent; with the persistent wind RMSE < 5 cm, max < 15 cm, saturated < 1 %."""
     m = ro.simulate("circle", duration=15.0).metrics
-    assert float(m.rmse_m) < 0.01 and float(m.heading_error_max_deg) < 5.0
+    # the heading error is measured (0.13 deg), not skipped: a check that can fail both ways
+    assert float(m.rmse_m) < 0.01 and 0.01 < float(m.heading_error_max_deg) < 5.0
     m = ro.simulate("circle", wind="persistent", duration=15.0).metrics
     assert float(m.rmse_m) < 0.05
     assert float(np.max(m.max_abs_error_m)) < 0.15
@@ -129,6 +130,38 @@ def test_gradient_through_rollout_is_finite():
     g = jax.jit(jax.grad(loss))(C.STGains())
     leaves = jax.tree_util.tree_leaves(g)
     assert len(leaves) == 6 and all(np.isfinite(float(x)) for x in leaves)
+    # and it reaches the gains: a stopped derivative would be finite too (all zeros)
+    assert float(g.k_n) != 0.0 and float(g.H_n) != 0.0
+
+
+def test_metrics_are_those_of_the_logged_flight():
+    """Every metric recomputed in float64 NumPy from the log of a flight that saturates
+    (the PD in the persistent wind from the helix's start, transient 0: 8 % of the steps)."""
+    import dataclasses
+
+    sc = dataclasses.replace(scn.get("sim-wind", duration=2.0), transient=0.0)
+    res = ro.simulate(sc, "pd", integrator="euler")
+    m, L = res.metrics, res.log
+    f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    e = f64(L.p) - f64(L.ref.p)
+    f = f64(L.rotor)
+    x0 = ro.initial_state(sc, ro.default_params(), heading=C.pd().heading)
+    prev = np.vstack([f64(x0.rotor)[None], f[:-1]])
+    R, Rd = f64(L.R), f64(L.R_d)
+    sat = np.asarray(L.sat_rotor) | np.asarray(L.sat_un)
+    vx, vy = f64(L.ref.v[:, 0]), f64(L.ref.v[:, 1])
+    moving = np.hypot(vx, vy) > 0.1
+    dyaw = np.angle(np.exp(1j * (f64(L.yaw) - np.arctan2(vy, vx))))
+    assert not bool(m.failed) and 0.05 < sat.mean() < 0.2 and moving.all()
+    want = {"rmse_m": np.sqrt(np.mean(np.sum(e ** 2, axis=1))),
+            "attitude_error_mean": np.mean(0.5 * (3 - np.einsum("kij,kij->k", R, Rd))),
+            "effort": np.mean(np.sum(f ** 2, axis=1)),
+            "chattering_index": np.sum(np.abs(f - prev)) / (len(f) * 0.005),
+            "saturation_fraction": sat.mean(),
+            "heading_error_max_deg": np.degrees(np.max(np.abs(dyaw)))}
+    for name, v in want.items():
+        np.testing.assert_allclose(float(getattr(m, name)), v, rtol=2e-4, err_msg=name)
+    np.testing.assert_allclose(f64(m.max_abs_error_m), np.max(np.abs(e), axis=0), rtol=1e-5)
 
 
 def test_config_validation():

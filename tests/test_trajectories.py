@@ -219,6 +219,22 @@ def test_septic_step_monotone_and_bounded(tau):
     assert ds >= -1e-5
 
 
+def test_septic_step_is_the_rest_to_rest_septic(x64):
+    """s(0) = 0, s(1/2) = 1/2, s(1) = 1, its first three derivatives vanish at both ends, and
+    the peak slope s'(1/2) is 35/16: the septic, not another smooth step (the quintic's is
+    15/8)."""
+    s = tr.septic_step
+    d1 = jax.grad(s)
+    d2 = jax.grad(d1)
+    d3 = jax.grad(d2)
+    for tau, want in ((0.0, 0.0), (0.5, 0.5), (1.0, 1.0)):
+        assert abs(float(s(jnp.float64(tau))) - want) < 1e-12
+    for d in (d1, d2, d3):
+        for tau in (0.0, 1.0):
+            assert abs(float(d(jnp.float64(tau)))) < 1e-9
+    assert abs(float(d1(jnp.float64(0.5))) - 35.0 / 16.0) < 1e-12
+
+
 @pytest.mark.parametrize("points, times, match", [
     (((0.0, 0.0, 0.0),), (0.0,), "at least 2 points"),  # one point
     (((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)), (0.0, 0.0),
