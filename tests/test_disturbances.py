@@ -157,6 +157,14 @@ def test_gust_samples_respect_window_width_sign_and_amplitude(seed):
 _one_gust_sample = jax.jit(D.GaussianGusts().sample)
 
 
+def test_gust_signs_are_random_and_balanced():
+    """random_sign: over many draws both signs occur, about half each (a sign fixed at +1
+    passes the per-draw checks above)."""
+    sgn = np.asarray(jax.vmap(_one_gust_sample)(jax.random.split(jax.random.key(3), 400))[2])
+    frac = float(np.mean(sgn[:, 0, 0] < 0))
+    assert 0.4 < frac < 0.6, frac
+
+
 @pytest.mark.parametrize("name", scn.names())
 def test_default_gusts_fall_inside_every_presets_measured_window(name):
     """`--wind gust` on any preset: every sampled gust (centre +- 2 of the widest sigmas) lies

@@ -25,7 +25,7 @@ def test_guidance_frame_is_a_rotation_for_every_admitted_u_n(ux, uy, uz, vx, vy,
     err, det = so3.orthogonality_error(guidance_frame(u32, jnp.float32(G), h32))
     assert err < 1e-6 and det < 1e-6, (err, det)
     with jax.enable_x64(True):
-        u, _ = saturate_un(jnp.array([ux, uy, uz]), G, LIM)
+        u, sat = saturate_un(jnp.array([ux, uy, uz]), G, LIM)
         F = G * jnp.array([0.0, 0.0, 1.0]) - u
         h = heading_vector(jnp.array([vx, vy, 0.0]), jnp.asarray(yaw))
         R_d = guidance_frame(u, G, h)
@@ -38,6 +38,17 @@ def test_guidance_frame_is_a_rotation_for_every_admitted_u_n(ux, uy, uz, vx, vy,
         assert tilt <= float(LIM.tilt_max) + 1e-9
         assert float(so3.norm(F)) <= float(LIM.f_max) + 1e-9
         assert float(F[2]) >= float(LIM.f_vertical_min) - 1e-9
+        # and no more than needed: a scaled horizontal part keeps its direction and reaches
+        # the nearer of the tilt and thrust limits; an admissible u_n passes unchanged
+        u_np, sat = np.asarray(u), bool(sat)
+        if (u_np[0], u_np[1]) != (ux, uy):
+            assert sat
+            assert (tilt >= float(LIM.tilt_max) - 1e-9
+                    or float(so3.norm(F)) >= float(LIM.f_max) * (1 - 1e-12))
+            assert u_np[0] * ux + u_np[1] * uy > 0 or not u_np[:2].any()  # 0: no room left
+            assert abs(u_np[0] * uy - u_np[1] * ux) <= 1e-9 * (ux * ux + uy * uy)
+        elif not sat:
+            np.testing.assert_array_equal(u_np, [ux, uy, uz])
 
 
 def test_u_n_equal_to_g_e3_is_guarded(x64):

@@ -80,11 +80,13 @@ def test_summary_statistics_and_failures(base_run):
     assert c["failures"] == {"count": int(idx.size), "indices": idx.tolist()}
     assert c["success_rate"] == pytest.approx(1 - idx.size / 12)
     assert failed[np.argmax(d["param_mass"])]  # the heaviest vehicle cannot hover
-    ok = d["st/rmse_m"][~failed].astype(float)
-    assert c["rmse_m"]["mean"] == pytest.approx(ok.mean(), rel=1e-12)
-    assert c["rmse_m"]["p95"] == pytest.approx(np.percentile(ok, 95), rel=1e-12)
+    # every statistic against NumPy's, from the per-draw values
+    for k in ("rmse_m", "max_error_m"):
+        ok = d[f"st/{k}"][~failed].astype(float)
+        want = {"mean": ok.mean(), "p50": np.median(ok), "p95": np.percentile(ok, 95),
+                "p99": np.percentile(ok, 99)}
+        assert c[k] == pytest.approx(want, rel=1e-12), k
     mx = d["st/max_error_m"][~failed]
-    assert c["max_error_m"]["p99"] == pytest.approx(np.percentile(mx, 99), rel=1e-12)
     assert np.all(mx == d["st/max_abs_error_m"][~failed].max(axis=1))
     assert d["st/error_series"].shape == (5, 300)  # envelope_draws x 3 s at 100 Hz
     assert c["rmse_m"]["mean"] < 0.5 * float(np.mean(d["st/rmse_m"]))  # failures are large

@@ -136,6 +136,8 @@ def test_log_near_pi_is_accurate(x64):
         w = so3.log(so3.exp(jnp.array(axis * th)))
         np.testing.assert_allclose(np.linalg.norm(w), th, atol=1e-7)
         np.testing.assert_allclose(np.abs(np.array(w) @ axis), th, atol=1e-6)
+        if th < np.pi:  # below pi the rotation vector is unique, its sign included
+            np.testing.assert_allclose(np.array(w), axis * th, atol=1e-6)
 
 
 def test_normalize_is_nan_safe():
@@ -160,6 +162,13 @@ def test_euler_roundtrip_and_project(x64):
     err, det = so3.orthogonality_error(P)
     assert err < 1e-12 and det < 1e-12
     assert np.abs(P - R).max() < 5e-3
+    # a noisy reflection projects to a rotation (det +1), not to the nearest orthogonal matrix
+    F = np.diag([1.0, 1.0, -1.0])
+    err, det = so3.orthogonality_error(jnp.array(R @ F))
+    assert err < 1e-12 and abs(float(det) - 2.0) < 1e-12  # the error measure sees reflections
+    P = so3.project(jnp.array(R @ F + 1e-3 * rng.normal(size=(3, 3))))
+    err, det = so3.orthogonality_error(P)
+    assert err < 1e-12 and det < 1e-12
 
 
 def test_dexp_inv_matches_finite_difference(x64):

@@ -228,7 +228,12 @@ def test_rollout_gradient_with_the_hand_adjoint_matches_jax(x64):
         return jnp.mean(ro.rollout_batch(cfg, g, p, draws).metrics.mse_m2)
 
     ones = jnp.ones(4)
-    hand = jax.grad(lambda s: loss(dataclasses.replace(cfg, adjoint="hand"), s))(ones)
+    hand_cfg = dataclasses.replace(cfg, adjoint="hand")
+    # the comparison is of two derivatives: the hand adjoint (a custom_vjp) is in the rollout
+    # it asks for, and only there
+    assert "custom_vjp_call" in str(jax.make_jaxpr(lambda s: loss(hand_cfg, s))(ones))
+    assert "custom_vjp_call" not in str(jax.make_jaxpr(lambda s: loss(cfg, s))(ones))
+    hand = jax.grad(lambda s: loss(hand_cfg, s))(ones)
     ref = jax.grad(lambda s: loss(cfg, s))(ones)
     np.testing.assert_allclose(hand, ref, rtol=1e-9)
     assert np.all(np.abs(np.asarray(ref)) > 0)
