@@ -308,6 +308,9 @@ def test_combined_is_the_sum_of_its_parts():
     np.testing.assert_allclose(np.asarray(w), sum(np.asarray(x) for x in ws), rtol=1e-6,
                                atol=1e-6)
     assert _leaves_equal(fam.nominal(), tuple(part.nominal() for part in parts))
+    # the parts draw from independent keys: two copies of one family draw differently
+    a, b = D.Combined((D.GaussianGusts(), D.GaussianGusts())).sample(jax.random.PRNGKey(7))
+    assert not _leaves_equal(a, b)
 
 
 def test_constant_wind():

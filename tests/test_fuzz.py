@@ -304,6 +304,24 @@ def _one_line(msg: str) -> bool:
     return len(msg.strip().splitlines()) == 1
 
 
+def _assert_kept(given, got, path=""):
+    """Each key of the document `given` is in the loaded config `got` with the same value (a
+    number as a number of either type: an int given for a float key is that float)."""
+    if isinstance(given, dict):
+        assert isinstance(got, dict), path
+        for k, v in given.items():
+            assert k in got, f"{path}{k} dropped"
+            _assert_kept(v, got[k], f"{path}{k}.")
+    elif isinstance(given, (list, tuple)):
+        assert len(given) == len(got), path
+        for i, (a, b) in enumerate(zip(given, got)):
+            _assert_kept(a, b, f"{path}{i}.")
+    elif isinstance(given, (int, float)) and not isinstance(given, bool):
+        assert not isinstance(got, bool) and float(got) == float(given), (path, given, got)
+    else:
+        assert got == given, (path, given, got)
+
+
 @fuzz(N_TUNE_DICT)
 @given(tune_case())
 def test_fuzz_tune_from_dict(case):
@@ -311,7 +329,9 @@ def test_fuzz_tune_from_dict(case):
     event("valid" if expect is None else "invalid")
     if expect is None:
         cfg = tc.from_dict(doc)
-        assert cfg.as_dict()["draws"]["train"] == doc.get("draws", {}).get("train", 32)
+        got = cfg.as_dict()
+        assert got["draws"]["train"] == doc.get("draws", {}).get("train", 32)
+        _assert_kept(doc, got)  # every key given is kept, with its value
         return
     with pytest.raises(JaxquadError) as e:
         tc.from_dict(doc)
