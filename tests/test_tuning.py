@@ -1,3 +1,4 @@
+import csv
 import dataclasses
 import json
 import os
@@ -47,6 +48,8 @@ def test_gradient_mode_auto_and_checkpointing(tune, mode, remat):
     tuner = Tuner(tc.from_dict({"scenario": "sim-wind", "duration": 1.0, "tune": tune}))
     assert tuner.gradient == mode
     assert (tuner.rollout_cfg.remat_chunk, tuner.rollout_cfg.remat_steps) == remat
+    # reverse mode differentiates the physics with its hand-written adjoint
+    assert tuner.rollout_cfg.adjoint == ("hand" if mode == "reverse" else "jax")
     # forward mode's rollouts in narrower blocks (its values carry their tangents)
     assert tuner.grad_chunk == (FORWARD_CHUNK if mode == "forward" else None)
 
@@ -239,6 +242,12 @@ def test_aggregates(x64):
     assert float(aggregate(c.astype(jnp.float32), "cvar", alpha=1e-40)) == 10.0
     sm = float(aggregate(c, "smoothmax", temperature=0.05))
     assert 4.0 < sm <= 10.0 + 1e-6 and sm > 9.0
+    # its closed form, with the temperature scaled by the mean cost: t (logsumexp(c / t) -
+    # log n), t = 0.05 mean(c); equal costs give that cost back
+    t = 0.05 * float(np.mean(np.asarray(c)))
+    want = t * (np.log(np.sum(np.exp(np.asarray(c) / t))) - np.log(4))
+    np.testing.assert_allclose(sm, want, rtol=1e-9)
+    np.testing.assert_allclose(float(aggregate(jnp.full(4, 3.0), "smoothmax")), 3.0, rtol=1e-9)
     # CVaR of the empirical distribution: alpha n = 2.5 worst of 0..9 -> (9 + 8 + 0.5 7) / 2.5
     ten = jnp.arange(10.0)
     np.testing.assert_allclose(float(aggregate(ten, "cvar", alpha=0.25)), 8.2, rtol=1e-12)
@@ -272,7 +281,9 @@ def test_gain_space_stays_inside_bounds(theta):
     np.testing.assert_allclose(float(back.k_a), C.STGains().k_a, rtol=1e-4)
 
 
-def test_tune_improves_and_resume_matches_uninterrupted(tmp_path):
+def test_tune_improves_and_resume_matches_uninterrupted(tmp_path, monkeypatch):
+    from tuning import loop
+
     cfg = tc.from_dict(QUICK)
     full = run(cfg, tmp_path / "a", progress=False)
     v = full["validation"]
@@ -280,7 +291,28 @@ def test_tune_improves_and_resume_matches_uninterrupted(tmp_path):
     assert set(full["tuned"]) == {"k_n", "H_n", "k_a", "H_a"}
     assert run(cfg, tmp_path / "b", progress=False, stop_after=2) is None  # "killed"
     assert not (tmp_path / "b" / "gains.json").exists()
+    # the resumed run does the remaining iterations only (a restart from 0 would give the
+    # same gains: the run is deterministic)
+    tuner, calls = loop._tuner(cfg), []
+    grad = tuner._grad
+    monkeypatch.setattr(tuner, "_grad", lambda *a: calls.append(1) or grad(*a))
     resumed = run(cfg, tmp_path / "b", resume=True, progress=False)
+    assert len(calls) == QUICK["iterations"] - 2
+    # a non-finite gradient (the second) is skipped and counted: the gains stand still
+    calls.clear()
+
+    def nan_second(*a):
+        calls.append(1)
+        c, g = grad(*a)
+        return (c, g * jnp.nan) if len(calls) == 2 else (c, g)
+
+    monkeypatch.setattr(tuner, "_grad", nan_second)
+    run(cfg, tmp_path / "d", progress=False)
+    monkeypatch.undo()
+    hist = list(csv.DictReader((tmp_path / "d" / "history.csv").open()))
+    assert [int(r["skipped"]) for r in hist] == [0, 1, 1, 1]
+    assert [hist[1][n] for n in full["tuned"]] == [hist[0][n] for n in full["tuned"]]
+    assert [hist[2][n] for n in full["tuned"]] != [hist[1][n] for n in full["tuned"]]
     assert resumed["tuned"] == full["tuned"]  # bit-identical gains
     again = run(cfg, tmp_path / "c", progress=False)
     assert again["tuned"] == full["tuned"]  # deterministic for a seed
