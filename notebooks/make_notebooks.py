@@ -127,6 +127,7 @@ for label, r in runs.items():
     e = np.abs(np.asarray(r.log.p - r.log.ref.p))[after].max()
     print(f"{label:26s} max|s_n| {s:.2e} m/s  max|s_n|/k_n {s / k_n * 100:.3f} cm  "
           f"(bound)  max|e_p| {e * 100:.3f} cm")
+    assert e <= s / k_n, label  # the bound holds for each gain
 '''),
     md("""
 Next: `02-gain-tuning` tunes these gains by gradient descent through the simulator;
@@ -477,6 +478,10 @@ for name, c in summary["controllers"].items():
     r, x = c["rmse_m"], c["max_error_m"]
     print(f"{name:12s} {cm(r['mean']):>10s} {cm(r['p50'])} {cm(r['p95'])} {cm(r['p99'])} "
           f"{cm(x['p95']):>12s} {c['success_rate'] * 100:7.1f}%")
+assert summary["draws"] == DRAWS and summary["controllers"]["st-default"]["success_rate"] == 1.0
+for c in summary["controllers"].values():  # quantiles in order where any draw flew
+    if c["success_rate"] > 0:
+        assert c["rmse_m"]["p50"] <= c["rmse_m"]["p95"] <= c["rmse_m"]["p99"]
 """),
     md("""
 A measured outcome: in a full run of this notebook (1000 draws of 30 s; the study took 7.5 min

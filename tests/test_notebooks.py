@@ -30,6 +30,23 @@ def test_notebooks_are_stored_without_outputs():
                 assert cell["outputs"] == [] and cell["execution_count"] is None, path.name
 
 
+def test_stored_notebooks_are_the_generators_output():
+    """The .ipynb files are what notebooks/make_notebooks.py writes (edit the script, rerun
+    it): a cell edited in one place only is caught here."""
+    import importlib.util
+
+    import nbformat
+
+    spec = importlib.util.spec_from_file_location("make_notebooks",
+                                                  ROOT / "notebooks" / "make_notebooks.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    assert sorted(gen.NOTEBOOKS) == [p.name for p in NOTEBOOKS]
+    for name, cells in gen.NOTEBOOKS.items():
+        want = nbformat.writes(gen.build(name, cells)).rstrip("\n") + "\n"  # as write() ends
+        assert (ROOT / "notebooks" / name).read_text() == want, name
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
