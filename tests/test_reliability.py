@@ -120,9 +120,6 @@ def _check_finite_result(grad, cost, res):
     return failed
 
 
-FAULT_STATS = {"runs": 0, "failed": 0}
-
-
 @pytest.mark.slow  # JAXQUAD_FULL=1: the full study
 @pytest.mark.parametrize("scenario, wind, controller", _fault_cases())
 def test_no_nan_anywhere_inside_the_gain_bounds(scenario, wind, controller):
@@ -142,9 +139,7 @@ def test_no_nan_anywhere_inside_the_gain_bounds(scenario, wind, controller):
     def check(us, seed):
         log_gains = jnp.asarray(lo + (hi - lo) * np.asarray(us), jnp.float32)
         draws = ro.sample_draws(sc.disturbance, jax.random.key(seed), N_DRAWS)
-        failed = _check_finite_result(*fn(log_gains, jnp.zeros((N_GAINS, 3)), draws))
-        FAULT_STATS["runs"] += failed.size
-        FAULT_STATS["failed"] += int(failed.sum())
+        _check_finite_result(*fn(log_gains, jnp.zeros((N_GAINS, 3)), draws))
 
     check()
 
@@ -272,7 +267,6 @@ def test_diverging_runs_are_flagged_failed_with_finite_metrics():
     failed = np.concatenate(failed_all)[:len(rows)]  # (rows, draws)
     assert not failed[0].any(), "the default run must not fail"
     assert failed[1:].all(), failed
-    FAULT_STATS["diverging_failed"] = int(failed.sum())
 
 
 def test_cli_flags_a_diverging_run(tmp_path):
