@@ -141,7 +141,7 @@ class Tuner:
         # number.  At the tuner's 32 draws x 30 s (session 20, 2 devices, medians of 7-9
         # alternating rounds against the objective's rollout): reverse mode 3.4-3.9x a rollout
         # with 2-4 gains (compiled in 10.6-15.6 s); forward mode 2.6x with 2 gains,
-        # 3.8x with 3, 3.8-4.2x with 4 (compiled in 8.3-9.9 s).  So forward mode up to 3 gains,
+        # 3.8x with 3, 3.8-4.2x with 4 (compiled in 8.3-11.4 s).  So forward mode up to 3 gains,
         # where it is as fast and compiles faster, reverse mode from 4 (BENCHMARKS.md).
         # And forward mode when reverse mode would store more than AUTO_REVERSE_MAX_BYTES
         # (with the default checkpointing: past ~4,096 training draws x 15 s, 1,024 x 60 s).
