@@ -66,8 +66,9 @@ def concrete_array(x: Any) -> np.ndarray | None:
 
 
 def tie_to(inputs: Any, tree: T) -> T:
-    """`tree` with its values unchanged, but each float leaf traced as a function of every float
-    leaf of `inputs`, so that a derivative with respect to `inputs` is nonzero in every leaf.
+    """`tree` with its values unchanged, but each leaf traced as a function of every float leaf
+    of `inputs`, so that a derivative with respect to `inputs` is nonzero in every float leaf
+    and, under a vmap over `inputs`, every leaf is batched.
 
     Why: `jax.jvp` (and `jax.grad` through it) of a scan or fori_loop whose initial carry has
     symbolically zero tangents in some leaves (an initial state does not depend on the gains)
@@ -88,6 +89,12 @@ def tie_to(inputs: Any, tree: T) -> T:
     if not leaves:
         return tree
     anchor = sum(jnp.sum(x) for x in leaves)
-    return jax.tree_util.tree_map(
-        lambda a: jnp.where(True, a, anchor.astype(jnp.result_type(a))) if is_float(a) else a,
-        tree)
+    # Integer and boolean leaves (a failure flag) are tied too, for the vmap: they have no
+    # tangent, but one that starts unbatched makes the body be batched twice.
+    def tied(a):
+        dtype = jnp.result_type(a)
+        if dtype == jax.dtypes.float0:  # a cotangent of an integer: no value to tie
+            return a
+        return jnp.where(True, a, anchor.astype(dtype))
+
+    return jax.tree_util.tree_map(tied, tree)

@@ -7,6 +7,7 @@ and exits with status 2; outputs are written atomically (temporary file, then re
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 from pathlib import Path
@@ -203,6 +204,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         use_cpu_cores()  # before JAX starts: one CPU device per core (see jaxquad.devices)
         enable_compilation_cache()
+        # Tracing a program allocates millions of short-lived objects, and at Python's default
+        # thresholds (700, 10, 10) the collector ran often enough to cost ~10 % of a trace:
+        # the tuner's reverse-mode gradient traced and lowered in 2.4 s against 2.7 s (32 draws
+        # x 30 s, separate processes, alternating, medians of 4).  Fewer, larger collections;
+        # the command line's own process only (a library does not touch this).
+        gc.set_threshold(100_000, 20, 10)
         return int(args.func(args) or 0)
     except JaxquadError as e:
         # one line even when the message quotes a user's value with a line break (or a NUL) in it

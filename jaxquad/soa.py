@@ -573,8 +573,8 @@ def _hand_forward(exo_fn, dt, n, inertia, params, state, command, t0, motor, con
     k = _flight(params, dt, inertia, motor)
     cmd = tuple(so3.components(command))
     body = _stepper(k, cmd, lambda ti, p: exo_fn(ti, p, *consts), t0, dt, "euler", "drag")
-    c, states = jax.lax.scan(lambda c, i: _advance(body, i, c),
-                             _first_carry(_components(state)), jnp.arange(n))
+    c = tie_to((state, command), _first_carry(_components(state)))  # batched from the start
+    c, states = jax.lax.scan(lambda c, i: _advance(body, i, c), c, jnp.arange(n))
     return _arrays(_applied(c)), states
 
 
@@ -643,7 +643,9 @@ def _hand_bwd(exo_fn, dt, n, inertia, res, ct):
         return (g, cmd_ct, consts_ct), None
 
     consts_ct = (jax.tree_util.tree_map(_zero_cotangent, consts) if with_consts else None)
-    (g, cmd_ct, consts_ct), _ = jax.lax.scan(back, (g, (zero,) * 4, consts_ct),
+    # the accumulated cotangents batched (under vmap) from the start, as g is (`tie_to`)
+    cmd_ct0, consts_ct = tie_to(ct, ((zero,) * 4, consts_ct))
+    (g, cmd_ct, consts_ct), _ = jax.lax.scan(back, (g, cmd_ct0, consts_ct),
                                              (jnp.arange(n), states), reverse=True)
     return (None, _arrays(g), jnp.stack(cmd_ct), None, None, consts_ct)
 

@@ -277,11 +277,22 @@ def test_blocked_batch_matches_one_vmap():
 
 def test_tie_to_keeps_values_exact_and_compiles_away():
     """`tie_to` (the rollout's initial carry, the soa substeps' carry) changes no value, even
-    for a non-finite input, leaves integer leaves alone, has an exactly zero derivative, and
-    XLA removes it."""
+    for a non-finite input, nor an integer's or a flag's, has an exactly zero derivative,
+    batches every leaf under a vmap over its inputs (so a scan body is batched once), and XLA
+    removes it."""
     from jaxquad._pytree import tie_to
 
-    tree = (jnp.array([1.0, -2.0, 3.0]), jnp.arange(2), jnp.float32(0.5))
+    tree = (jnp.array([1.0, -2.0, 3.0]), jnp.arange(2), jnp.float32(0.5), jnp.array(True))
+
+    def traced(g):  # under the vmap a leaf left unbatched would stay a constant
+        out = tie_to(g, tree)
+        assert all(isinstance(a, jax.core.Tracer) for a in out)
+        return out
+
+    batched = jax.vmap(traced)(jnp.ones((5, 2)))
+    for a, b in zip(batched, tree):
+        assert a.shape == (5,) + b.shape and a.dtype == b.dtype
+        assert np.array_equal(np.asarray(a), np.broadcast_to(np.asarray(b), a.shape))
     for g in (1.5, jnp.inf, jnp.nan):
         out = tie_to({"k": jnp.float32(g), "n": 3}, tree)
         for a, b in zip(out, tree):
