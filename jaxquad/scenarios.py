@@ -67,15 +67,8 @@ class Scenario:
         object.__setattr__(self, "duration", d)
         object.__setattr__(self, "transient", tr)
         for field in ("initial_offset", "initial_attitude_error"):
-            v = getattr(self, field)
-            try:
-                t = tuple(float(x) for x in v)
-            except (TypeError, ValueError):
-                t = ()
-            if len(t) != 3 or not all(math.isfinite(x) for x in t):
-                raise JaxquadError(f"Scenario {self.name}: {field} must be 3 finite numbers "
-                                   f"(got {v!r})")
-            object.__setattr__(self, field, t)
+            object.__setattr__(self, field,
+                               traj._vec(f"Scenario {self.name}: {field}", getattr(self, field), 3))
 
     def with_wind(self, wind: str | Any) -> "Scenario":
         """The same flight under another disturbance family (a name from `WINDS` or a family)."""

@@ -185,9 +185,11 @@ def test_config_validation():
     for kw, match in [(dict(duration=3.0), r"transient must be in \[0, duration = 3.0\)"),
                       (dict(transient=-1.0), "transient must be in"),
                       (dict(duration=float("nan")), "duration must be finite and > 0"),
-                      (dict(initial_offset=(0.0, 0.0)), "initial_offset must be 3 finite"),
+                      (dict(initial_offset=(0.0, 0.0)),
+                       "Scenario circle: initial_offset must have 3 components, got 2"),
+                      (dict(initial_offset=0.3), "initial_offset must be a sequence of 3"),
                       (dict(initial_attitude_error=(float("nan"), 0, 0)),
-                       "initial_attitude_error must be 3 finite")]:
+                       r"initial_attitude_error\[0\] must be finite")]:
         with pytest.raises(JaxquadError, match=match):
             sc.replace(**kw)
 
