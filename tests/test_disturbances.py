@@ -449,6 +449,30 @@ def test_dryden_frozen_field_axes_and_mean_wind():
     assert w[2:, 0, 1].mean() == pytest.approx(3.0, abs=0.5)
 
 
+def test_dryden_components_and_their_rotation_to_ned():
+    """At heading 0 the wind is the spectral sums themselves: u (plus the mean wind) along
+    north, v along e3 x e = east, w down; at any other heading h it is that wind turned by h
+    about the vertical, at the turned point (the test above, at pi/2, cannot tell a reflection
+    or the sign of v from the right rotation)."""
+    base = D.Dryden(mean_speed=2.0)
+    draw = jax.jit(base.sample)(jax.random.PRNGKey(3))
+    t = np.array([0.0, 0.7, 2.3], dtype=np.float32)
+    p0 = np.random.default_rng(0).uniform(-3.0, 3.0, size=(5, 3)).astype(np.float32)
+    w0 = np.asarray(_grid(base)(draw, t, jnp.asarray(p0)), dtype=float)  # (times, points, 3)
+    xi = p0[None, :, 0].astype(float) - base.airspeed * t[:, None].astype(float)
+    amp = np.asarray(base.sigmas) * math.sqrt(2.0 / base.n_modes)
+    sums = amp * np.cos(np.asarray(draw.omega, float) * xi[..., None, None]
+                        + np.asarray(draw.phase, float)).sum(axis=-1)
+    sums[..., 0] += base.mean_speed
+    np.testing.assert_allclose(w0, sums, rtol=0, atol=1e-4)
+    for h in (0.7, -2.2):
+        c, s = math.cos(h), math.sin(h)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        turned = D.Dryden(mean_speed=2.0, heading=h)
+        wh = np.asarray(_grid(turned)(draw, t, jnp.asarray((p0 @ R.T).astype(np.float32))))
+        np.testing.assert_allclose(wh, w0 @ R.T, rtol=0, atol=1e-4, err_msg=f"heading {h}")
+
+
 @settings(max_examples=30, deadline=None)
 @given(st.floats(0.0, 0.999))
 def test_dryden_transverse_inverse_cdf(q):

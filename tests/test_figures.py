@@ -50,3 +50,25 @@ def test_no_legend_covers_data_or_a_title(name, flights):
         checked += 1
     assert checked >= 1, name
     plt.close(fig)
+
+
+def test_3d_hover_legend_names_the_set_point_marker(flights):
+    """Fig. 26's legend (3D: not checked above) has an entry for the set point, which is a
+    scatter marker, not a line: its label and its artist, as drawn."""
+    from matplotlib.collections import PathCollection
+    from matplotlib.lines import Line2D
+
+    fig = figures.FIGURES["fig26-hover-fan-3d"].build(flights)
+    try:
+        (ax,) = fig.axes
+        leg = ax.get_legend()
+        assert leg is not None
+        handles, labels = ax.get_legend_handles_labels()
+        assert labels == ["vehicle", "set point"]
+        assert [t.get_text() for t in leg.get_texts()] == labels
+        assert isinstance(handles[0], Line2D) and isinstance(handles[1], PathCollection)
+        # the marker sits at the set point: the hover reference (0, 0) m, altitude 1.5 m
+        x, y, z = (np.ravel(c) for c in handles[1]._offsets3d)
+        np.testing.assert_allclose(np.r_[x, y, z], [0.0, 0.0, 1.5], atol=1e-6)
+    finally:
+        plt.close(fig)

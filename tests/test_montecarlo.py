@@ -108,14 +108,24 @@ def test_reproducible_from_seed_and_index_independent_of_chunk(good_run, tmp_pat
         i for i in s["controllers"]["st"]["failures"]["indices"] if i < 7]
 
 
-def test_resume_after_interruption_is_bit_identical(base_run, tmp_path):
+def test_resume_after_interruption_is_bit_identical(base_run, tmp_path, monkeypatch):
     out, _ = base_run
     with pytest.raises(mc.StopForTest):
         mc.run_study(BASE, tmp_path, _stop_after_chunks=1)
     ck = tmp_path / ".checkpoint"
     assert (ck / "chunk_000000.npz").is_file() and not (ck / "chunk_000001.npz").exists()
     assert not (tmp_path / "summary.json").exists()
+    # the resumed run computes (and checkpoints) the remaining chunk only: a restart from 0
+    # would write the same bytes (the study is deterministic)
+    written, write = [], mc._write_npz_deterministic
+
+    def recorded(path, arrays):
+        written.append(Path(path).name)
+        write(path, arrays)
+
+    monkeypatch.setattr(mc, "_write_npz_deterministic", recorded)
     mc.run_study(BASE, tmp_path, resume=True)
+    assert [w for w in written if w.startswith("chunk_")] == ["chunk_000001.npz"], written
     for f in FILES:
         assert (tmp_path / f).read_bytes() == (out / f).read_bytes(), f
     assert not ck.exists()

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Runs in a fresh process with 2 host devices: values and gradients of the batch's mean RMSE
 # with the batch split over both devices and on one (devices=None), float64, an odd batch (the
-# sharded path pads it), per-run gains and shared gains.
+# sharded path pads it), per-run gains and initial states, and shared gains.
 _TWO = r"""
 import json, jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
@@ -38,14 +38,18 @@ cfg = ro.RolloutConfig(sc, con, integrator="euler", log=False, aerodynamics="dra
 p = ro.default_params()
 draws = ro.sample_draws(sc.disturbance, jax.random.key(1), 7)
 g = con.default_gains()
+# per-run initial states (offsets of up to 0.3 m): the sharded path splits state0 too
+x0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (7,) + a.shape),
+                            ro.initial_state(sc, p, heading=con.heading))
+x0 = x0._replace(p=x0.p + jnp.linspace(-0.3, 0.3, 7)[:, None] * jnp.asarray([1.0, -0.5, 0.2]))
 out = {}
 for dev in ("all", None):
     def loss(gg):
         return jnp.mean(ro.rollout_batch(cfg, gg, p, draws, chunk=2, devices=dev).metrics.rmse_m)
     v, gr = jax.jit(jax.value_and_grad(loss))(g)
     gb = jax.tree_util.tree_map(lambda x: jnp.linspace(0.6, 1.4, 7) * x, g)
-    per = jax.jit(lambda gg: ro.rollout_batch(cfg, gg, p, draws, (0, None), devices=dev)
-                  .metrics.rmse_m)(gb)
+    per = jax.jit(lambda gg, s0: ro.rollout_batch(cfg, gg, p, draws, (0, None), s0,
+                                                  devices=dev).metrics.rmse_m)(gb, x0)
     out[str(dev)] = [float(v), [float(x) for x in jax.tree_util.tree_leaves(gr)],
                      [float(x) for x in per]]
 print("OUT" + json.dumps(out))
