@@ -182,9 +182,18 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
     for mode in modes:
         f = (value_and_grad_forward(lambda th, d: obj_fwd(th, d)[0]) if mode == "forward"
              else jax.value_and_grad(lambda th, d: obj_remat(th, d)[0]))
+        # the compile time split: JAX's trace (Python), its lowering, then XLA's passes and LLVM
+        # (on a JAX without `.trace` the tracing is counted in the lowering)
         t = time.perf_counter()
-        compiled[mode] = jax.jit(f).lower(theta, draws).compile()
+        jitted = jax.jit(f)
+        traced = jitted.trace(theta, draws) if hasattr(jitted, "trace") else jitted
+        t_trace = time.perf_counter()
+        lowered = traced.lower() if traced is not jitted else jitted.lower(theta, draws)
+        t_lower = time.perf_counter()
+        compiled[mode] = lowered.compile()
         out[f"{mode}_compile_s"] = time.perf_counter() - t
+        out[f"{mode}_trace_s"] = t_trace - t
+        out[f"{mode}_xla_s"] = time.perf_counter() - t_lower
     # Timed in rounds, the rollout and each gradient once per round, so that every ratio
     # compares calls made moments apart: on a shared host the same program's time can shift
     # by 2x between minutes (measured 0.11 / 0.20 s for this rollout in one process).
@@ -199,7 +208,8 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
             [a / b for a, b in zip(times[mode], times["rollout"])])
         if progress:
             progress(f"{mode} gradient: {out[f'{mode}_s']:.2f} s = {out[f'{mode}_ratio']:.1f}x "
-                     f"a rollout (compile {out[f'{mode}_compile_s']:.1f} s)")
+                     f"a rollout (compile {out[f'{mode}_compile_s']:.1f} s: trace "
+                     f"{out[f'{mode}_trace_s']:.1f} s, XLA {out[f'{mode}_xla_s']:.1f} s)")
     return out
 
 
