@@ -207,10 +207,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Tracing a program allocates millions of short-lived objects, and at Python's default
         # thresholds (700, 10, 10) the collector ran often enough to cost ~10 % of a trace:
         # the tuner's reverse-mode gradient traced and lowered in 2.4 s against 2.7 s (32 draws
-        # x 30 s, separate processes, alternating, medians of 4).  Fewer, larger collections;
-        # the command line's own process only (a library does not touch this).
+        # x 30 s, separate processes, alternating, medians of 4).  Fewer, larger collections,
+        # while the command runs: a caller's own thresholds come back after it (`main` called
+        # in a notebook or a test leaves its process as it was).
+        thresholds = gc.get_threshold()
         gc.set_threshold(100_000, 20, 10)
-        return int(args.func(args) or 0)
+        try:
+            return int(args.func(args) or 0)
+        finally:
+            gc.set_threshold(*thresholds)
     except JaxquadError as e:
         # one line even when the message quotes a user's value with a line break (or a NUL) in it
         msg = str(e).replace("\r", "\\r").replace("\n", "\\n").replace("\x00", "\\x00")

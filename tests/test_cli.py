@@ -138,3 +138,25 @@ def test_module_entry_point_and_version(tmp_path):
                        timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r
     assert "unknown scenario 'no-such-scenario'" in r.stderr and not (tmp_path / "out").exists()
+
+
+
+def test_main_restores_the_callers_gc_thresholds(monkeypatch, capsys, tmp_path):
+    """`main` raises Python's GC thresholds while a command runs (faster traces) and gives a
+    caller's back afterwards, also when the command fails."""
+    import gc
+
+    import jaxquad.cli as cli
+
+    during, real = [], cli.cmd_scenarios
+    monkeypatch.setattr(cli, "cmd_scenarios", lambda args: during.append(gc.get_threshold())
+                        or real(args))
+    before = gc.get_threshold()
+    try:
+        gc.set_threshold(1234, 5, 6)
+        assert main(["scenarios"]) == 0
+        assert during == [(100_000, 20, 10)] and gc.get_threshold() == (1234, 5, 6)
+        assert main(["simulate", "no-such-scenario", "--out", str(tmp_path / "x")]) == 2
+        assert gc.get_threshold() == (1234, 5, 6)
+    finally:
+        gc.set_threshold(*before)
