@@ -93,7 +93,8 @@ def tie_to(inputs: Any, tree: T) -> T:
     # tangent, but one that starts unbatched makes the body be batched twice.
     def tied(a):
         dtype = jnp.result_type(a)
-        if dtype == jax.dtypes.float0:  # a cotangent of an integer: no value to tie
+        # PRNG keys and float0 (the cotangent of an integer) have no value to tie to
+        if not (jnp.issubdtype(dtype, jnp.number) or jnp.issubdtype(dtype, jnp.bool_)):
             return a
         return jnp.where(True, a, anchor.astype(dtype))
 

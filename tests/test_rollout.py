@@ -305,6 +305,11 @@ def test_tie_to_keeps_values_exact_and_compiles_away():
     hlo = jax.jit(lambda g, x: tie_to(g, x)).lower(1.0, tree[0]).compile().as_text()
     assert "select" not in hlo and "reduce" not in hlo
     assert tie_to(jnp.arange(3), tree) is tree  # no float input: nothing to tie to
+    # a PRNG key (a sensing-noise carry) has no value to tie: it passes through
+    key = jax.random.key(7)
+    out = jax.vmap(lambda g: tie_to(g, key))(jnp.ones((2, 1)))
+    assert np.array_equal(jax.random.key_data(out), np.broadcast_to(jax.random.key_data(key),
+                                                                    (2, 2)))
 
 
 def test_failure_proximity_is_zero_in_clean_flight_and_smooth_toward_a_failure():
