@@ -66,9 +66,10 @@ def concrete_array(x: Any) -> np.ndarray | None:
 
 
 def tie_to(inputs: Any, tree: T) -> T:
-    """`tree` with its values unchanged, but each leaf traced as a function of every float leaf
-    of `inputs`, so that a derivative with respect to `inputs` is nonzero in every float leaf
-    and, under a vmap over `inputs`, every leaf is batched.
+    """`tree` with its values unchanged, but each numeric or boolean leaf (not a PRNG key)
+    traced as a function of every float leaf of `inputs`, so that a derivative with respect to
+    `inputs` is nonzero in every float leaf and, under a vmap over `inputs`, those leaves are
+    batched.
 
     Why: `jax.jvp` (and `jax.grad` through it) of a scan or fori_loop whose initial carry has
     symbolically zero tangents in some leaves (an initial state does not depend on the gains)
