@@ -186,9 +186,9 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
         # (on a JAX without `.trace` the tracing is counted in the lowering)
         t = time.perf_counter()
         jitted = jax.jit(f)
-        traced = jitted.trace(theta, draws) if hasattr(jitted, "trace") else jitted
+        traced = jitted.trace(theta, draws) if hasattr(jitted, "trace") else None
         t_trace = time.perf_counter()
-        lowered = traced.lower() if traced is not jitted else jitted.lower(theta, draws)
+        lowered = traced.lower() if traced is not None else jitted.lower(theta, draws)
         t_lower = time.perf_counter()
         compiled[mode] = lowered.compile()
         out[f"{mode}_compile_s"] = time.perf_counter() - t
