@@ -63,6 +63,17 @@ options as the small-loop limit, also when that is 0, and not when XLA_FLAGS pas
 options of its own; only for jaxlib 0.7.1 to 0.10.x (`LLVM_OPTIONS_BEFORE`), the releases
 checked: LLVM ends the process at the first compile on an option it does not know.
 
+It turns off XLA:CPU's YNNPACK fusions (`--xla_cpu_experimental_ynn_fusion_type=`, an empty
+list).  They move large reductions out of XLA's own code into library calls, and a while loop
+that contains one is then left out of the small-while-loop pass.  The products of
+`jaxquad.so3` are sums over the contracted axis, 27 terms per vehicle for a 3x3 product: in
+the compiled programs those of 1,728 and 3,456 elements stayed in XLA's code, those of 13,824
+(the forward-mode gradient's four tangents over 128 vehicles) and 55,296 (2048 vehicles per
+device) went to the library.  With the fusions on, the control loop of a batch-4096 rollout ran
+thunk by thunk: 7.8 M Euler / 7.1 M RK4 steps/s against 56 M / 31 M without them, and the
+forward-mode gradient at 256 x 30 s took 4.0 s against 1.0 s.  Set only for the jaxlib
+releases known to have the flag (`YNN_FLAG_RELEASES`), and not when XLA_FLAGS sets it.
+
 On a CPU with AVX-512 it also asks XLA:CPU for 512-bit vectors
 (`--xla_cpu_prefer_vector_width=512`; XLA's default is 256 bits even where the CPU has wider
 ones).  Every loop of a rollout is elementwise over a block of vehicles, so the wider vectors
@@ -90,6 +101,10 @@ _REGION_FLAG = "--xla_cpu_copy_insertion_use_region_analysis"
 _BACKEND_FLAG = "--xla_backend_extra_options"
 _HOIST_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 _VECTOR_FLAG = "--xla_cpu_prefer_vector_width"
+_YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
+# The jaxlib releases whose XLA knows that flag (an unknown flag in XLA_FLAGS aborts XLA): from
+# this one to before the second.  Run with 0.10.2; 0.9.0's library has the flag, 0.8.0's not.
+YNN_FLAG_RELEASES = ((0, 9), (0, 11))
 SMALL_LOOP_BYTES = 10_000_000  # default of $JAXQUAD_SMALL_LOOP_BYTES
 # LLVM's loop unroller (module docstring): no partial or runtime unrolling, full unrolling of
 # loops of up to 4 iterations.  LLVM options, passed through XLA's backend options.
@@ -114,9 +129,9 @@ def use_cpu_cores(n: int | None = None) -> int:
 
     A count already in $XLA_FLAGS is left as it is; so is a JAX whose backends already started
     (it then keeps the devices it has, and their count is returned).  Also adds XLA:CPU's
-    region-analysis copy insertion, a larger small-while-loop limit, a lighter loop unroller
-    and, on an AVX-512 CPU, 512-bit vectors to $XLA_FLAGS unless it sets them itself (module
-    docstring).
+    region-analysis copy insertion, a larger small-while-loop limit, a lighter loop unroller,
+    no YNNPACK fusions and, on an AVX-512 CPU, 512-bit vectors to $XLA_FLAGS unless it sets
+    them itself (module docstring).
     """
     env = os.environ.get("JAXQUAD_CPU_DEVICES")
     if n is None and env:
@@ -142,6 +157,10 @@ def use_cpu_cores(n: int | None = None) -> int:
         list(LLVM_UNROLL_OPTIONS) if unroll else [])
     if backend and _BACKEND_FLAG not in flags and _jaxlib_at_least(0, 7, 1):
         flags = (flags + f" {_BACKEND_FLAG}={','.join(backend)}").strip()
+        os.environ["XLA_FLAGS"] = flags
+    if (_YNN_FLAG not in flags and _jaxlib_at_least(*YNN_FLAG_RELEASES[0])
+            and not _jaxlib_at_least(*YNN_FLAG_RELEASES[1])):
+        flags = (flags + f" {_YNN_FLAG}=").strip()
         os.environ["XLA_FLAGS"] = flags
     if _VECTOR_FLAG not in flags and _has_avx512() and _jaxlib_at_least(0, 5):
         flags = (flags + f" {_VECTOR_FLAG}=512").strip()

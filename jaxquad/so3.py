@@ -1,17 +1,30 @@
 """SO(3) and 3-vector algebra used everywhere in the loop.
 
 Every 3-vector / 3x3 operation inside a rollout goes through the few helpers here (`dot`,
-`cross`, `matvec`, `matmul`, ...), written out by components instead of with `@`.  Under `vmap`
-XLA then sees only elementwise arithmetic, slices and concatenations -- no small `dot` ops -- and
-fuses a whole closed-loop step into one loop (a prototype measured 3.7x more steps/s than the same
-code with `@`).  Changing the layout later means changing this file only.  The helpers read the
-entries of their operands once each, with `components` / `entries` (one `split`), never by
-indexing entry by entry: see `components` for what indexing costs a reverse-mode gradient.
+`cross`, `matvec`, `matmul`, ...), never through `@`.  Under `vmap` XLA then sees only
+elementwise arithmetic, broadcasts, small sums, slices and concatenations -- no small `dot` ops
+-- and fuses a whole closed-loop step into one loop (a prototype measured 3.7x more steps/s than
+the same code with `@`).  Changing the layout later means changing this file only.
+
+The products (`dot`, `matvec`, `matTvec`, `matmul`, `matTmul`, `matmulT`) are one broadcast
+multiply and one `jnp.sum` over the contracted axis: a 3x3 product is 2 operations where, written
+out by components, it was 27 products, 18 sums and the splits and stacks around them.  Measured
+against the written-out form (separate processes, alternating, 2 devices; BENCHMARKS.md, session
+22): the tuner's reverse-mode gradient at 32 draws x 30 s compiled in 6.8-7.5 s against
+9.3-9.4 s and ran 3.3-3.4x a rollout against 3.6-3.7x; at 256 draws 8.2-8.8 s against
+10.5-11.2 s and 5.0x against 5.6x; the forward-mode gradient compiled 20-25 % faster but ran
+11-19 % slower; rollouts compiled ~20 % faster and ran the same at batch 1024-4096, while on
+the reference physics (batch 1 and 64) Euler ran 5-9 % faster and RK4 15 % slower.  The sums
+need XLA's YNNPACK fusions off, as `jaxquad.devices.use_cpu_cores` sets them: those fusions
+take large sums (13,824 elements; not 3,456) out of the loop kernels.  The other helpers read the entries of their operands
+once each, with `components` / `entries` (one `split`), never by indexing entry by entry: see
+`components` for what indexing costs a reverse-mode gradient.
 
 Conventions: one vehicle's vectors have shape (3,) and its matrices (3, 3); batch with
 `jax.vmap`.  The component-form helpers (`dot`, `cross`, `matvec`, `matmul`, `hat`, ...) read
-entries along the *first* axes (`components`), so they also take component-first arrays, (3, ...)
-and (3, 3, ...), never (..., 3); `exp`, `exp_small`, `log`, `normalize` and `reorthonormalize`
+entries along the *first* axes (`components`, or a sum over axis 0 or 1), so they also take
+component-first arrays, (3, ...) and (3, 3, ...), never (..., 3), with trailing axes that
+broadcast as NumPy's do; `exp`, `exp_small`, `log`, `normalize` and `reorthonormalize`
 take one (3,) vector or one (3, 3) matrix only (a (3, 3) batch of three vectors would be read as
 one matrix: vmap them).  `R` maps body (FRD) to inertial (NED).
 
@@ -86,9 +99,7 @@ def _v(*parts: Array) -> Array:
 
 def dot(a: Array, b: Array) -> Array:
     """Inner product of two 3-vectors (shape (3,)) -> scalar."""
-    a_ = components(a)
-    b_ = components(b)
-    return a_[0] * b_[0] + a_[1] * b_[1] + a_[2] * b_[2]
+    return jnp.sum(a * b, axis=0)
 
 
 def cross(a: Array, b: Array) -> Array:
@@ -141,40 +152,27 @@ def eye(dtype=None) -> Array:
 
 def matvec(A: Array, v: Array) -> Array:
     """A v for A (3, 3), v (3,)."""
-    v_ = components(v)
-    A_ = entries(A)
-    return _v(*[A_[i][0] * v_[0] + A_[i][1] * v_[1] + A_[i][2] * v_[2] for i in range(3)])
+    return jnp.sum(A * v[None], axis=1)
 
 
 def matTvec(A: Array, v: Array) -> Array:
     """A^T v for A (3, 3), v (3,)."""
-    v_ = components(v)
-    A_ = entries(A)
-    return _v(*[A_[0][i] * v_[0] + A_[1][i] * v_[1] + A_[2][i] * v_[2] for i in range(3)])
+    return jnp.sum(A * v[:, None], axis=0)
 
 
 def matmul(A: Array, B: Array) -> Array:
     """A B for two (3, 3) matrices."""
-    A_ = entries(A)
-    B_ = entries(B)
-    return _m([[A_[i][0] * B_[0][j] + A_[i][1] * B_[1][j] + A_[i][2] * B_[2][j] for j in range(3)]
-               for i in range(3)])
+    return jnp.sum(A[:, :, None] * B[None], axis=1)
 
 
 def matTmul(A: Array, B: Array) -> Array:
     """A^T B for two (3, 3) matrices."""
-    A_ = entries(A)
-    B_ = entries(B)
-    return _m([[A_[0][i] * B_[0][j] + A_[1][i] * B_[1][j] + A_[2][i] * B_[2][j] for j in range(3)]
-               for i in range(3)])
+    return jnp.sum(A[:, :, None] * B[:, None], axis=0)
 
 
 def matmulT(A: Array, B: Array) -> Array:
     """A B^T for two (3, 3) matrices."""
-    A_ = entries(A)
-    B_ = entries(B)
-    return _m([[A_[i][0] * B_[j][0] + A_[i][1] * B_[j][1] + A_[i][2] * B_[j][2] for j in range(3)]
-               for i in range(3)])
+    return jnp.sum(A[:, None] * B[None], axis=2)
 
 
 def transpose(A: Array) -> Array:

@@ -73,8 +73,9 @@ def test_two_devices_same_runs_and_gradients():
 # The shipped XLA settings (`jaxquad.devices.use_cpu_cores` with nothing set: region-analysis
 # copy insertion, loops up to 10 MB compiled into single kernels) in a fresh process, against
 # the suite's own (XLA's small-loop limit, no region analysis: tests/conftest.py) in this one:
-# the same runs and forward-mode gradient, on the soa physics (a block of 128) and the reference
-# (one vehicle, RK4).
+# the same runs and forward-mode gradient, on the soa physics (a block of 256, whose sums in
+# `jaxquad.so3` are wide enough for XLA's YNNPACK fusions to take them) and the reference (one
+# vehicle, RK4).
 _PROGRAMS = r"""
 import json, os
 import jax, jax.numpy as jnp
@@ -83,13 +84,15 @@ from tuning.objective import CostWeights, GainSpace, make_objective, value_and_g
 sc = scn.get("circle", wind="persistent", duration=0.5)
 p = ro.default_params()
 out = {"flags": os.environ.get("XLA_FLAGS", "")}
-for integ, n in (("euler", 128), ("rk4", 1)):
+for integ, n in (("euler", 256), ("rk4", 1)):
     cfg = ro.RolloutConfig(sc, C.make("st"), integrator=integ, log=False,
                            **dynamics.exact_models(p))
     draws = ro.sample_draws(sc.disturbance, jax.random.key(3), n)
     f = jax.jit(lambda d: ro.rollout_batch(cfg, C.STGains(), p, d).metrics.rmse_m)
     out[integ] = [float(x) for x in f(draws)]
-    out[integ + "_hoisted"] = f.lower(draws).compile().as_text().count("xla_cpu_small_call")
+    hlo = f.lower(draws).compile().as_text()
+    out[integ + "_hoisted"] = hlo.count("xla_cpu_small_call")
+    out[integ + "_loops"] = hlo.count(" while(")
 space = GainSpace.build(C.STGains(), ("k_n", "k_a", "H_n", "H_a"))
 obj = make_objective(cfg, space, p, CostWeights())
 v, g = jax.jit(value_and_grad_forward(lambda th, d: obj(th, d)[0]))(
@@ -120,6 +123,9 @@ def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
     assert ("prefer_vector_width=512" in shipped["flags"]) == devices._has_avx512()
     assert "use_region_analysis=true" in shipped["flags"]
     assert "use_region_analysis=false" in plain["flags"]
+    ynn = (devices._jaxlib_at_least(*devices.YNN_FLAG_RELEASES[0])
+           and not devices._jaxlib_at_least(*devices.YNN_FLAG_RELEASES[1]))
+    assert ("--xla_cpu_experimental_ynn_fusion_type= " in shipped["flags"] + " ") == ynn
     # LLVM at its shipped level there, at the suite's level 0 here (tests/conftest.py)
     assert "optimization_level" not in shipped["flags"]
     assert "--xla_backend_optimization_level=0" in plain["flags"]
@@ -127,6 +133,10 @@ def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
     # 1 kB limit already takes the one-vehicle RK4 stage loop)
     assert shipped["euler_hoisted"] > plain["euler_hoisted"], (shipped, plain)
     assert shipped["rk4_hoisted"] > plain["rk4_hoisted"], (shipped, plain)
+    # every loop of them, the control loop too (a YNNPACK reduction in it kept it out, and a
+    # batch-4096 rollout ran 7x slower; `jaxquad.devices`)
+    for integ in ("euler", "rk4"):
+        assert shipped[integ + "_hoisted"] == shipped[integ + "_loops"] > 0, (integ, shipped)
     for key in ("euler", "rk4", "grad"):
         np.testing.assert_allclose(shipped[key], plain[key], rtol=2e-5, atol=1e-9, err_msg=key)
     assert min(shipped["euler"]) > 0 and len(set(shipped["euler"])) > 1
@@ -143,16 +153,18 @@ def test_use_cpu_cores_reads_and_validates_its_setting(monkeypatch):
     hoist = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=10000000,"
              + unroll)
     vector = "--xla_cpu_prefer_vector_width=512"
+    ynn = "--xla_cpu_experimental_ynn_fusion_type="
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo=1")
     monkeypatch.setenv("JAXQUAD_CPU_DEVICES", "3")
     assert devices.use_cpu_cores() == 3
-    assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_foo=1", region, hoist, vector,
+    assert os.environ["XLA_FLAGS"].split() == ["--xla_cpu_foo=1", region, hoist, ynn, vector,
                                                "--xla_force_host_platform_device_count=3"]
-    # a count the user already gave wins, and so do their copy insertion, backend options and
-    # vector width
+    # a count the user already gave wins, and so do their copy insertion, backend options,
+    # YNNPACK fusions and vector width
     mine = ("--xla_force_host_platform_device_count=5 "
             "--xla_cpu_copy_insertion_use_region_analysis=false "
             "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0 "
+            "--xla_cpu_experimental_ynn_fusion_type=reduce "
             "--xla_cpu_prefer_vector_width=256")
     monkeypatch.setenv("XLA_FLAGS", mine)
     assert devices.use_cpu_cores() == 5
@@ -160,28 +172,29 @@ def test_use_cpu_cores_reads_and_validates_its_setting(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("JAXQUAD_CPU_DEVICES", "1")
     assert devices.use_cpu_cores() == 1
-    assert os.environ["XLA_FLAGS"] == f"{region} {hoist} {vector}"
+    assert os.environ["XLA_FLAGS"] == f"{region} {hoist} {ynn} {vector}"
     # a CPU without AVX-512 keeps XLA's vector width
     monkeypatch.setattr(devices, "_has_avx512", lambda: False)
     monkeypatch.setenv("XLA_FLAGS", "")
-    assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == f"{region} {hoist}"
+    assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == f"{region} {hoist} {ynn}"
     monkeypatch.setattr(devices, "_has_avx512", lambda: True)
     # another limit, or none (XLA's own)
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("JAXQUAD_SMALL_LOOP_BYTES", "5000")
     assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == (
         f"{region} --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=5000,"
-        f"{unroll} {vector}")
+        f"{unroll} {ynn} {vector}")
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("JAXQUAD_SMALL_LOOP_BYTES", "0")  # the unroller's options stay
     assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == (
-        f"{region} --xla_backend_extra_options={unroll} {vector}")
+        f"{region} --xla_backend_extra_options={unroll} {ynn} {vector}")
     for bad, msg in [("lots", "whole number"), ("-1", ">= 0")]:
         monkeypatch.setenv("JAXQUAD_SMALL_LOOP_BYTES", bad)
         with pytest.raises(JaxquadError, match=f"JAXQUAD_SMALL_LOOP_BYTES must be.*{msg}"):
             devices.use_cpu_cores()
     monkeypatch.delenv("JAXQUAD_SMALL_LOOP_BYTES")
     # a jaxlib newer than those checked keeps LLVM's unroller (LLVM exits on an unknown option)
+    # and XLA's YNNPACK fusions (XLA aborts on an unknown flag)
     monkeypatch.setattr(devices, "_jaxlib_at_least", lambda *release: True)
     monkeypatch.setenv("XLA_FLAGS", "")
     assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == (
