@@ -36,14 +36,15 @@ QUICK = {"scenario": "sim-wind", "duration": 3.0, "iterations": 4,
 
 @pytest.mark.parametrize("tune, mode, remat", [
     ({}, "reverse", (0, True)),
-    ({"gains": ["k_n", "k_a", "H_n"]}, "forward", (0, False)),
+    ({"gains": ["k_n", "k_a"]}, "forward", (0, False)),
+    ({"gains": ["k_n", "k_a", "H_n"]}, "reverse", (0, True)),
     ({"gains": ["k_n", "H_n", "k_a", "H_a", "sharp_n", "sharp_a"]}, "reverse", (0, True)),
     ({"gradient": "reverse", "remat_chunk": 50, "remat_steps": False}, "reverse", (50, False)),
     ({"gradient": "forward", "gains": ["k_n", "H_n", "k_a", "H_a", "sharp_n"]}, "forward",
      (0, False)),
 ])
 def test_gradient_mode_auto_and_checkpointing(tune, mode, remat):
-    """tune.gradient = "auto" takes forward mode up to 3 gains and reverse mode above; the
+    """tune.gradient = "auto" takes forward mode up to 2 gains and reverse mode above; the
     checkpointing keys act in reverse mode only."""
     tuner = Tuner(tc.from_dict({"scenario": "sim-wind", "duration": 1.0, "tune": tune}))
     assert tuner.gradient == mode

@@ -52,7 +52,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "checkpoint_every": (int, 10, _POS, "iterations between checkpoints"),
         "validate_every": (int, 5, _POS, "iterations between validation evaluations"),
         "patience": (int, 4, _POS, "validations without improvement before stopping"),
-        "gradient": (str, "auto", _ANY, "auto (default: forward for up to 3 tuned gains or where reverse mode would store > 2 GB, else reverse) | forward (one tangent per gain) | reverse (one backward pass for all gains)"),
+        "gradient": (str, "auto", _ANY, "auto (default: forward for up to 2 tuned gains or where reverse mode would store > 2 GB, else reverse) | forward (one tangent per gain) | reverse (one backward pass for all gains)"),
         "remat_chunk": (int, 0, _NONNEG, "control steps per checkpointed chunk in reverse mode (0: none; memory ~ sqrt(horizon))"),
         "remat_steps": (bool, True, _ANY, "checkpoint every control step in reverse mode (one carry stored per step; fastest)"),
         "start_scale": (float, 1.0, _POS, "multiply the initial gains (0.2: a poor start)"),

@@ -80,7 +80,7 @@ def _schedule(kind: str, lr: float, steps: int):
     return optax.exponential_decay(lr, transition_steps=max(steps, 1), decay_rate=0.1)
 
 
-AUTO_FORWARD_MAX = 3  # tune.gradient = "auto": forward mode up to this many tuned gains
+AUTO_FORWARD_MAX = 2  # tune.gradient = "auto": forward mode up to this many tuned gains
 # tune.gradient = "auto" also keeps forward mode (whose memory does not grow with the horizon)
 # when reverse mode's stored carries would pass this many bytes.  Its rate, per training draw
 # and simulated second, from the peak memory of one reverse-mode gradient over 64 draws x 60
@@ -138,11 +138,12 @@ class Tuner:
                                    f"tune.bounds.{split_entry(n)[0]})")
         self.theta0 = self.space.theta_of(start)
         # auto: forward mode costs one tangent per tuned gain, reverse mode the same for any
-        # number.  At the tuner's 32 draws x 30 s (session 20, 2 devices, medians of 7-9
-        # alternating rounds against the objective's rollout): reverse mode 3.4-3.9x a rollout
-        # with 2-4 gains (compiled in 10.6-15.6 s); forward mode 2.6x with 2 gains,
-        # 3.8x with 3, 3.8-4.2x with 4 (compiled in 8.3-11.4 s).  So forward mode up to 3 gains,
-        # where it is as fast and compiles faster, reverse mode from 4 (BENCHMARKS.md).
+        # number.  At the tuner's 32 draws x 30 s (session 22, 2 devices, medians of 9
+        # alternating rounds against the objective's rollout): reverse mode 3.4-3.5x a rollout
+        # with 2 or 3 gains (compiled in 7.4-7.6 s); forward mode 2.8x with 2 gains, 3.8x with
+        # 3 (5.8-6.0 s).  So forward mode up to 2 gains, where it is faster and compiles
+        # faster, reverse mode from 3 (BENCHMARKS.md; session 20, before `so3`'s products
+        # became sums, had reverse mode at 3.7-3.9x with 2-3 gains and took forward up to 3).
         # And forward mode when reverse mode would store more than AUTO_REVERSE_MAX_BYTES
         # (with the default checkpointing: past ~4,096 training draws x 15 s, 1,024 x 60 s).
         self.gradient = t["gradient"]
