@@ -11,14 +11,14 @@ multiply and one `jnp.sum` over the contracted axis: a 3x3 product is 2 operatio
 out by components, it was 27 products, 18 sums and the splits and stacks around them.  Measured
 against the written-out form (separate processes, alternating, 2 devices; BENCHMARKS.md, session
 22): the tuner's reverse-mode gradient at 32 draws x 30 s compiled in 6.8-7.5 s against
-9.3-9.4 s and ran 3.3-3.4x a rollout against 3.6-3.7x; at 256 draws 8.2-8.8 s against
-10.5-11.2 s and 5.0x against 5.6x; the forward-mode gradient compiled 20-25 % faster but ran
-11-19 % slower; rollouts compiled ~20 % faster and ran the same at batch 1024-4096, while on
-the reference physics (batch 1 and 64) Euler ran 5-9 % faster and RK4 15 % slower.  The sums
+9.3-10.4 s and ran 3.3-3.4x a rollout against 3.6-3.7x; at 256 draws 8.2-8.9 s against
+10.2-11.2 s and 5.0-5.1x against 5.2-5.7x; the forward-mode gradient compiled 20-30 % faster
+but ran 11-20 % slower; rollouts compiled 10-30 % faster and ran the same at batch 1024-4096,
+while on the reference physics at batch 1 Euler ran 9 % faster and RK4 17 % slower.  The sums
 need XLA's YNNPACK fusions off, as `jaxquad.devices.use_cpu_cores` sets them: those fusions
-take large sums (13,824 elements; not 3,456) out of the loop kernels.  The other helpers read the entries of their operands
-once each, with `components` / `entries` (one `split`), never by indexing entry by entry: see
-`components` for what indexing costs a reverse-mode gradient.
+take large sums (13,824 elements; not 3,456) out of the loop kernels.  The other helpers read
+the entries of their operands once each, with `components` / `entries` (one `split`), never by
+indexing entry by entry: see `components` for what indexing costs a reverse-mode gradient.
 
 Conventions: one vehicle's vectors have shape (3,) and its matrices (3, 3); batch with
 `jax.vmap`.  The component-form helpers (`dot`, `cross`, `matvec`, `matmul`, `hat`, ...) read
