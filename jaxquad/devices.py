@@ -158,8 +158,7 @@ def use_cpu_cores(n: int | None = None) -> int:
     if backend and _BACKEND_FLAG not in flags and _jaxlib_at_least(0, 7, 1):
         flags = (flags + f" {_BACKEND_FLAG}={','.join(backend)}").strip()
         os.environ["XLA_FLAGS"] = flags
-    if (_YNN_FLAG not in flags and _jaxlib_at_least(*YNN_FLAG_RELEASES[0])
-            and not _jaxlib_at_least(*YNN_FLAG_RELEASES[1])):
+    if _YNN_FLAG not in flags and _knows_ynn_flag():
         flags = (flags + f" {_YNN_FLAG}=").strip()
         os.environ["XLA_FLAGS"] = flags
     if _VECTOR_FLAG not in flags and _has_avx512() and _jaxlib_at_least(0, 5):
@@ -203,6 +202,12 @@ def _has_avx512() -> bool:
     except OSError:
         pass
     return False
+
+
+def _knows_ynn_flag() -> bool:
+    """Whether the installed jaxlib is one of `YNN_FLAG_RELEASES`."""
+    first, after = YNN_FLAG_RELEASES
+    return _jaxlib_at_least(*first) and not _jaxlib_at_least(*after)
 
 
 def _jaxlib_at_least(*release: int) -> bool:

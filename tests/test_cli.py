@@ -140,7 +140,6 @@ def test_module_entry_point_and_version(tmp_path):
     assert "unknown scenario 'no-such-scenario'" in r.stderr and not (tmp_path / "out").exists()
 
 
-
 def test_main_restores_the_callers_gc_thresholds(monkeypatch, capsys, tmp_path):
     """`main` raises Python's GC thresholds while a command runs (faster traces) and gives a
     caller's back afterwards, also when the command fails."""

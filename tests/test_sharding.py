@@ -123,9 +123,8 @@ def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
     assert ("prefer_vector_width=512" in shipped["flags"]) == devices._has_avx512()
     assert "use_region_analysis=true" in shipped["flags"]
     assert "use_region_analysis=false" in plain["flags"]
-    ynn = (devices._jaxlib_at_least(*devices.YNN_FLAG_RELEASES[0])
-           and not devices._jaxlib_at_least(*devices.YNN_FLAG_RELEASES[1]))
-    assert ("--xla_cpu_experimental_ynn_fusion_type= " in shipped["flags"] + " ") == ynn
+    assert (("--xla_cpu_experimental_ynn_fusion_type= " in shipped["flags"] + " ")
+            == devices._knows_ynn_flag())
     # LLVM at its shipped level there, at the suite's level 0 here (tests/conftest.py)
     assert "optimization_level" not in shipped["flags"]
     assert "--xla_backend_optimization_level=0" in plain["flags"]
