@@ -66,14 +66,23 @@ class ControlOutput(NamedTuple):
 
 class Controller(NamedTuple):
     """A controller: `init`, `update`, its default gains, a name (see the module docstring),
-    and the heading its guidance frame takes ("tangent" or "fixed"; the rollout's initial
-    state faces the same way)."""
+    the heading its guidance frame takes ("tangent" or "fixed"; the rollout's initial state
+    faces the same way), and whether its `update` also takes a batch-last block (`batch_last`).
+
+    `update` is written for one vehicle.  With `batch_last=True` it promises to run unchanged
+    on component-first arrays with the vehicles on their last axis ((3, B) vectors, (3, 3, B)
+    matrices, (B,) scalars; the gains and parameters with a last axis of B or 1, the reference
+    of 1), as the built-in controllers do (they use `so3`'s helpers and elementwise
+    arithmetic only); `rollout_batch` then calls it so (`rollout._rollout_block`).  Otherwise
+    (the default, for a user's controller) it runs there under a `vmap` over that axis.
+    """
 
     init: Callable[..., Any]
     update: Callable[..., tuple[Any, ControlOutput]]
     default_gains: Callable[[], Any]
     name: str
     heading: str = "tangent"
+    batch_last: bool = False
 
 
 # --- gains -------------------------------------------------------------------------------------
@@ -450,7 +459,7 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
                             s_n=s_n, s_a=s_a, R_d=R_d, Omega_d=Omega_d, un_saturated=sat)
         return _STState(w_n=w_n, w_a=w_a, R_d=R_d, Omega_d=Omega_d), out
 
-    return Controller(init, update, STGains, f"st-{surface}", heading)
+    return Controller(init, update, STGains, f"st-{surface}", heading, batch_last=True)
 
 
 # --- baselines ----------------------------------------------------------------------------------
@@ -497,7 +506,7 @@ def pd(rates: str = "fd", heading: str = "tangent") -> Controller:
                             Omega_d, sat)
         return _CascadeState(R_d, Omega_d), out
 
-    return Controller(init, update, PDGains, "pd", heading)
+    return Controller(init, update, PDGains, "pd", heading, batch_last=True)
 
 
 def _sat(x: Array) -> Array:
@@ -541,7 +550,7 @@ def smc(rates: str = "fd", heading: str = "tangent") -> Controller:
                             u_n, u_a, s_n, s_a, R_d, Omega_d, sat)
         return _CascadeState(R_d, Omega_d), out
 
-    return Controller(init, update, SMCGains, "smc", heading)
+    return Controller(init, update, SMCGains, "smc", heading, batch_last=True)
 
 
 @functools.lru_cache(maxsize=None)
@@ -577,7 +586,7 @@ def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
                             sat)
         return _CascadeState(R_d, Omega_d), out
 
-    return Controller(init, update, LeeGains, "lee", heading)
+    return Controller(init, update, LeeGains, "lee", heading, batch_last=True)
 
 
 CONTROLLERS: dict[str, Callable[..., Controller]] = {

@@ -150,9 +150,10 @@ def allocate(params: VehicleParams, thrust: Array, torque: Array) -> Array:
 
 
 def saturate(params: VehicleParams, f: Array) -> tuple[Array, Array]:
-    """Clip rotor thrusts to [f_min, f_max]; returns (clipped (4,), saturated flag (bool))."""
+    """Clip rotor thrusts to [f_min, f_max]; returns (clipped (4,), saturated flag (bool)).
+    (f may be component-first, (4, ...): the flag is then one per trailing index.)"""
     fc = jnp.clip(f, params.f_min, params.f_max)
-    return fc, jnp.any(fc != f)
+    return fc, jnp.any(fc != f, axis=0)
 
 
 def rotor_speeds(params: VehicleParams, f: Array) -> Array:

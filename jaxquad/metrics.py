@@ -187,16 +187,16 @@ def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_s
         new["att_err"] = acc.att_err + w * jnp.where(safe, attitude_error(R, R_d), 0.0)
     f_sat_s = jnp.where(safe, f_sat, acc.prev_f)
     if want("effort"):
-        new["effort"] = acc.effort + w * jnp.sum(f_sat_s ** 2)
+        new["effort"] = acc.effort + w * jnp.sum(f_sat_s ** 2, axis=0)
     if want("tv"):
-        new["tv"] = acc.tv + w * jnp.sum(jnp.abs(f_sat_s - acc.prev_f))
+        new["tv"] = acc.tv + w * jnp.sum(jnp.abs(f_sat_s - acc.prev_f), axis=0)
     if want("prev_f"):
         new["prev_f"] = f_sat_s
     if want("sat"):
         new["sat"] = acc.sat + w * saturated.astype(acc.n.dtype)
     if want("sat_excess"):
         f_cmd_s = jnp.where(safe, f_cmd, acc.prev_f)
-        new["sat_excess"] = acc.sat_excess + w * jnp.sum((f_cmd_s - f_sat_s) ** 2)
+        new["sat_excess"] = acc.sat_excess + w * jnp.sum((f_cmd_s - f_sat_s) ** 2, axis=0)
     if want("fail_margin"):  # from t = 0: failures happen in the transient too
         new["fail_margin"] = acc.fail_margin + jnp.where(safe, failure_margin(err2, Rc[2][2]),
                                                          0.0)

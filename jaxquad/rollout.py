@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,18 +34,19 @@ __all__ = ["RolloutConfig", "Log", "Result", "rollout", "initial_state", "simula
            "simulate_batch", "rollout_batch", "sample_draws", "default_params"]
 
 
-# The physics substeps: `soa.substeps`, `dynamics.step`, or "auto": "soa" where a vmapped block
-# has at least SOA_MIN_BATCH vehicles, else "reference" (its fewer, wider loops cost less per
-# vehicle in small batches).  Measured, Euler at batch 64 / 256 / 512 on 2 devices: reference
-# 16.8 / 29.0 / 32.5 M steps/s, soa 11.0 / 28.0 / 34.3 M; RK4 at 64 / 256: 6.0 / 12.4 against
-# 5.4 / 16.2 M; one vehicle: 1.0 against 0.36 M (Euler).  That is a plain rollout's choice: a
-# gradient runs faster on the soa physics at any width (`tuning.objective.gradient_config`).
+# The physics substeps: `soa.substeps`, `dynamics.step`, or "auto": "soa" where a block of
+# `rollout_batch` has at least SOA_MIN_BATCH vehicles, else "reference".  `rollout_batch` runs
+# an soa block batch-last (`_rollout_block`), which beats the reference physics from 4 vehicles
+# up (padded to `BLOCK_MIN`).  Measured on one device, 4 s, metrics only, M steps/s, reference
+# against soa: Euler, 1 vehicle 3.62 / 2.91, 4: 6.07 / 8.01, 8: 13.3 / 21.7, 16: 14.5 / 32.4,
+# 64: 17.0 / 39.0; RK4, 1: 2.14 / 1.68, 8: 5.55 / 8.58, 64: 7.03 / 18.7 (BENCHMARKS.md,
+# session 23).
 PHYSICS = ("auto", "soa", "reference")
-SOA_MIN_BATCH = 128
+SOA_MIN_BATCH = 4
 
 
 def auto_physics(width: int, unroll_substeps: bool = False) -> str:
-    """The physics path `physics="auto"` takes for a vmapped block of `width` vehicles (always
+    """The physics path `physics="auto"` takes for a block of `width` vehicles (always
     "reference" when the substeps are written out: see `RolloutConfig.unroll_substeps`)."""
     return "soa" if width >= SOA_MIN_BATCH and not unroll_substeps else "reference"
 
@@ -79,12 +80,12 @@ class RolloutConfig:
         `dynamics.exact_models(params)`.
       physics: "soa" (`soa.substeps`: the equations of `dynamics.step` written with every
         3-vector as three scalars, which XLA fuses into far fewer loops over a batch; measured
-        at batch 4096: Euler 35 -> 41 M, RK4 14 -> 20 M steps/s), "reference" (`dynamics.step`
-        itself: faster for one vehicle and small batches), or "auto" (default: `rollout_batch`
-        takes "soa" for vmapped blocks of at least `SOA_MIN_BATCH` vehicles, else "reference";
-        `rollout` alone, or under a user's own `jax.vmap`, cannot see the batch and runs
-        "auto" as "reference").  Both give the same trajectories to float rounding (tests
-        compare them).
+        at batch 4096: Euler 35 -> 41 M, RK4 14 -> 20 M steps/s; `rollout_batch` runs its soa
+        blocks batch-last, `_rollout_block`), "reference" (`dynamics.step` itself: faster for
+        one vehicle), or "auto" (default: `rollout_batch` takes "soa" for blocks of at least
+        `SOA_MIN_BATCH` vehicles, else "reference"; `rollout` alone, or under a user's own
+        `jax.vmap`, cannot see the batch and runs "auto" as "reference").  All give the same
+        trajectories to float rounding (tests compare them).
       remat_chunk: if > 0, scan over chunks of about this many control steps, each under
         `jax.checkpoint`, so a reverse-mode gradient stores one carry per chunk and recomputes
         inside it: memory ~ sqrt of the horizon instead of linear (the chunk is the largest
@@ -269,8 +270,13 @@ def initial_state(scenario, params: VehicleParams, dtype=None,
 START_TANGENT_SPEED = 0.2  # m/s: `initial_state` faces the plain tangent from this path speed
 
 
-def _finite(state: dynamics.State) -> Array:
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in state]))
+def _finite(state: dynamics.State, batch_last: bool = False) -> Array:
+    """Whether every entry of the state is finite: one flag, or one per vehicle (B,) when the
+    leaves are batch-last."""
+    def per_run(x):
+        return jnp.all(jnp.isfinite(x), axis=tuple(range(x.ndim - 1)) if batch_last else None)
+
+    return jnp.all(jnp.stack([per_run(x) for x in state]), axis=0)
 
 
 def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
@@ -283,7 +289,22 @@ def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
     return x0, c0, metrics.init(x0.rotor)
 
 
-def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
+def _disturbance(fam: Any, draw: Any, batch_last: bool) -> tuple[Callable, Callable]:
+    """(wind(t, p), exogenous(t, p)) of one draw, or of a batch-last block of draws: the
+    families are written for one vehicle, so there they run under a vmap over the last axis
+    (its transposes are of the (3, B) inputs and outputs only)."""
+    def exo(d, t, p):
+        return dynamics.Exogenous(fam.wind(d, t, p), fam.force(d, t, p), fam.torque(d, t, p))
+
+    if not batch_last:
+        return (lambda t, p: fam.wind(draw, t, p)), (lambda t, p: exo(draw, t, p))
+    over = functools.partial(jax.vmap, in_axes=(-1, None, -1), out_axes=-1)
+    return ((lambda t, p: over(fam.wind)(draw, t, p)),
+            (lambda t, p: over(exo)(draw, t, p)))
+
+
+def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array,
+                  batch_last: bool = False):
     """One control period: reference, control law, mixer, then `substeps` physics steps.
 
     Args:
@@ -291,6 +312,9 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
       inputs: (gains, params, draw), constant over the flight.
       carry: (State, controller state, metrics Accumulator).
       k: the control-step index (int scalar).
+      batch_last: the inputs and carry are a block of vehicles, batch-last (`_rollout_block`):
+        the physics is `soa.substeps` on (B,) components and everything else the one-vehicle
+        code on component-first arrays, (3, B) vectors and (3, 3, B) matrices.
 
     Returns:
       (next carry, `Log` entry or None).
@@ -303,21 +327,29 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
     x, cs, acc = carry
     t = k.astype(dtype) * dtc
     ref = trj(t)
-    cs, out = con.update(gains, params, cs, x, ref, dtc)
+    wind, exogenous = _disturbance(fam, draw, batch_last)
+    if not batch_last:
+        cs, out = con.update(gains, params, cs, x, ref, dtc)
+    elif con.batch_last:  # one reference for the block: a last axis of 1 broadcasts over it
+        ref = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[..., None], ref)
+        cs, out = con.update(gains, params, cs, x, ref, dtc)
+    else:  # a one-vehicle-only controller: vmapped over the block's last axis
+        n = x.p.shape[-1]
+        p_n = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, a.shape[:-1] + (n,)), params)
+        cs, out = jax.vmap(con.update, in_axes=(-1, -1, -1, -1, None, None), out_axes=-1)(
+            gains, p_n, cs, x, ref, dtc)
+        ref = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[..., None], ref)
     f_cmd = dynamics.allocate(params, out.thrust, out.torque)
     f_sat, sat_rotor = dynamics.saturate(params, f_cmd)
     motor = dynamics.motor_coefficients(params, dt)  # once per control step, not per substep
 
     def physics(xs, i, renormalize):  # one physics step with the command held
         ti = t + i * dt
-        exo = dynamics.Exogenous(fam.wind(draw, ti, xs.p), fam.force(draw, ti, xs.p),
-                                 fam.torque(draw, ti, xs.p))
-        return dynamics.step(params, xs, f_sat, exo, dt, cfg.integrator,
+        return dynamics.step(params, xs, f_sat, exogenous(ti, xs.p), dt, cfg.integrator,
                              renormalize=renormalize, aero=cfg.aerodynamics, motor=motor)
 
-    if cfg.physics == "soa":
-        x_new = soa.substeps(params, x, f_sat, lambda ti, p: dynamics.Exogenous(
-            fam.wind(draw, ti, p), fam.force(draw, ti, p), fam.torque(draw, ti, p)),
+    if cfg.physics == "soa" or batch_last:
+        x_new = soa.substeps(params, x, f_sat, exogenous,
             t, dt, nsub, cfg.integrator, cfg.aerodynamics, cfg.inertia, motor,
             adjoint=(cfg.adjoint if soa.hand_adjoint_applies(cfg.integrator, cfg.aerodynamics)
                      else "jax"))
@@ -331,7 +363,7 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
         x_new = x_new._replace(R=so3.reorthonormalize(x_new.R))
     # A run beyond the integrators' attitude range (|Omega| dt > 1 rad, `so3.exp_small`) is a
     # tumbling vehicle: counted as failed like a non-finite one.
-    finite = _finite(x_new) & (so3.dot(x_new.Omega, x_new.Omega) * dt * dt
+    finite = _finite(x_new, batch_last) & (so3.dot(x_new.Omega, x_new.Omega) * dt * dt
                                <= so3.EXP_SMALL_MAX ** 2)
     acc = metrics.accumulate(acc, t=t, counting=t >= sc.transient, p=x.p, p_d=ref.p,
                              v_d=ref.v, R=x.R, R_d=out.R_d, f_cmd=f_cmd, f_sat=f_sat,
@@ -345,7 +377,11 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array):
                  ref=ref, s_n=out.s_n, s_a=out.s_a, u_n=out.u_n, u_a=out.u_a,
                  thrust=out.thrust, rotor=f_sat,
                  yaw=jnp.arctan2(x.R[1, 0], x.R[0, 0]),
-                 wind=fam.wind(draw, t, x.p), sat_rotor=sat_rotor, sat_un=out.un_saturated)
+                 wind=wind(t, x.p), sat_rotor=sat_rotor, sat_un=out.un_saturated)
+        if batch_last:  # every entry per vehicle, the shared time and reference too
+            n = x.p.shape[-1]
+            ys = ys._replace(t=jnp.broadcast_to(t, (n,)), ref=jax.tree_util.tree_map(
+                lambda a: jnp.broadcast_to(a, a.shape[:-1] + (n,)), ref))
     return (x_next, cs, acc), ys
 
 
@@ -371,20 +407,31 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
     Returns:
       `Result(log, metrics)`; `log` is None when cfg.log is False.
     """
+    _check_models(cfg, params)
+    return _flight(cfg, (gains, params, draw), _initial_carry(cfg, gains, params, state0))
+
+
+def _check_models(cfg: RolloutConfig, params: VehicleParams) -> None:
     if cfg.aerodynamics == "drag" and dynamics._beyond_drag(params):
         raise JaxquadError("aerodynamics='drag' ignores this vehicle's side_area, lift_area or "
                            "aero_moment; use aerodynamics='full'")
     if cfg.inertia == "diagonal" and dynamics._off_diagonal(params):
         raise JaxquadError("inertia='diagonal' ignores this vehicle's products of inertia; use "
                            "inertia='full'")
+
+
+def _flight(cfg: RolloutConfig, inputs: tuple, carry0: tuple, batch_last: bool = False
+            ) -> Result:
+    """The scan over control steps from `carry0`, for one vehicle or a batch-last block
+    (`_control_step`); its log has the control steps on the leading axis."""
     # Tied to every input (`tie_to`): under jax.jvp / grad the carry's tangents, and under a
     # vmap over draws its batch axis, are there from the first step, so the scan body is
     # differentiated and batched once, not twice (batch-4096 RK4 rollout traced in 0.7 s, was
     # 1.0 s; the tuner's gradient 2.0 s, was 3.5 s; measured on a 2-core AMD EPYC).
-    x0, c0, acc0 = tie_to((gains, params, draw), _initial_carry(cfg, gains, params, state0))
+    x0, c0, acc0 = tie_to(inputs, carry0)
     # settled after the tie: sums without a derivative start without a tangent (and batched)
     carry0 = (x0, c0, metrics.settle(acc0, cfg.sums))
-    step = functools.partial(_control_step, cfg, (gains, params, draw))
+    step = functools.partial(_control_step, cfg, inputs, batch_last=batch_last)
     if cfg.remat_steps:
         # prevent_cse=False: under lax.scan, CSE cannot merge the recomputation away
         step = jax.checkpoint(step, prevent_cse=False)
@@ -398,6 +445,57 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
     else:
         (_, _, acc), log = jax.lax.scan(step, carry0, jnp.arange(n))
     return Result(log, metrics.summarize(acc, cfg.control_dt, cfg.sums))
+
+
+# A batch-last block has at least this many vehicles (padded): one AVX2 vector of float32, and
+# never 3 or 4, so that a one-vehicle (3,) or (4,) constant cannot broadcast silently against
+# the vehicle axis (with any other width that mistake raises).
+BLOCK_MIN = 8
+
+
+def _rollout_block(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: Any,
+                   axes: tuple, state0: dynamics.State | None) -> Result:
+    """`jax.vmap(rollout)` of one block on the soa physics, computed batch-last: every leaf of
+    the inputs and the carry gets the vehicles on its last axis, so the one-vehicle control law
+    runs on (3, B) vectors and (3, 3, B) matrices (its 3-vector algebra, `so3`, reads
+    components along the first axes) and the soa physics on (B,) components.  Under `vmap` the
+    same values are (B, 3) and (B, 3, 3), whose entries XLA:CPU reads with strides and
+    shuffles; batch-last, each is a contiguous row.  Measured (2-core AMD EPYC, 30 s, the
+    tuner's objective): the rollout 2.5x faster at 32 draws and 1.7x at 256, its reverse-mode
+    gradient 1.2x and 1.1x; batch 4096 in blocks of 256 per device: 1.4x (BENCHMARKS.md,
+    session 23).  The same values to float rounding (tests compare it with `jax.vmap(rollout)`).
+
+    Unbatched gains are broadcast over the block, so that a reverse-mode gradient accumulates
+    one cotangent per vehicle in its loop and sums them once, after it (a sum over the vehicles
+    in every step's transpose otherwise: measured 13 % slower at 256 draws x 30 s).
+    """
+    g_ax, p_ax = axes
+    s_ax = None if state0 is None else 0
+    _check_models(cfg, params)
+    n = jax.tree_util.tree_leaves(draws)[0].shape[0]
+    width = max(n, BLOCK_MIN)
+
+    def pad(tree, batched):
+        return (jax.tree_util.tree_map(lambda a: _pad(a, width), tree) if batched and tree
+                is not None else tree)
+
+    gains, params, state0 = pad(gains, g_ax == 0), pad(params, p_ax == 0), pad(state0, True)
+    draws = pad(draws, True)
+    carry0 = jax.vmap(lambda g, p, d, s0: _initial_carry(cfg, g, p, s0),
+                      in_axes=(g_ax, p_ax, 0, s_ax))(gains, params, draws, state0)
+
+    def last(tree):  # leading batch axis -> last
+        return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1), tree)
+
+    def first(tree):  # and back
+        return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0)[:n], tree)
+
+    tmap = jax.tree_util.tree_map
+    g = last(gains) if g_ax == 0 else tmap(
+        lambda a: jnp.broadcast_to(jnp.asarray(a)[..., None], jnp.shape(a) + (width,)), gains)
+    p = last(params) if p_ax == 0 else tmap(lambda a: jnp.asarray(a)[..., None], params)
+    log, m = _flight(cfg, (g, p, last(draws)), last(carry0), batch_last=True)
+    return Result(None if log is None else first(log), first(m))
 
 
 BATCH_CHUNK = 256  # vehicles per vmapped block in rollout_batch
@@ -433,11 +531,15 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
     devs = _devices(devices)
     if len(devs) > 1 and n >= len(devs):
         return _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n)
-    run = jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0, s_ax))
     c = BATCH_CHUNK if chunk is None else int(chunk)
     if cfg.physics == "auto":  # the width of one vmapped block decides
         cfg = dataclasses.replace(cfg, physics=auto_physics(n if c <= 0 else min(n, c),
                                                             cfg.unroll_substeps))
+    if cfg.physics == "soa":
+        def run(cfg, gains, params, draws, state0):
+            return _rollout_block(cfg, gains, params, draws, axes, state0)
+    else:
+        run = jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0, s_ax))
     if c <= 0 or n <= c:
         return run(cfg, gains, params, draws, state0)
     blocks = -(-n // c)

@@ -24,7 +24,8 @@ Conventions: one vehicle's vectors have shape (3,) and its matrices (3, 3); batc
 `jax.vmap`.  The component-form helpers (`dot`, `cross`, `matvec`, `matmul`, `hat`, ...) read
 entries along the *first* axes (`components`, or a sum over axis 0 or 1), so they also take
 component-first arrays, (3, ...) and (3, 3, ...), never (..., 3), with trailing axes that
-broadcast as NumPy's do; `exp`, `exp_small`, `log`, `normalize` and `reorthonormalize`
+broadcast as NumPy's do, and so do `normalize` and `reorthonormalize` (`rollout_batch` runs the
+control law on such batch-last arrays: `rollout._rollout_block`); `exp`, `exp_small` and `log`
 take one (3,) vector or one (3, 3) matrix only (a (3, 3) batch of three vectors would be read as
 one matrix: vmap them).  `R` maps body (FRD) to inertial (NED).
 
@@ -122,7 +123,7 @@ def normalize(a: Array, fallback: Array | None = None, tol: float = 1e-9) -> tup
     """Unit vector along a, NaN-safe.
 
     Args:
-      a: (3,) vector.
+      a: (3,) vector, or component-first (3, ...).
       fallback: (3,) unit vector returned where |a| <= tol (default e3).
       tol: norm below which `a` counts as zero.
 
@@ -132,8 +133,8 @@ def normalize(a: Array, fallback: Array | None = None, tol: float = 1e-9) -> tup
     sq = dot(a, a)
     ok = sq > tol * tol
     n_safe = jnp.sqrt(jnp.where(ok, sq, 1.0))  # never sqrt(0): finite gradient
-    if fallback is None:
-        fallback = jnp.array([0.0, 0.0, 1.0], dtype=a.dtype)
+    if fallback is None:  # e3, shaped to broadcast over a's trailing axes
+        fallback = jnp.array([0.0, 0.0, 1.0], dtype=a.dtype).reshape((3,) + (1,) * (a.ndim - 1))
     unit = jnp.where(ok, a / n_safe, fallback)
     return unit, jnp.where(ok, n_safe, 0.0)
 
@@ -399,4 +400,4 @@ def reorthonormalize(R: Array) -> Array:
     of exponentials random-walks away from SO(3) (4e-4 after 10^6 steps, measured).
     """
     S = matTmul(R, R)
-    return matmul(R, 1.5 * eye(R.dtype) - 0.5 * S)
+    return matmul(R, 1.5 * eye(R.dtype).reshape((3, 3) + (1,) * (R.ndim - 2)) - 0.5 * S)

@@ -6,9 +6,10 @@ dozen loops of different shapes whose intermediates go through memory.  Here the
 are written with `Vec3` / `Mat3`, pytrees of scalar leaves, so under `vmap` every value is a
 (B,) array -- a batch-last structure of arrays -- and every loop XLA makes of a physics step
 has one shape and reads only (B,) arrays.  Same equations, same order of integration, same
-results to float rounding (tests compare the two).  `rollout_batch` takes this path for vmapped
-blocks of at least `rollout.SOA_MIN_BATCH` vehicles (`RolloutConfig.physics = "auto"`); for one
-vehicle or a narrow block the reference's fewer, wider loops are faster.
+results to float rounding (tests compare the two).  `rollout_batch` takes this path for
+blocks of at least `rollout.SOA_MIN_BATCH` vehicles (`RolloutConfig.physics = "auto"`), and
+calls it on batch-last arrays (`rollout._rollout_block`: the components are then (B,) rows
+without a vmap); for one vehicle the reference's fewer, wider loops are faster.
 
 Only the hot loop lives here: the substeps of one control period with the rotor command held
 (`substeps`).  The control law, the metrics and everything else stay on arrays.

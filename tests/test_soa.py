@@ -255,6 +255,82 @@ def test_inertia_model_choice_and_its_guard():
         ro.RolloutConfig(sc, C.make("st"), physics="fast")
 
 
+# (scenario, wind, controller, its options, integrator, per-run gains / vehicles / states)
+BATCH_LAST_CASES = [
+    ("circle", "persistent", "st", {}, "euler", False),
+    ("circle", "gust", "st", {"surface": "paper"}, "rk4", True),
+    ("lemniscate", "fan", "st", {"rates": "jvp", "heading": "fixed"}, "euler", True),
+    ("hover-fan", None, "smc", {}, "rk4", False),
+    ("circle", "dryden", "pd", {}, "euler", True),
+    ("lemniscate", "constant", "lee", {}, "rk4", True),
+]
+
+
+@pytest.mark.parametrize("name,wind,con,options,integrator,per_run", BATCH_LAST_CASES)
+def test_batch_last_block_matches_vmapped_rollouts_in_float64(x64, name, wind, con, options,
+                                                              integrator, per_run):
+    """`rollout_batch`'s soa blocks run batch-last (`_rollout_block`): the same flights, logs
+    and metrics as `jax.vmap(rollout)` on the same physics, for every controller and disturbance
+    family, with shared or per-run gains, vehicles and initial states; 3 runs, padded to
+    `BLOCK_MIN` (so that a stray one-vehicle (3,) constant would raise, not broadcast)."""
+    sc = scn.get(name, wind=wind, duration=1.0) if wind else scn.get(name, duration=1.0)
+    controller = C.make(con, **options)
+    p = ro.default_params(jnp.float64)
+    cfg = ro.RolloutConfig(sc, controller, integrator=integrator, physics="soa",
+                           **dynamics.exact_models(p))
+    n = 3
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(5), n)
+    gains = controller.default_gains()
+    axes, state0 = (None, None), None
+    if per_run:
+        scale = jnp.linspace(0.8, 1.2, n)
+        gains = jax.tree_util.tree_map(
+            lambda a: jnp.asarray(a, jnp.float64) * scale.reshape((n,) + (1,) * jnp.ndim(a)),
+            gains)
+        p = jax.tree_util.tree_map(lambda a: jnp.stack([a] * n), p)
+        p = p.replace(mass=p.mass * jnp.array([1.0, 1.1, 0.9]))
+        x0 = ro.initial_state(sc, ro.default_params(jnp.float64), jnp.float64,
+                              controller.heading)
+        state0 = jax.tree_util.tree_map(lambda a: jnp.stack([a] * n), x0)
+        state0 = state0._replace(p=state0.p + jnp.array([[0.0, 0.0, 0.0], [0.05, 0.0, -0.02],
+                                                         [0.0, -0.03, 0.0]]))
+        axes = (0, 0)
+    block = ro.rollout_batch(cfg, gains, p, draws, axes, state0, devices=None)
+    vmapped = jax.vmap(ro.rollout, in_axes=(None, axes[0], axes[1], 0, None if state0 is None
+                                            else 0))(cfg, gains, p, draws, state0)
+    assert block.log.p.shape == (n, cfg.n_control, 3)
+    assert jax.tree_util.tree_structure(block) == jax.tree_util.tree_structure(vmapped)
+    for a, b in zip(jax.tree_util.tree_leaves(block), jax.tree_util.tree_leaves(vmapped)):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64),
+                                   rtol=1e-9, atol=1e-9)
+    assert float(np.ptp(np.asarray(block.metrics.rmse_m))) > 0  # the runs differ
+
+
+def test_batch_last_block_vmaps_a_one_vehicle_controller(x64):
+    """A controller that does not declare `batch_last` (a user's, written for one vehicle) sees
+    one vehicle's arrays in a batch-last block, and flies as under `jax.vmap(rollout)`."""
+    st = C.make("st")
+
+    def update(gains, params, cs, state, ref, dt):
+        assert state.p.shape == (3,) and state.R.shape == (3, 3) and ref.p.shape == (3,)
+        assert params.inertia.shape == (3, 3)
+        return st.update(gains, params, cs, state, ref, dt)
+
+    mine = C.Controller(st.init, update, st.default_gains, "mine", st.heading)
+    assert st.batch_last and not mine.batch_last
+    sc = scn.get("circle", wind="persistent", duration=0.5)
+    p = ro.default_params(jnp.float64)
+    cfg = ro.RolloutConfig(sc, mine, integrator="euler", physics="soa",
+                           **dynamics.exact_models(p))
+    draws = ro.sample_draws(sc.disturbance, jax.random.key(2), 5)
+    block = ro.rollout_batch(cfg, st.default_gains(), p, draws, devices=None)
+    vmapped = jax.vmap(lambda d: ro.rollout(cfg, st.default_gains(), p, d))(draws)
+    for a, b in zip(jax.tree_util.tree_leaves(block), jax.tree_util.tree_leaves(vmapped)):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64),
+                                   rtol=1e-9, atol=1e-9)
+
+
 def test_auto_physics_takes_soa_for_wide_blocks_only(monkeypatch):
     calls = []
     real = soa.substeps
@@ -263,7 +339,7 @@ def test_auto_physics_takes_soa_for_wide_blocks_only(monkeypatch):
     p = ro.default_params()
     cfg = ro.RolloutConfig(sc, C.make("st"), integrator="euler", log=False)
     assert cfg.physics == "auto"
-    for n, chunk, expected in ((8, None, 0), (ro.SOA_MIN_BATCH, None, 1),
+    for n, chunk, expected in ((ro.SOA_MIN_BATCH - 1, None, 0), (ro.SOA_MIN_BATCH, None, 1),
                                (2 * ro.SOA_MIN_BATCH, ro.SOA_MIN_BATCH // 2, 0)):
         calls.clear()
         draws = ro.sample_draws(sc.disturbance, jax.random.key(0), n)
