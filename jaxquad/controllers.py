@@ -75,6 +75,13 @@ class Controller(NamedTuple):
     of 1), as the built-in controllers do (they use `so3`'s helpers and elementwise
     arithmetic only); `rollout_batch` then calls it so (`rollout._rollout_block`).  Otherwise
     (the default, for a user's controller) it runs there under a `vmap` over that axis.
+
+    With `takes_fence=True`, `update` takes a keyword `fence` (tree -> the same tree), which the
+    rollout sets to a division by a run-time 1 (`soa._fence`) and which the controller applies to
+    the values that many others are computed from: XLA:CPU then computes each once, in the
+    rollout's loop and in a gradient's transpose of it, instead of copying its arithmetic into
+    every loop that reads it (the tuner's reverse-mode gradient ~20 % faster; BENCHMARKS.md,
+    session 23).  Called elsewhere, `fence` is `no_fence`.
     """
 
     init: Callable[..., Any]
@@ -83,6 +90,12 @@ class Controller(NamedTuple):
     name: str
     heading: str = "tangent"
     batch_last: bool = False
+    takes_fence: bool = False
+
+
+def no_fence(tree: Any) -> Any:
+    """The identity: the `fence` of a controller called outside a rollout."""
+    return tree
 
 
 # --- gains -------------------------------------------------------------------------------------
@@ -227,15 +240,17 @@ def sliding_variable(e_rate: Array, e: Array, k: Array) -> Array:
     return e_rate + k * e
 
 
-def attitude_errors(R: Array, R_d: Array, Omega: Array, Omega_d: Array
-                    ) -> tuple[Array, Array, Array]:
+def attitude_errors(R: Array, R_d: Array, Omega: Array, Omega_d: Array,
+                    fence: Callable = no_fence) -> tuple[Array, Array, Array]:
     """Lee's body-frame errors (DESIGN §3b): e_R, e_Omega and Q = R^T R_d.
 
     e_R = (R_d^T R - R^T R_d)^vee / 2,  e_Omega = Omega - R^T R_d Omega_d.
+    (`fence`: see `Controller`.)
     """
-    Q = so3.matTmul(R, R_d)
+    Q = fence(so3.matTmul(R, R_d))
     e_R = -so3.skew_vee(Q)  # (Q^T - Q)^vee / 2 = -(Q - Q^T)^vee / 2
     e_W = Omega - so3.matvec(Q, Omega_d)
+    e_R, e_W = fence((e_R, e_W))
     return e_R, e_W, Q
 
 
@@ -278,7 +293,7 @@ class _CascadeState(NamedTuple):
 
 def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, state,
              ref: Reference, R_d_prev: Array, Omega_d_prev: Array, dt, extra=None,
-             extra_rate=None, freeze_extra: bool = False):
+             extra_rate=None, freeze_extra: bool = False, fence: Callable = no_fence):
     """Desired attitude and rates for a position law `un_fn(p, v, ref, extra) -> u_n`.
 
     Returns (R_d, Omega_d, dOmega_d, u_n saturated, saturated flag).
@@ -292,14 +307,15 @@ def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, s
     that estimated acceleration, which leaves out drag); dOmega_d by a backward difference of
     that Omega_d.  rates = "fd" (the controllers' default): the paper's finite difference of
     R_d (experiments, §4) with dOmega_d = 0, the ST absorbing the rest (DESIGN §3e).
+    `fence`: see `Controller`.
     """
     g = params.gravity
     lim = limits(params)
 
     def frame(p, v, rp, rv, ra, yaw, ex):
         r = ref._replace(p=rp, v=rv, a=ra, yaw=yaw)
-        u_n, sat = saturate_un(un_fn(p, v, r, ex), g, lim)
-        R_d = guidance_frame(u_n, g, heading_vector(rv, yaw, heading))
+        u_n, sat = saturate_un(fence(un_fn(p, v, r, ex)), g, lim)
+        R_d = guidance_frame(u_n, g, heading_vector(rv, yaw, heading), fence)
         return R_d, (u_n, sat)
 
     yaw = jnp.asarray(ref.yaw)
@@ -321,7 +337,8 @@ def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, s
         dOmega_d = (Omega_d - Omega_d_prev) / dt
     elif rates == "fd":
         R_d, (u_n, sat) = frame(*primals)
-        Omega_d = _rates_fd(R_d, R_d_prev, dt)
+        R_d, u_n = fence((R_d, u_n))
+        Omega_d = fence(_rates_fd(R_d, R_d_prev, dt))
         dOmega_d = jnp.zeros_like(Omega_d)
     else:
         raise ValueError(f"unknown desired-rate method {rates!r}; use 'jvp' or 'fd'")
@@ -431,20 +448,20 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
                                  anti_windup)
         return _STState(w_n=z, w_a=z, R_d=R_d, Omega_d=Omega_d)
 
-    def update(gains, params, cs: _STState, state, ref, dt):
+    def update(gains, params, cs: _STState, state, ref, dt, fence=no_fence):
         c_n, b_n, c_a, b_a = gains.coefficients()
-        s_n, dw_n = position_surface(gains, state, ref)
+        s_n, dw_n = fence(position_surface(gains, state, ref))
         R_d, Omega_d, dOmega_d, u_n, sat = _desired(
             un_law(gains), params, heading, rates, state, ref, cs.R_d, cs.Omega_d, dt,
-            extra=cs.w_n, extra_rate=dw_n, freeze_extra=anti_windup)
+            extra=cs.w_n, extra_rate=dw_n, freeze_extra=anti_windup, fence=fence)
         if anti_windup:
             dw_n = jnp.where(sat, 0.0, dw_n)
         w_n = cs.w_n + dt * dw_n
         R, W = state.R, state.Omega
         if surface == "corrected":
-            e_R, e_W, Q = attitude_errors(R, R_d, W, Omega_d)
-            s_a = sliding_variable(e_W, e_R, gains.k_a)
-            C_eW = _c_times(Q, e_W)
+            e_R, e_W, Q = attitude_errors(R, R_d, W, Omega_d, fence)
+            s_a = fence(sliding_variable(e_W, e_R, gains.k_a))
+            C_eW = fence(_c_times(Q, e_W))
             u_a = (_geometric_feedforward(Q, W, Omega_d, dOmega_d) - gains.k_a * C_eW
                    + st_term(s_a, cs.w_a, c_a, gains.sharp_a))
             w_a = cs.w_a - dt * b_a * jnp.tanh(gains.sharp_a * s_a)
@@ -459,7 +476,8 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
                             s_n=s_n, s_a=s_a, R_d=R_d, Omega_d=Omega_d, un_saturated=sat)
         return _STState(w_n=w_n, w_a=w_a, R_d=R_d, Omega_d=Omega_d), out
 
-    return Controller(init, update, STGains, f"st-{surface}", heading, batch_last=True)
+    return Controller(init, update, STGains, f"st-{surface}", heading, batch_last=True,
+                      takes_fence=True)
 
 
 # --- baselines ----------------------------------------------------------------------------------

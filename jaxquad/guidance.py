@@ -13,7 +13,7 @@ limits), and the heading is horizontal, so with tilt < 90 deg |n_g x h| >= cos(t
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
 from jax import Array
@@ -109,19 +109,20 @@ def heading_vector(v_d: Array, yaw: Array, mode: str = "tangent", blend_speed: f
     return vxy + sigma * e_yaw
 
 
-def guidance_frame(u_n: Array, g: Array, h: Array) -> Array:
+def guidance_frame(u_n: Array, g: Array, h: Array, fence: Callable = lambda t: t) -> Array:
     """Desired attitude R_d = [f_g b_g n_g] (3, 3) from the virtual control and a heading.
 
     Args:
       u_n: (3,) (saturated) virtual position control, NED, m/s^2.
       g: gravity, m/s^2.
       h: (3,) heading vector (need not be unit).
+      fence: applied to n_g and b_g (`controllers.Controller`'s `fence`; the identity here).
 
     Returns:
       R_d (3, 3), body -> inertial, det +1.
     """
     e3 = jnp.stack([jnp.zeros_like(g), jnp.zeros_like(g), jnp.ones_like(g)])
-    n_g, _ = so3.normalize(e3 * g - u_n, fallback=e3)  # eq. (12)
+    n_g = fence(so3.normalize(e3 * g - u_n, fallback=e3)[0])  # eq. (12)
     # DESIGN §3c (replaces eq. 13): b_g from the heading.  If h || n_g (cannot happen with a
     # horizontal heading and tilt < 90 deg, but a user heading may), fall back to heading e1,
     # for which |n_g x e1| >= n_g . e3 > 0, and last to e2.
@@ -133,6 +134,6 @@ def guidance_frame(u_n: Array, g: Array, h: Array) -> Array:
     b_raw = so3.cross(n_g, h)
     ok = so3.dot(b_raw, b_raw) > 1e-6 * so3.dot(h, h)
     b_n, _ = so3.normalize(jnp.where(ok, b_raw, b_alt), fallback=b_alt)
-    b_g = jnp.where(ok, b_n, b_alt)
+    b_g = fence(jnp.where(ok, b_n, b_alt))
     f_g = so3.cross(b_g, n_g)  # unit: b_g is orthogonal to n_g
     return so3.from_columns(f_g, b_g, n_g)

@@ -328,17 +328,28 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array,
     t = k.astype(dtype) * dtc
     ref = trj(t)
     wind, exogenous = _disturbance(fam, draw, batch_last)
+    # The state and the control output feed much of the step, and the controller's own shared
+    # values much of it: each divided by a run-time 1 (`soa._fence`, `Controller.takes_fence`)
+    # is computed once instead of in every loop that reads it.  Measured at the tuner's 32
+    # draws x 30 s: its reverse-mode gradient 75-80 -> 63 ms, the rollout within the noise
+    # (BENCHMARKS.md, session 23).
+    one = (k < cfg.n_control).astype(dtype)
+    fence = functools.partial(soa._fence, one=one)
+    x = fence(x)
+    update = (functools.partial(con.update, fence=fence) if getattr(con, "takes_fence", False)
+              else con.update)
     if not batch_last:
-        cs, out = con.update(gains, params, cs, x, ref, dtc)
+        cs, out = update(gains, params, cs, x, ref, dtc)
     elif con.batch_last:  # one reference for the block: a last axis of 1 broadcasts over it
         ref = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[..., None], ref)
-        cs, out = con.update(gains, params, cs, x, ref, dtc)
+        cs, out = update(gains, params, cs, x, ref, dtc)
     else:  # a one-vehicle-only controller: vmapped over the block's last axis
         n = x.p.shape[-1]
         p_n = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, a.shape[:-1] + (n,)), params)
-        cs, out = jax.vmap(con.update, in_axes=(-1, -1, -1, -1, None, None), out_axes=-1)(
+        cs, out = jax.vmap(update, in_axes=(-1, -1, -1, -1, None, None), out_axes=-1)(
             gains, p_n, cs, x, ref, dtc)
         ref = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[..., None], ref)
+    out = fence(out)
     f_cmd = dynamics.allocate(params, out.thrust, out.torque)
     f_sat, sat_rotor = dynamics.saturate(params, f_cmd)
     motor = dynamics.motor_coefficients(params, dt)  # once per control step, not per substep

@@ -471,8 +471,10 @@ def _fence(tree, one):
     against ~1,070 with these fences.  A float division is one of the operations XLA never
     copies into several loops, so dividing by 1 makes it store the value once.
     (`lax.optimization_barrier` would say so directly, but XLA:CPU removes it before fusion.)
+    Leaves that are not floats (a flag) pass through.
     """
-    return jax.tree_util.tree_map(lambda a: a / one, tree)
+    return jax.tree_util.tree_map(
+        lambda a: a / one if jnp.issubdtype(jnp.result_type(a), jnp.floating) else a, tree)
 
 
 def _euler_drag_adjoint(k: _Flight, cmd: tuple, s: _State, exo: dynamics.Exogenous, dt,

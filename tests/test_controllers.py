@@ -161,3 +161,33 @@ def test_bad_controller_options_are_refused_where_the_controller_is_built(factor
         C.make(factory, rates="exact")
     with pytest.raises(JaxquadError, match="heading='north'"):
         C.make(factory, heading="north")
+
+
+@pytest.mark.parametrize("options", [{}, {"rates": "jvp"}, {"surface": "paper"}])
+def test_st_update_fences_its_shared_values_without_changing_them(options):
+    """`Controller.takes_fence`: the ST update applies the rollout's `fence` to its shared
+    values (a division by a run-time 1 there, `soa._fence`), and that changes no value."""
+    from jaxquad import rollout as ro
+    from jaxquad import soa
+
+    con = C.make("st", **options)
+    assert con.takes_fence and not C.make("pd").takes_fence
+    sc = scn.get("circle", wind="persistent")
+    params = ro.default_params()
+    state = ro.initial_state(sc, params)
+    state = state._replace(p=state.p + jnp.array([0.05, -0.02, 0.01]),
+                           Omega=jnp.array([0.1, -0.2, 0.05]))
+    ref = sc.trajectory(jnp.float32(0.3))
+    gains = con.default_gains()
+    cs = con.init(gains, params, state, ref)
+    calls = []
+
+    def fence(tree):
+        calls.append(1)
+        return soa._fence(tree, jnp.float32(1.0))
+
+    plain = con.update(gains, params, cs, state, ref, 5e-3)
+    fenced = con.update(gains, params, cs, state, ref, 5e-3, fence=fence)
+    assert len(calls) >= 4
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(fenced)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
