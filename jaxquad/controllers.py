@@ -464,6 +464,7 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
             C_eW = fence(_c_times(Q, e_W))
             u_a = (_geometric_feedforward(Q, W, Omega_d, dOmega_d) - gains.k_a * C_eW
                    + st_term(s_a, cs.w_a, c_a, gains.sharp_a))
+            u_a = fence(u_a)
             w_a = cs.w_a - dt * b_a * jnp.tanh(gains.sharp_a * s_a)
             torque = _torque(params, W, u_a)
         else:  # the printed equations 27-29 and 11, literally

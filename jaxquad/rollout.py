@@ -352,6 +352,7 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array,
     out = fence(out)
     f_cmd = dynamics.allocate(params, out.thrust, out.torque)
     f_sat, sat_rotor = dynamics.saturate(params, f_cmd)
+    f_cmd, f_sat = fence((f_cmd, f_sat))
     motor = dynamics.motor_coefficients(params, dt)  # once per control step, not per substep
 
     def physics(xs, i, renormalize):  # one physics step with the command held
