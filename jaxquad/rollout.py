@@ -510,13 +510,14 @@ def _rollout_block(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws:
     return Result(None if log is None else first(log), first(m))
 
 
-BATCH_CHUNK = 256  # vehicles per vmapped block in rollout_batch
+BATCH_CHUNK = 256  # vehicles per block in rollout_batch (batch-last too: BENCHMARKS.md, s. 23)
 
 
 def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: Any,
                   axes: tuple = (None, None), state0: dynamics.State | None = None,
                   chunk: int | None = None, devices: Any = "all") -> Result:
-    """Simulate a batch of flights: `jax.vmap(rollout)` over draws (and gains / params).
+    """Simulate a batch of flights: `jax.vmap(rollout)` over draws (and gains / params), to
+    float rounding; its soa blocks are computed batch-last (`_rollout_block`).
 
     Args:
       cfg: static `RolloutConfig`.
@@ -524,7 +525,7 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
       draws: disturbance draws with a leading batch axis B.
       axes: (gains axis, params axis), each None or 0.
       state0: initial states with a leading axis B (default: `initial_state` of each).
-      chunk: vehicles per vmapped block (default `BATCH_CHUNK`); a larger batch runs as a
+      chunk: vehicles per block (default `BATCH_CHUNK`); a larger batch runs as a
         `lax.map` over blocks (padded), which keeps each block's working set in cache: measured
         6.2 M steps/s at batch 4096 in blocks of 256 against 3.9 M as one block.
       devices: "all" (default) splits the batch evenly over every device of the default
@@ -544,7 +545,7 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
     if len(devs) > 1 and n >= len(devs):
         return _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n)
     c = BATCH_CHUNK if chunk is None else int(chunk)
-    if cfg.physics == "auto":  # the width of one vmapped block decides
+    if cfg.physics == "auto":  # the width of one block decides
         cfg = dataclasses.replace(cfg, physics=auto_physics(n if c <= 0 else min(n, c),
                                                             cfg.unroll_substeps))
     if cfg.physics == "soa":

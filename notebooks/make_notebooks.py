@@ -192,8 +192,8 @@ print("start gains:", space.values(space.to_gains(theta0)))
 Forward mode (`jax.jacfwd`: one tangent per tuned gain), which compiles faster than reverse
 mode and is what the tuner takes for up to 2 gains. For 3 gains or more `jaxquad tune` takes
 reverse mode through the long `lax.scan` (checkpointed per control step, unless the stored
-steps would pass 2 GB), whose cost does not grow with the number of gains: at its 32 draws × 30 s, 3.3–3.9× a rollout against forward
-mode's 3.8–4.7× with 4 gains (BENCHMARKS.md, sessions 20–22). The check runs in float64 on a short horizon,
+steps would pass 2 GB), whose cost does not grow with the number of gains: at its 32 draws × 30 s, 60–62 ms (4.5–4.6× a rollout) against forward
+mode's 78–81 ms (6.0–6.1×) with 4 gains (BENCHMARKS.md, session 23). The check runs in float64 on a short horizon,
 where central differences are accurate to ~1e-9 relative.
 """),
     code('''

@@ -138,12 +138,12 @@ class Tuner:
                                    f"tune.bounds.{split_entry(n)[0]})")
         self.theta0 = self.space.theta_of(start)
         # auto: forward mode costs one tangent per tuned gain, reverse mode the same for any
-        # number.  At the tuner's 32 draws x 30 s (session 22, 2 devices, medians of 9
-        # alternating rounds against the objective's rollout): reverse mode 3.4-3.5x a rollout
-        # with 2 or 3 gains (compiled in 7.4-7.6 s); forward mode 2.8x with 2 gains, 3.8x with
-        # 3 (5.8-6.0 s).  So forward mode up to 2 gains, where it is faster and compiles
-        # faster, reverse mode from 3 (BENCHMARKS.md; session 20, before `so3`'s products
-        # became sums, had reverse mode at 3.7-3.9x with 2-3 gains and took forward up to 3).
+        # number.  At the tuner's 32 draws x 30 s (session 23, 2 devices, medians of 9
+        # alternating rounds): reverse mode 61 / 64 ms with 2 / 3 gains, forward mode 49 / 69
+        # ms (session 22, before the batch-last blocks: 3.4-3.5x and 2.8x / 3.8x the
+        # objective's rollout, compiled in 7.4-7.6 and 5.8-6.0 s).  So forward mode up to 2
+        # gains, where it is faster and compiles faster, reverse mode from 3 (BENCHMARKS.md;
+        # session 20 had reverse mode at 3.7-3.9x with 2-3 gains and took forward up to 3).
         # And forward mode when reverse mode would store more than AUTO_REVERSE_MAX_BYTES
         # (with the default checkpointing: past ~4,096 training draws x 15 s, 1,024 x 60 s).
         self.gradient = t["gradient"]

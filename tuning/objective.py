@@ -280,9 +280,11 @@ def gradient_config(cfg: ro.RolloutConfig) -> ro.RolloutConfig:
 
     "auto" picks the reference physics for blocks under `rollout.SOA_MIN_BATCH` vehicles
     because a plain rollout of a narrow block runs faster with it; a gradient does not.
-    Measured at the tuner's 32 draws x 30 s (16 per device), 4 gains, one process,
-    alternating rounds, medians: Euler forward mode 380 -> 225 ms, reverse mode 340 -> 203
-    ms; RK4 936 -> 394 and 975 -> 400 ms (compiled in 19.8 -> 16.4 and 51.6 -> 33.8 s)."""
+    Measured when that limit was 128 (session 15, before the batch-last blocks), at the
+    tuner's 32 draws x 30 s (16 per device), 4 gains, one process, alternating rounds,
+    medians: Euler forward mode 380 -> 225 ms, reverse mode 340 -> 203 ms; RK4 936 -> 394 and
+    975 -> 400 ms (compiled in 19.8 -> 16.4 and 51.6 -> 33.8 s).  Since session 23 "auto"
+    itself takes the soa block from 4 vehicles, so this matters for narrower blocks only."""
     if cfg.physics == "auto" and not cfg.unroll_substeps:
         return dataclasses.replace(cfg, physics="soa")
     return cfg

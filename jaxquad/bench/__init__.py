@@ -129,7 +129,7 @@ def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
         flops = _flops_per_step(integ)
         for b in batches:
             cfg, gains, params, draws = _setup(duration, integ, b)
-            # the path "auto" takes: the width of one vmapped block on one device
+            # the path "auto" takes: the width of one block on one device
             physics = ro.auto_physics(min(-(-b // len(jax.devices())), ro.BATCH_CHUNK))
             fn = _forward_fn(cfg)
             t = time.perf_counter()
@@ -335,8 +335,9 @@ def run(batches=DEFAULT_BATCHES, integrators=("euler", "rk4"), duration: float =
         res["gradient"] = gradient_cost(grad_batch, grad_duration, progress=progress,
                                         repeats=max(1, min(repeats, 5)))
         # the same programs at the tuner's batch (its default 32 training draws), whose
-        # rollout takes the reference physics (`physics="auto"`), as the tuner's does; more
-        # rounds: each call is short, and the host's noise is not
+        # rollout takes the physics `physics="auto"` picks for 16 per device, as the tuner's
+        # does (the batch-last soa block since session 23); more rounds: each call is short,
+        # and the host's noise is not
         res["tuner_gradient"] = gradient_cost(tuner_batch, grad_duration, progress=progress,
                                               repeats=max(1, min(repeats, 5)) + 4)
     if "memory" not in skip:
