@@ -331,7 +331,7 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array,
     # The state and the control output feed much of the step, and the controller's own shared
     # values much of it: each divided by a run-time 1 (`soa._fence`, `Controller.takes_fence`)
     # is computed once instead of in every loop that reads it.  Measured at the tuner's 32
-    # draws x 30 s: its reverse-mode gradient 75-80 -> 63 ms, the rollout within the noise
+    # draws x 30 s: its reverse-mode gradient 79-85 -> 59-61 ms, the rollout within the noise
     # (BENCHMARKS.md, session 23).
     one = (k < cfg.n_control).astype(dtype)
     fence = functools.partial(soa._fence, one=one)
@@ -340,7 +340,7 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array,
               else con.update)
     if not batch_last:
         cs, out = update(gains, params, cs, x, ref, dtc)
-    elif con.batch_last:  # one reference for the block: a last axis of 1 broadcasts over it
+    elif getattr(con, "batch_last", False):  # one reference: a last axis of 1 broadcasts
         ref = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[..., None], ref)
         cs, out = update(gains, params, cs, x, ref, dtc)
     else:  # a one-vehicle-only controller: vmapped over the block's last axis
