@@ -158,6 +158,9 @@ def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_s
       R, R_d: (3, 3) attitude and desired attitude.
       f_cmd, f_sat: (4,) rotor command before and after clipping, N.
       saturated: bool, any saturation this step.  finite: bool, the state is finite.
+      (Or a batch-last block, `rollout._rollout_block`: component-first arrays with the
+      vehicles on their last axis, (3, B), (3, 3, B), (4, B) and (B,); the sums over the
+      rotors are over the first axis, so one per vehicle.)
       sums: the sums to compute (`sums_for`; None: all); the others are carried unchanged.
         Why: XLA does not drop an unused sum from the rollout's loop, and a derivative of the
         rollout carries its tangents through every step too.  For the tuner's objective (the
