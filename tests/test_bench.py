@@ -46,13 +46,22 @@ def test_bench_bad_arguments(tmp_path, capsys, argv, word):
     assert not (tmp_path / "x.json").exists()
 
 
-def test_timed_rounds_interleaves_the_programs():
-    """The gradient's ratio to a rollout compares calls made in the same round."""
+def test_timed_rounds_interleaves_the_programs_in_blocks(monkeypatch):
+    """The gradient's ratio to a rollout compares calls made in the same round, each program's
+    timed calls after one untimed call of its own (not right after the other program)."""
     from jaxquad.bench import _timed_rounds
 
     calls = []
     times = _timed_rounds({"a": lambda: calls.append("a") or 0,
-                           "b": lambda: calls.append("b") or 0}, repeats=3)
-    assert calls == ["a", "b"] * 4  # one warm-up round, then three timed ones
+                           "b": lambda: calls.append("b") or 0}, repeats=3, block=2)
+    # one warm-up round, then three rounds of one untimed and two timed calls each
+    assert calls == ["a", "b"] + (["a"] * 3 + ["b"] * 3) * 3
     assert {k: len(v) for k, v in times.items()} == {"a": 3, "b": 3}
     assert all(t >= 0 for v in times.values() for t in v)
+
+    # a round's time is the median of its block: a slow first timed call does not count
+    import jaxquad.bench as bench
+
+    clock = iter([0.0, 5.0, 5.0, 6.0, 6.0, 7.0])  # perf_counter pairs: 5, 1, 1 s
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: next(clock))
+    assert _timed_rounds({"a": lambda: 0}, repeats=1, block=3) == {"a": [1.0]}

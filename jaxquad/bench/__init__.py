@@ -44,9 +44,24 @@ def _timed(fn: Callable[[], Any], repeats: int) -> float:
     return statistics.median(times)
 
 
-def _timed_rounds(fns: dict[str, Callable[[], Any]], repeats: int) -> dict[str, list[float]]:
-    """Wall times of each fn() (blocking on its result) over `repeats` rounds after a warm-up,
-    each round calling every fn once in turn."""
+# Calls per program and round that `_timed_rounds` times (after one untimed call).
+BLOCK = 3
+
+
+def _timed_rounds(fns: dict[str, Callable[[], Any]], repeats: int,
+                  block: int = BLOCK) -> dict[str, list[float]]:
+    """Wall times of each fn() (blocking on its result) over `repeats` rounds after a warm-up:
+    in each round every fn in turn runs once untimed, then `block` times; its time for the
+    round is the median of those.
+
+    Rounds keep the programs' calls minutes apart at most, so that a ratio of two compares
+    calls made under the same load (on a shared host a program's time can drift by 2x between
+    minutes).  The untimed call keeps each program's timed calls clear of the program before
+    it: a reverse-mode gradient ends by freeing its large stack of carries (glibc unmaps it),
+    and a rollout run right after it took 104-109 ms against 93 ms in a row (256 x 30 s; with
+    one call of each per round, as this was until session 24, the gradient's ratio to the
+    rollout came out 4.95-5.03x against 5.76x, BENCHMARKS.md).
+    """
     import jax
 
     for fn in fns.values():
@@ -54,9 +69,13 @@ def _timed_rounds(fns: dict[str, Callable[[], Any]], repeats: int) -> dict[str, 
     times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
         for k, fn in fns.items():
-            t = time.perf_counter()
             jax.block_until_ready(fn())
-            times[k].append(time.perf_counter() - t)
+            calls = []
+            for _ in range(block):
+                t = time.perf_counter()
+                jax.block_until_ready(fn())
+                calls.append(time.perf_counter() - t)
+            times[k].append(statistics.median(calls))
     return times
 
 
@@ -155,8 +174,9 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
     mode checkpointed as the tuner's defaults do (every control step, no chunks) and with the
     tuner's `RolloutConfig.adjoint`.
 
-    Times are medians over `repeats` rounds (each calls the rollout and every gradient once);
-    a `{mode}_ratio` is the median of its per-round ratios to the rollout."""
+    Times are medians over `repeats` rounds (`_timed_rounds`: each round times the rollout and
+    every gradient in turn, `BLOCK` calls each); a `{mode}_ratio` is the median of its
+    per-round ratios to the rollout."""
     import jax
 
     from tuning.objective import (FORWARD_CHUNK, CostWeights, GainSpace, gradient_config,
@@ -194,9 +214,9 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
         out[f"{mode}_compile_s"] = time.perf_counter() - t
         out[f"{mode}_trace_s"] = t_trace - t
         out[f"{mode}_xla_s"] = time.perf_counter() - t_lower
-    # Timed in rounds, the rollout and each gradient once per round, so that every ratio
-    # compares calls made moments apart: on a shared host the same program's time can shift
-    # by 2x between minutes (measured 0.11 / 0.20 s for this rollout in one process).
+    # Timed in rounds, the rollout and each gradient in turn (`_timed_rounds`), so that every
+    # ratio compares calls made moments apart: on a shared host the same program's time can
+    # shift by 2x between minutes (measured 0.11 / 0.20 s for this rollout in one process).
     times = _timed_rounds({k: (lambda c=c: c(theta, draws)) for k, c in compiled.items()},
                           repeats)
     out["rollout_s"] = statistics.median(times["rollout"])
