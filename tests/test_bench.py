@@ -65,3 +65,16 @@ def test_timed_rounds_interleaves_the_programs_in_blocks(monkeypatch):
     clock = iter([0.0, 5.0, 5.0, 6.0, 6.0, 7.0])  # perf_counter pairs: 5, 1, 1 s
     monkeypatch.setattr(bench.time, "perf_counter", lambda: next(clock))
     assert _timed_rounds({"a": lambda: 0}, repeats=1, block=3) == {"a": [1.0]}
+
+
+def test_gradient_cost_reports_both_modes_against_the_rollout():
+    """`jaxquad bench`'s gradient figures, on a tiny problem: every mode compiled and timed in
+    the same rounds, its ratio the median of per-round ratios to the rollout."""
+    from jaxquad import bench
+
+    r = bench.gradient_cost(batch=4, duration=0.05, repeats=2)
+    assert (r["batch"], r["rounds"], r["calls_per_round"]) == (4, 2, bench.BLOCK)
+    for mode in ("forward", "reverse"):
+        assert r[f"{mode}_s"] > 0 and r[f"{mode}_compile_s"] > 0
+        # a gradient evaluates the objective and more: slower than the rollout
+        assert r[f"{mode}_ratio"] > 1.0, r

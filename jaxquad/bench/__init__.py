@@ -54,8 +54,8 @@ def _timed_rounds(fns: dict[str, Callable[[], Any]], repeats: int,
     in each round every fn in turn runs once untimed, then `block` times; its time for the
     round is the median of those.
 
-    Rounds keep the programs' calls minutes apart at most, so that a ratio of two compares
-    calls made under the same load (on a shared host a program's time can drift by 2x between
+    Rounds keep the programs' timed calls seconds apart, so that a ratio of two compares calls
+    made under the same load (on a shared host a program's time can drift by 2x between
     minutes).  The untimed call keeps each program's timed calls clear of the program before
     it: a reverse-mode gradient ends by freeing its large stack of carries (glibc unmaps it),
     and a rollout run right after it took 104-109 ms against 93 ms in a row (256 x 30 s; with
@@ -198,6 +198,7 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
     t = time.perf_counter()
     compiled = {"rollout": fwd.lower(theta, draws).compile()}
     out = {"batch": batch, "duration_s": duration, "integrator": integrator, "adjoint": adjoint,
+           "rounds": repeats, "calls_per_round": BLOCK,
            "rollout_compile_s": time.perf_counter() - t}
     for mode in modes:
         f = (value_and_grad_forward(lambda th, d: obj_fwd(th, d)[0]) if mode == "forward"
