@@ -27,7 +27,7 @@ from jax import Array
 from . import so3
 from ._pytree import concrete_array, pytree_dataclass
 from .errors import JaxquadError
-from .guidance import guidance_frame, heading_vector, limits, saturate_un
+from .guidance import guidance_frame, heading_vector, limits, no_fence, saturate_un
 from .params import VehicleParams
 from .trajectories import Reference
 
@@ -91,11 +91,6 @@ class Controller(NamedTuple):
     heading: str = "tangent"
     batch_last: bool = False
     takes_fence: bool = False
-
-
-def no_fence(tree: Any) -> Any:
-    """The identity: the `fence` of a controller called outside a rollout."""
-    return tree
 
 
 # --- gains -------------------------------------------------------------------------------------

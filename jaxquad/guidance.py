@@ -13,7 +13,7 @@ limits), and the heading is horizontal, so with tilt < 90 deg |n_g x h| >= cos(t
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax.numpy as jnp
 from jax import Array
@@ -21,7 +21,7 @@ from jax import Array
 from . import so3
 from .params import VehicleParams
 
-__all__ = ["Limits", "limits", "saturate_un", "heading_vector", "guidance_frame"]
+__all__ = ["Limits", "limits", "saturate_un", "heading_vector", "guidance_frame", "no_fence"]
 
 
 class Limits(NamedTuple):
@@ -109,14 +109,19 @@ def heading_vector(v_d: Array, yaw: Array, mode: str = "tangent", blend_speed: f
     return vxy + sigma * e_yaw
 
 
-def guidance_frame(u_n: Array, g: Array, h: Array, fence: Callable = lambda t: t) -> Array:
+def no_fence(tree: Any) -> Any:
+    """The identity: the `fence` of a controller called outside a rollout (`controllers`)."""
+    return tree
+
+
+def guidance_frame(u_n: Array, g: Array, h: Array, fence: Callable = no_fence) -> Array:
     """Desired attitude R_d = [f_g b_g n_g] (3, 3) from the virtual control and a heading.
 
     Args:
       u_n: (3,) (saturated) virtual position control, NED, m/s^2.
       g: gravity, m/s^2.
       h: (3,) heading vector (need not be unit).
-      fence: applied to n_g and b_g (`controllers.Controller`'s `fence`; the identity here).
+      fence: applied to n_g and b_g (`controllers.Controller`'s `fence`; `no_fence` here).
 
     Returns:
       R_d (3, 3), body -> inertial, det +1.
