@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from . import so3
+from . import so3, st_adjoint
 from ._pytree import concrete_array, pytree_dataclass
 from .errors import JaxquadError
 from .guidance import guidance_frame, heading_vector, limits, no_fence, saturate_un
@@ -82,6 +82,10 @@ class Controller(NamedTuple):
     rollout's loop and in a gradient's transpose of it, instead of copying its arithmetic into
     every loop that reads it (the tuner's reverse-mode gradient ~20 % faster; BENCHMARKS.md,
     session 23).  Called elsewhere, `fence` is `no_fence`.
+
+    `hand_update`, where set, is `update` with a hand-written adjoint (a `jax.custom_vjp`,
+    reverse mode only): the rollout calls it instead with `RolloutConfig.adjoint="hand"`
+    (`st_adjoint` for the super-twisting law).
     """
 
     init: Callable[..., Any]
@@ -91,6 +95,7 @@ class Controller(NamedTuple):
     heading: str = "tangent"
     batch_last: bool = False
     takes_fence: bool = False
+    hand_update: Callable[..., tuple[Any, ControlOutput]] | None = None
 
 
 # --- gains -------------------------------------------------------------------------------------
@@ -472,8 +477,11 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
                             s_n=s_n, s_a=s_a, R_d=R_d, Omega_d=Omega_d, un_saturated=sat)
         return _STState(w_n=w_n, w_a=w_a, R_d=R_d, Omega_d=Omega_d), out
 
+    hand = None
+    if surface == "corrected" and rates == "fd":
+        hand = functools.partial(st_adjoint.update, anti_windup=anti_windup, heading=heading)
     return Controller(init, update, STGains, f"st-{surface}", heading, batch_last=True,
-                      takes_fence=True)
+                      takes_fence=True, hand_update=hand)
 
 
 # --- baselines ----------------------------------------------------------------------------------

@@ -105,13 +105,16 @@ class RolloutConfig:
         Memory stays linear in the horizon, ~1 MB per simulated second per 32 vehicles; with
         `remat_chunk` as well the two nest (memory ~ sqrt of the horizon, slower: 0.86 s,
         compiled in 18 s).  No effect on forward mode or a plain rollout.
-      adjoint: how a reverse-mode gradient differentiates the physics substeps: "jax"
-        (default: JAX's derivative, which forward mode needs too) or "hand" (the soa Euler
-        substeps with the drag model use their hand-written adjoint, `soa.substeps`; other
-        physics paths keep JAX's).  "hand" is for reverse mode only (forward mode through it
-        raises) and not for derivatives with respect to the vehicle parameters.  The tuner's
-        reverse mode and `bench` take it: measured at 256 vehicles x 30 s, the gradient
-        0.91-1.01 -> 0.87 s, compiled in 15.3-15.7 -> 14.0-14.5 s (BENCHMARKS.md, session 15).
+      adjoint: how a reverse-mode gradient differentiates the physics substeps and the control
+        law: "jax" (default: JAX's derivative, which forward mode needs too) or "hand" (the
+        soa Euler substeps with the drag model use their hand-written adjoint, `soa.substeps`,
+        and the super-twisting law with the corrected surface and rates="fd" its own,
+        `st_adjoint`; other physics paths and controllers keep JAX's).  "hand" is for reverse
+        mode only (forward mode through it raises) and not for derivatives with respect to the
+        vehicle parameters.  The tuner's reverse mode and `bench` take it: measured at 256
+        vehicles x 30 s, the physics' 0.91-1.01 -> 0.87 s, compiled in 15.3-15.7 -> 14.0-14.5 s
+        (BENCHMARKS.md, session 15); the control law's, with chunks of 12 control steps,
+        0.90x the time (session 27).
       measure: the metrics a run computes (`Metrics` field names); the others come out NaN.
         None (default): all.  The tuner's gradient measures only its objective's terms:
         XLA keeps every sum in the rollout's loop whether used or not, and a derivative
@@ -339,12 +342,16 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array,
     # The state and the control output feed much of the step, and the controller's own shared
     # values much of it: each divided by a run-time 1 (`soa._fence`, `Controller.takes_fence`)
     # is computed once instead of in every loop that reads it.  Measured at the tuner's 32
-    # draws x 30 s: its reverse-mode gradient 79-85 -> 59-61 ms, the rollout within the noise
-    # (BENCHMARKS.md, session 23).
+    # draws x 30 s: its reverse-mode gradient 79-85 -> 59-61 ms (BENCHMARKS.md, session 23).
+    # Only where JAX differentiates (`soa.grad_fence`): a plain rollout ran 0.91x the time
+    # without them at 256 draws x 30 s, 0.96x (Euler) at 4096 (session 27).
     one = (k < cfg.n_control).astype(dtype)
-    fence = functools.partial(soa._fence, one=one)
+    fence = functools.partial(soa.grad_fence, one=one)
     x = fence(x)
-    update = functools.partial(con.update, fence=fence) if con.takes_fence else con.update
+    update = con.update
+    if cfg.adjoint == "hand" and con.hand_update is not None:
+        update = con.hand_update  # the control law's hand-written adjoint (`st_adjoint`)
+    update = functools.partial(update, fence=fence) if con.takes_fence else update
     if not batch_last:
         cs, out = update(gains, params, cs, x, ref, dtc)
     elif con.batch_last:  # one reference: a last axis of 1 broadcasts

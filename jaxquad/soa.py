@@ -477,6 +477,27 @@ def _fence(tree, one):
         lambda a: a / one if jnp.issubdtype(jnp.result_type(a), jnp.floating) else a, tree)
 
 
+@jax.custom_jvp
+def _grad_fence_leaf(a, one):
+    return a
+
+
+@_grad_fence_leaf.defjvp
+def _grad_fence_jvp(primals, tangents):
+    (a, one), (ta, _) = primals, tangents
+    return a / one, ta / one
+
+
+def grad_fence(tree, one):
+    """`_fence` where JAX differentiates (its JVP divides the value and its tangent by `one`,
+    so the linearised and transposed programs keep the fences), the identity where it does not:
+    a plain rollout needs none (256 draws x 30 s: 0.91x the time without them; BENCHMARKS.md,
+    session 27)."""
+    return jax.tree_util.tree_map(
+        lambda a: _grad_fence_leaf(a, one) if jnp.issubdtype(jnp.result_type(a), jnp.floating)
+        else a, tree)
+
+
 def _euler_drag_adjoint(k: _Flight, cmd: tuple, s: _State, exo: dynamics.Exogenous, dt,
                         g: _State, one) -> tuple[_State, tuple, dynamics.Exogenous]:
     """The adjoint of one step of `_euler` with the drag model (and its motor lag).
