@@ -213,15 +213,17 @@ def test_hand_adjoint_refuses_what_it_does_not_differentiate(x64):
         ro.RolloutConfig(scn.get("circle"), C.make("st"), adjoint="manual")
 
 
-def test_rollout_gradient_with_the_hand_adjoint_matches_jax(x64):
-    """The tuner's reverse-mode gradient (every control step checkpointed) with the physics'
-    hand-written adjoint, against JAX's derivative of the same rollout, all four gains."""
+@pytest.mark.parametrize("remat", [{"remat_steps": True}, {"remat_chunk": 12}])
+def test_rollout_gradient_with_the_hand_adjoint_matches_jax(x64, remat):
+    """The tuner's reverse-mode gradient (every control step checkpointed, or chunks of them)
+    with the physics' and the control law's hand-written adjoints (`soa`, `st_adjoint`),
+    against JAX's derivative of the same rollout, all four gains."""
     sc = scn.get("circle-fan", duration=0.3)  # the fan's gust depends on the position
     p = ro.default_params(jnp.float64)
     draws = ro.sample_draws(sc.disturbance, jax.random.key(5), 2)
     g0 = C.STGains()
     cfg = ro.RolloutConfig(sc, C.make("st"), integrator="euler", log=False, physics="soa",
-                           remat_steps=True, **dynamics.exact_models(p))
+                           **remat, **dynamics.exact_models(p))
 
     def loss(cfg, s):
         g = dataclasses.replace(g0, k_n=g0.k_n * s[0], k_a=g0.k_a * s[1], H_n=g0.H_n * s[2],
