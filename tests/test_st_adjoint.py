@@ -48,13 +48,10 @@ def _ct(y, seed):
                            for kk, a in zip(keys, leaves)])
 
 
-@pytest.mark.parametrize("heading,anti_windup", [("tangent", True), ("fixed", False)])
-def test_hand_adjoint_matches_jax_vjp_in_float64(x64, heading, anti_windup):
-    """Values to 1e-12 and every input's cotangent (gains, state, controller state, reference)
-    to 1e-9, over tracking errors from 1 mm (unsaturated) to 30 m (saturated), scalar and
-    per-axis gains, with random cotangents on every output."""
-    con = C.super_twisting(heading=heading, anti_windup=anti_windup)
-    params = ro.default_params(jnp.float64)
+def _compare(con, params, cases):
+    """`con.hand_update` against JAX's derivative of `con.update` on each (gains, controller
+    state, state, reference): values to 1e-12, every input's cotangent to 1e-9, for random
+    cotangents on every output.  Returns the saturation flags."""
     def plain(g, cs, x, ref):
         return con.update(g, params, cs, x, ref, DT)
 
@@ -67,17 +64,63 @@ def test_hand_adjoint_matches_jax_vjp_in_float64(x64, heading, anti_windup):
         return want, got, pull_want(ct), pull_got(ct)
 
     saturated = []
-    for seed, scale in enumerate([1e-3, 1e-2, 0.1, 0.3, 3.0, 30.0] * 2):
-        x, ref, cs = _case(seed, scale)
-        args = (_gains(seed), cs, x, ref)
-        ct = _ct(jax.eval_shape(plain, *args), seed)
-        want, got, ct_want, ct_got = both(args, ct)
+    for seed, args in enumerate(cases):
+        want, got, ct_want, ct_got = both(args, _ct(jax.eval_shape(plain, *args), seed))
         for u, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
             np.testing.assert_allclose(u, w, rtol=1e-12, atol=1e-12)
-        saturated.append(bool(want[1].un_saturated))
         for u, w in zip(jax.tree_util.tree_leaves(ct_got), jax.tree_util.tree_leaves(ct_want)):
             np.testing.assert_allclose(u, w, rtol=1e-9, atol=1e-11)
-    assert any(saturated) and not all(saturated)  # both branches of the guard were taken
+        saturated.append(bool(want[1].un_saturated))
+    return saturated
+
+
+@pytest.mark.parametrize("heading,anti_windup", [("tangent", True), ("fixed", False)])
+def test_hand_adjoint_matches_jax_vjp_in_float64(x64, heading, anti_windup):
+    """Over tracking errors from 1 mm (unsaturated) to 30 m (saturated), scalar and per-axis
+    gains, both headings, anti-windup on and off."""
+    con = C.super_twisting(heading=heading, anti_windup=anti_windup)
+    cases = []
+    for seed, scale in enumerate([1e-3, 1e-2, 0.1, 0.3, 3.0, 30.0] * 2):
+        x, ref, cs = _case(seed, scale)
+        cases.append((_gains(seed), cs, x, ref))
+    saturated = _compare(con, ro.default_params(jnp.float64), cases)
+    assert any(saturated) and not all(saturated)  # both sides of the guard
+
+
+def test_hand_adjoint_of_each_branch_of_the_guard(x64):
+    """u_n set by the reference's acceleration (tracking errors of 1 mm) into each branch of
+    the Theorem 1 guard (`guidance.saturate_un`): inside the limits, the tilt bound and the
+    thrust bound with the vertical part inside its range, and the vertical part clipped."""
+    con = C.super_twisting()
+    params = ro.default_params(jnp.float64)
+    lim = C.limits(params)
+    c = st_adjoint._Consts(params.gravity, params.mass, params.inertia,
+                           jnp.tan(lim.tilt_max), lim.f_vertical_min, lim.f_max)
+    g, f_hi, tan = float(params.gravity), float(lim.f_max), float(np.tan(lim.tilt_max))
+    # (a_d, expected (big, clipped, tilt-bound)); F = g e3 - u_n, u_n ~ a_d
+    fz_thrust = 0.95 * f_hi
+    h_thrust = float(np.sqrt(f_hi ** 2 - fz_thrust ** 2))
+    picks = [((0.3, -0.2, 0.5), (False, False, True)),
+             ((1.4 * g * tan, 0.3, 0.0), (True, False, True)),
+             ((1.3 * h_thrust, 0.2, g - fz_thrust), (True, False, False)),
+             ((2.0, 1.0, g - 0.5 * float(lim.f_vertical_min)), (True, True, True))]
+    cases = []
+    for seed, (a_d, _) in enumerate(picks):
+        x, ref, cs = _case(20 + seed, 1e-3)
+        ref = ref._replace(a=jnp.array(a_d))
+        x = x._replace(p=ref.p + x.p, v=ref.v + x.v)  # errors of ~1 mm, ~1 mm/s
+        cs = cs._replace(w_n=jnp.zeros(3))
+        cases.append((_gains(seed), cs, x, ref))
+        gains = cases[-1][0]
+        c_n, b_n, c_a, b_a = gains.coefficients()
+        k = st_adjoint._Gains(*(jnp.asarray(a) for a in (
+            gains.k_n, gains.k_a, c_n, b_n, c_a, b_a, gains.sharp_n, gains.sharp_a)))
+        h = C.heading_vector(ref.v, ref.yaw, "tangent")
+        res = st_adjoint._forward(k, c, (x.p, x.v, x.R, x.Omega), (cs.w_n, cs.w_a, cs.R_d),
+                                  (ref.p, ref.v, ref.a, h), jnp.float64(1.0), DT, True)[1]
+        big, clipped, tilt_bound = (bool(res.guard[i]) for i in (4, 7, 3))
+        assert (big, clipped, tilt_bound) == picks[seed][1]
+    assert _compare(con, params, cases) == [False, True, True, True]
 
 
 def test_hand_adjoint_of_the_heading_fallback(x64):
