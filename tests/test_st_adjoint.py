@@ -74,15 +74,16 @@ def _compare(con, params, cases):
     return saturated
 
 
-@pytest.mark.parametrize("heading,anti_windup", [("tangent", True), ("fixed", False)])
-def test_hand_adjoint_matches_jax_vjp_in_float64(x64, heading, anti_windup):
+@pytest.mark.parametrize("heading,anti_windup,per_axis", [("tangent", True, False),
+                                                          ("fixed", False, True)])
+def test_hand_adjoint_matches_jax_vjp_in_float64(x64, heading, anti_windup, per_axis):
     """Over tracking errors from 1 mm (unsaturated) to 30 m (saturated), scalar and per-axis
-    gains, both headings, anti-windup on and off."""
+    gains, both headings, anti-windup on and off (one compiled comparison each)."""
     con = C.super_twisting(heading=heading, anti_windup=anti_windup)
     cases = []
     for seed, scale in enumerate([1e-3, 1e-2, 0.1, 0.3, 3.0, 30.0] * 2):
         x, ref, cs = _case(seed, scale)
-        cases.append((_gains(seed), cs, x, ref))
+        cases.append((_gains(int(per_axis)), cs, x, ref))
     saturated = _compare(con, ro.default_params(jnp.float64), cases)
     assert any(saturated) and not all(saturated)  # both sides of the guard
 
@@ -110,7 +111,7 @@ def test_hand_adjoint_of_each_branch_of_the_guard(x64):
         ref = ref._replace(a=jnp.array(a_d))
         x = x._replace(p=ref.p + x.p, v=ref.v + x.v)  # errors of ~1 mm, ~1 mm/s
         cs = cs._replace(w_n=jnp.zeros(3))
-        cases.append((_gains(seed), cs, x, ref))
+        cases.append((_gains(0), cs, x, ref))
         gains = cases[-1][0]
         c_n, b_n, c_a, b_a = gains.coefficients()
         k = st_adjoint._Gains(*(jnp.asarray(a) for a in (
