@@ -213,8 +213,7 @@ def test_hand_adjoint_refuses_what_it_does_not_differentiate(x64):
         ro.RolloutConfig(scn.get("circle"), C.make("st"), adjoint="manual")
 
 
-@pytest.mark.parametrize("remat", [{"remat_steps": True}, {"remat_chunk": 12}])
-def test_rollout_gradient_with_the_hand_adjoint_matches_jax(x64, remat):
+def test_rollout_gradient_with_the_hand_adjoint_matches_jax(x64):
     """The tuner's reverse-mode gradient (every control step checkpointed, or chunks of them)
     with the physics' and the control law's hand-written adjoints (`soa`, `st_adjoint`),
     against JAX's derivative of the same rollout, all four gains."""
@@ -223,7 +222,7 @@ def test_rollout_gradient_with_the_hand_adjoint_matches_jax(x64, remat):
     draws = ro.sample_draws(sc.disturbance, jax.random.key(5), 2)
     g0 = C.STGains()
     cfg = ro.RolloutConfig(sc, C.make("st"), integrator="euler", log=False, physics="soa",
-                           **remat, **dynamics.exact_models(p))
+                           remat_steps=True, **dynamics.exact_models(p))
 
     def loss(cfg, s):
         g = dataclasses.replace(g0, k_n=g0.k_n * s[0], k_a=g0.k_a * s[1], H_n=g0.H_n * s[2],
@@ -231,15 +230,16 @@ def test_rollout_gradient_with_the_hand_adjoint_matches_jax(x64, remat):
         return jnp.mean(ro.rollout_batch(cfg, g, p, draws).metrics.mse_m2)
 
     ones = jnp.ones(4)
-    hand_cfg = dataclasses.replace(cfg, adjoint="hand")
-    # the comparison is of two derivatives: the hand adjoint (a custom_vjp) is in the rollout
-    # it asks for, and only there
-    assert "custom_vjp_call" in str(jax.make_jaxpr(lambda s: loss(hand_cfg, s))(ones))
-    assert "custom_vjp_call" not in str(jax.make_jaxpr(lambda s: loss(cfg, s))(ones))
-    hand = jax.grad(lambda s: loss(hand_cfg, s))(ones)
     ref = jax.grad(lambda s: loss(cfg, s))(ones)
-    np.testing.assert_allclose(hand, ref, rtol=1e-9)
     assert np.all(np.abs(np.asarray(ref)) > 0)
+    assert "custom_vjp_call" not in str(jax.make_jaxpr(lambda s: loss(cfg, s))(ones))
+    for remat in ({}, {"remat_steps": False, "remat_chunk": 12}):
+        hand_cfg = dataclasses.replace(cfg, adjoint="hand", **remat)
+        # the comparison is of two derivatives: the hand adjoints (custom_vjps) are in the
+        # rollout that asks for them, and only there
+        assert "custom_vjp_call" in str(jax.make_jaxpr(lambda s: loss(hand_cfg, s))(ones))
+        hand = jax.grad(lambda s: loss(hand_cfg, s))(ones)
+        np.testing.assert_allclose(hand, ref, rtol=1e-9)
 
 
 def test_inertia_model_choice_and_its_guard():
