@@ -385,3 +385,24 @@ def test_auto_physics_takes_soa_for_wide_blocks_only(monkeypatch):
     assert ro.auto_physics(ro.SOA_MIN_BATCH, unroll_substeps=True) == "reference"
     with pytest.raises(JaxquadError, match="unroll_substeps=True needs physics='reference'"):
         dataclasses.replace(cfg, physics="soa", unroll_substeps=True)
+
+
+def test_grad_fence_divides_only_where_jax_differentiates():
+    """`soa.grad_fence`: the identity in a plain program (no division in its jaxpr), a division
+    by the run-time 1 in a linearised one (the fence), the same values either way."""
+    x, one = jnp.array([1.5, -2.0, 3.25]), jnp.float32(1.0)
+    tree = {"x": x, "flag": jnp.array(True)}
+
+    def f(x, one):
+        return soa.grad_fence({"x": x, "flag": jnp.array(True)}, one)["x"] * 2.0
+
+    plain = str(jax.make_jaxpr(f)(x, one))
+    assert "div" not in plain
+    linear = str(jax.make_jaxpr(lambda x: jax.linearize(lambda y: f(y, one), x)[1](x))(x))
+    assert "div" in linear
+    out = soa.grad_fence(tree, one)
+    np.testing.assert_array_equal(out["x"], x)
+    assert out["flag"].dtype == jnp.bool_
+    y, t = jax.jvp(lambda y: f(y, one), (x,), (jnp.ones(3),))
+    np.testing.assert_array_equal(y, 2.0 * x)
+    np.testing.assert_array_equal(t, jnp.full(3, 2.0))
