@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from . import so3, st_adjoint
+from . import so3
 from ._pytree import concrete_array, pytree_dataclass
 from .errors import JaxquadError
 from .guidance import guidance_frame, heading_vector, limits, no_fence, saturate_un
@@ -479,6 +479,8 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
 
     hand = None
     if surface == "corrected" and rates == "fd":
+        from . import st_adjoint  # which imports this module
+
         hand = functools.partial(st_adjoint.update, anti_windup=anti_windup, heading=heading)
     return Controller(init, update, STGains, f"st-{surface}", heading, batch_last=True,
                       takes_fence=True, hand_update=hand)

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import so3, soa
+from .controllers import ControlOutput, _sqrt_abs, _STState
 from .guidance import heading_vector, limits, no_fence
 
 __all__ = ["update"]
@@ -56,22 +57,15 @@ class _Consts(NamedTuple):  # from the vehicle (not differentiated)
     f_hi: Array
 
 
-def _unit(a: Array, fallback: Array, tol: float = 1e-9) -> tuple[Array, Array, Array]:
-    """`so3.normalize` and its branch: (unit, |a| (1 where it fell back), a was used)."""
-    sq = so3.dot(a, a)
-    ok = sq > tol * tol
-    n = jnp.sqrt(jnp.where(ok, sq, 1.0))
-    return jnp.where(ok, a / n, fallback), n, ok
+def _unit(a: Array, fallback: Array) -> tuple[Array, Array, Array]:
+    """`so3.normalize` and its branch: (unit, |a| (0 where it fell back), a was used)."""
+    u, n = so3.normalize(a, fallback)
+    return u, n, n > 0
 
 
 def _unit_T(u: Array, n: Array, ok: Array, ct: Array) -> Array:
     """The cotangent of a in u = a / |a| from that of u (0 where u fell back)."""
-    return jnp.where(ok, (ct - u * so3.dot(u, ct)) / n, 0.0)
-
-
-def _sqrt_abs(s: Array) -> Array:
-    a = jnp.abs(s)
-    return jnp.where(a > 0, jnp.sqrt(jnp.where(a > 0, a, 1.0)), 0.0)
+    return jnp.where(ok, (ct - u * so3.dot(u, ct)) / jnp.where(ok, n, 1.0), 0.0)
 
 
 def _d_sqrt_abs(s: Array, r: Array) -> Array:
@@ -85,11 +79,8 @@ def _cross_T(a: Array, b: Array, ct: Array) -> tuple[Array, Array]:
 
 
 def _skew_vee_T(ct: Array) -> Array:
-    """The cotangent (3, 3) of A in `so3.skew_vee(A)` from that of its (3,) value."""
-    c0, c1, c2 = so3.components(0.5 * ct)
-    z = jnp.zeros_like(c0)
-    return jnp.stack([jnp.stack([z, -c2, c1]), jnp.stack([c2, z, -c0]),
-                      jnp.stack([-c1, c0, z])])
+    """The cotangent (3, 3) of A in `so3.skew_vee(A)` from that of its (3,) value: hat(ct) / 2."""
+    return so3.hat(0.5 * ct)
 
 
 def _outer(a: Array, b: Array) -> Array:
@@ -335,18 +326,23 @@ def _law_bwd(dt, anti_windup, res: _Res, ct):
 _law.defvjp(_law_fwd, _law_bwd, symbolic_zeros=True)
 
 
-def update(gains, params, cs, state, ref, dt, anti_windup: bool, heading: str,
-           fence=no_fence) -> tuple[Any, Any]:
-    """`super_twisting(surface="corrected", rates="fd")`'s update, with the hand-written
-    adjoint; the same arguments and results (`controllers.Controller`)."""
-    from .controllers import ControlOutput, _STState
-
+def _coefficients(gains, params) -> tuple[_Gains, _Consts]:
+    """The law's `_Gains` from `controllers.STGains` (c and b by the paper's rule where unset)
+    and its `_Consts` from the vehicle (`guidance.limits`)."""
     c_n, b_n, c_a, b_a = gains.coefficients()
     k = _Gains(*(jnp.asarray(a) for a in (gains.k_n, gains.k_a, c_n, b_n, c_a, b_a,
                                             gains.sharp_n, gains.sharp_a)))
     lim = limits(params)
     c = _Consts(params.gravity, params.mass, params.inertia, jnp.tan(lim.tilt_max),
                 lim.f_vertical_min, lim.f_max)
+    return k, c
+
+
+def update(gains, params, cs, state, ref, dt, anti_windup: bool, heading: str,
+           fence=no_fence) -> tuple[Any, Any]:
+    """`super_twisting(surface="corrected", rates="fd")`'s update, with the hand-written
+    adjoint; the same arguments and results (`controllers.Controller`)."""
+    k, c = _coefficients(gains, params)
     one = getattr(fence, "keywords", {}).get("one", None)
     one = jnp.ones((), state.p.dtype) if one is None else one
     h = heading_vector(ref.v, jnp.asarray(ref.yaw), heading)

@@ -95,8 +95,7 @@ def test_hand_adjoint_of_each_branch_of_the_guard(x64):
     con = C.super_twisting()
     params = ro.default_params(jnp.float64)
     lim = C.limits(params)
-    c = st_adjoint._Consts(params.gravity, params.mass, params.inertia,
-                           jnp.tan(lim.tilt_max), lim.f_vertical_min, lim.f_max)
+    k, c = st_adjoint._coefficients(_gains(0), params)
     g, f_hi, tan = float(params.gravity), float(lim.f_max), float(np.tan(lim.tilt_max))
     # (a_d, expected (big, clipped, tilt-bound)); F = g e3 - u_n, u_n ~ a_d
     fz_thrust = 0.95 * f_hi
@@ -112,10 +111,6 @@ def test_hand_adjoint_of_each_branch_of_the_guard(x64):
         x = x._replace(p=ref.p + x.p, v=ref.v + x.v)  # errors of ~1 mm, ~1 mm/s
         cs = cs._replace(w_n=jnp.zeros(3))
         cases.append((_gains(0), cs, x, ref))
-        gains = cases[-1][0]
-        c_n, b_n, c_a, b_a = gains.coefficients()
-        k = st_adjoint._Gains(*(jnp.asarray(a) for a in (
-            gains.k_n, gains.k_a, c_n, b_n, c_a, b_a, gains.sharp_n, gains.sharp_a)))
         h = C.heading_vector(ref.v, ref.yaw, "tangent")
         res = st_adjoint._forward(k, c, (x.p, x.v, x.R, x.Omega), (cs.w_n, cs.w_a, cs.R_d),
                                   (ref.p, ref.v, ref.a, h), jnp.float64(1.0), DT, True)[1]
@@ -129,10 +124,7 @@ def test_hand_adjoint_of_the_heading_fallback(x64):
     n_g x e1 (`guidance_frame`): that branch and its derivative."""
     params = ro.default_params(jnp.float64)
     x, ref, cs = _case(3, 1e-2)
-    lim = C.limits(params)
-    c = st_adjoint._Consts(params.gravity, params.mass, params.inertia,
-                           jnp.tan(lim.tilt_max), lim.f_vertical_min, lim.f_max)
-    k = st_adjoint._Gains(*(jnp.float64(v) for v in (2.5, 8.0, 3.0, 4.4, 8.2, 33.0, 20.0, 20.0)))
+    k, c = st_adjoint._coefficients(C.STGains(), params)
     one = jnp.float64(1.0)
     xs, css = (x.p, x.v, x.R, x.Omega), (cs.w_n, cs.w_a, cs.R_d)
     r = (ref.p, ref.v, ref.a, jnp.array([1.0, 0.0, 0.0]))
