@@ -8,7 +8,8 @@ contradicts its own text, so we build the frame from a heading vector h (DESIGN 
     b_g = n_g x h / |n_g x h|,   f_g = b_g x n_g,   R_d = [f_g b_g n_g]   (det +1).
 
 Theorem 1 assumes g e3 - u_n never vanishes; `saturate_un` enforces it (and the tilt and thrust
-limits), and the heading is horizontal, so with tilt < 90 deg |n_g x h| >= cos(tilt) |h| > 0.
+limits), and the heading is horizontal, so with tilt < 90 deg |n_g x h| >= cos(tilt) |h|, which
+is > 0 wherever h is (see `heading_vector` for where the tangent heading's h can vanish).
 """
 
 from __future__ import annotations
@@ -96,6 +97,17 @@ def heading_vector(v_d: Array, yaw: Array, mode: str = "tangent", blend_speed: f
         sigma = blend_speed^3 / (blend_speed^2 + |v_xy|^2): hover falls back to the yaw
         continuously instead of switching, and at path speed the bias is negligible
         (0.13 deg at 0.377 m/s).
+
+    Where h vanishes.  No continuous map of (v_xy, yaw) alone can face the motion at speed
+    and the yaw at rest for every direction of motion: this one has its singular point at
+    v_xy = -sigma e_yaw, moving against the yaw at about 0.68 blend_speed.  A path that starts
+    or stops there flips the heading by up to 180 deg in one step (then `guidance_frame`
+    falls back to heading e1).  So the yaw that a trajectory gives as the fallback should
+    point within 90 deg of the way it starts and stops moving: then |h| >= min(|v_xy|, sigma)
+    > 0 and the heading turns smoothly (`trajectories.Waypoints` does this by default; for
+    `FromFunction` give a `yaw_fn`, or choose mode "fixed").
+
+    Returns h (3,), horizontal, not normalised.
     """
     e_yaw = jnp.stack([jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw)])
     if mode == "fixed":

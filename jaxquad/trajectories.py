@@ -439,15 +439,34 @@ class Waypoints(Trajectory):
     is held, after times[-1] the last.  The segment is found with `jnp.searchsorted`
     (compare-all: elementwise, no branching on t), so it is jittable and vmappable.
 
+    Yaw.  By default (`yaw=None`) the yaw follows the legs: on each leg it is the leg's
+    horizontal direction, and at each interior waypoint it turns from one leg's direction to
+    the next's by the shorter way, half of the turn on the last `TURN_FRACTION` of the arriving
+    leg and half on the first `TURN_FRACTION` of the leaving one, each half a septic step (C^3,
+    zero yaw rate at the waypoint).  Legs that do not move horizontally (a hold: the same point
+    twice; a climb) turn from the last moving leg's direction to the next one's over their
+    whole duration, in one septic step.  This is the fallback of the tangent heading
+    (`guidance.heading_vector`) where the path stops, so that heading stays continuous: a
+    constant yaw opposite a leg makes v_xy + sigma e_yaw pass through zero as the vehicle sets
+    off, and the heading flips by 180 deg in one step there (a 179 deg leg asked for 1069 rad/s
+    of yaw rate).  With the default the yaw is never more than 90 deg from the leg it is on, so
+    the blend cannot vanish.  Without a hold the tangent heading still has to turn while the
+    speed is below ~blend_speed, near the waypoint (peaks of about 3 rad/s per rad of turn
+    on 2 m legs of 4 s), more than a small vehicle's yaw authority gives for a reversal; give the
+    turn a hold (repeat the waypoint with a later time) and it is spread over the hold.  A
+    float holds that yaw throughout (heading="fixed").
+
     Args:
       points: ((x, y, z), ...) N >= 2 waypoints, NED, m.
       times: (t_0, ..., t_{N-1}) strictly increasing arrival times, s.
-      yaw: fallback / fixed-mode yaw, rad.
+      yaw: None (follow the legs, above) or a constant fallback / fixed-mode yaw, rad.
     """
 
     points: tuple[tuple[float, float, float], ...]
     times: tuple[float, ...]
-    yaw: float = 0.0
+    yaw: float | None = None
+
+    TURN_FRACTION = 0.25  # of each leg's duration, at each end, for half a turn at a waypoint
 
     def __post_init__(self) -> None:
         try:
@@ -469,22 +488,83 @@ class Waypoints(Trajectory):
                     f"and times[{i + 1}] = {ts[i + 1]}")
         _set(self, "points", pts)
         _set(self, "times", ts)
-        _set(self, "yaw", _float("Waypoints yaw", self.yaw))
+        if self.yaw is not None:
+            _set(self, "yaw", _float("Waypoints yaw", self.yaw))
+
+    def _yaw_plan(self) -> tuple[tuple, ...]:
+        """Per leg: (moves horizontally, direction theta, turn at its start, turn at its end,
+        run start time, run end time, yaw from, yaw to), rad and s.  Directions are unwrapped
+        so that consecutive moving legs differ by the shorter turn (in [-pi, pi]).  A run of
+        legs that do not move horizontally (a hold, a climb) turns from the last moving leg's
+        direction to the next one's over the whole run."""
+        pts, ts = self.points, self.times
+        raw = []
+        for p0, p1 in zip(pts[:-1], pts[1:]):
+            dx, dy = p1[0] - p0[0], p1[1] - p0[1]
+            raw.append(math.atan2(dy, dx) if math.hypot(dx, dy) > 1e-9 else None)
+        first = next((a for a in raw if a is not None), 0.0)
+        theta, prev = [], first
+        for a in raw:
+            if a is not None:
+                prev = prev + math.remainder(a - prev, 2.0 * math.pi)
+            theta.append(prev)  # a still leg: the last moving one's (the first's before it)
+        moving = [a is not None for a in raw]
+        n = len(raw)
+        plan = []
+        for i in range(n):
+            if moving[i]:
+                arrive = theta[i] - theta[i - 1] if i > 0 and moving[i - 1] else 0.0
+                leave = theta[i + 1] - theta[i] if i + 1 < n and moving[i + 1] else 0.0
+                plan.append((True, theta[i], arrive, leave, ts[i], ts[i + 1], theta[i], theta[i]))
+                continue
+            j0, j1 = i, i
+            while j0 > 0 and not moving[j0 - 1]:
+                j0 -= 1
+            while j1 + 1 < n and not moving[j1 + 1]:
+                j1 += 1
+            start = theta[j0]  # the last moving leg's direction (or the first's)
+            end = theta[j1 + 1] if j1 + 1 < n else start
+            plan.append((False, theta[i], 0.0, 0.0, ts[j0], ts[j1 + 1], start, end))
+        return tuple(plan)
+
+    def yaw_at(self, t: Array) -> Array:
+        """The yaw () in rad at time t: the constant `yaw`, or with `yaw=None` the legs' own
+        directions turning smoothly at the waypoints and across holds (class docstring)."""
+        t = _as_time(t)
+        if self.yaw is not None:
+            return _const_like(t, self.yaw)
+        plan = self._yaw_plan()
+        moving, theta, arrive, leave, r0, r1, y0, y1 = (
+            jnp.asarray(col, dtype=jnp.bool_ if k == 0 else t.dtype)
+            for k, col in enumerate(zip(*plan)))
+        i, tau = self._segment(t)
+        f = self.TURN_FRACTION
+        # a moving leg: its direction, with half of each waypoint's turn at its ends
+        on_leg = (theta[i] - 0.5 * arrive[i] * (1.0 - septic_step(jnp.clip(tau / f, 0.0, 1.0)))
+                  + 0.5 * leave[i] * septic_step(jnp.clip((tau - 1.0 + f) / f, 0.0, 1.0)))
+        # a still run: one septic turn over the whole run
+        sigma = jnp.clip((t - r0[i]) / (r1[i] - r0[i]), 0.0, 1.0)
+        held = y0[i] + (y1[i] - y0[i]) * septic_step(sigma)
+        return jnp.where(moving[i], on_leg, held)
 
     @property
     def duration_hint(self) -> float:
         return self.times[-1]
 
-    def position(self, t: Array) -> Array:
-        t = _as_time(t)
-        P = jnp.asarray(self.points, dtype=t.dtype)  # (N, 3)
+    def _segment(self, t: Array) -> tuple[Array, Array]:
+        """(i, tau): the segment [T[i], T[i+1]] holding t and the fraction of it flown, in
+        [0, 1]; clipped to the first / last segment, so that the hold before t_0 / after
+        t_{N-1} falls out of the clip on tau."""
         T = jnp.asarray(self.times, dtype=t.dtype)  # (N,)
-        # Index of the segment [T[i], T[i+1]] containing t, clipped to the first / last segment
-        # so that the hold before t_0 / after t_{N-1} falls out of the clip on tau below.
         i = jnp.searchsorted(T, t, side="right", method="compare_all") - 1
         i = jnp.clip(i, 0, T.shape[0] - 2)
         t0, t1 = T[i], T[i + 1]
-        tau = jnp.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+        return i, jnp.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+
+    def position(self, t: Array) -> Array:
+        t = _as_time(t)
+        P = jnp.asarray(self.points, dtype=t.dtype)  # (N, 3)
+        i, tau = self._segment(t)
         p0, p1 = P[i], P[i + 1]
         return p0 + septic_step(tau) * (p1 - p0)
 
@@ -506,7 +586,10 @@ class FromFunction(Trajectory):
 
     The yaw is the reference's heading for a controller built with heading="fixed"; with the
     default heading="tangent" the vehicle faces along the path and the yaw takes over only
-    where the path slows to a stop (`guidance.heading_vector`).
+    where the path slows to a stop (`guidance.heading_vector`).  There the yaw should point
+    within 90 deg of the way the path sets off or arrives: a yaw opposite to it flips the
+    heading by 180 deg in one step (`heading_vector`, "Where h vanishes"; `Waypoints`'
+    default yaw follows its legs for this reason).
     """
 
     fn: Callable[[Array], Array]

@@ -85,3 +85,24 @@ def test_saturation_is_identity_inside_limits(x64):
     us, sat = saturate_un(u, G, LIM)
     assert not bool(sat)
     np.testing.assert_array_equal(us, u)
+
+
+def test_st_flies_a_waypoint_reversal_facing_its_legs():
+    """Out along x, a 2 s hold, and back (a 180 deg turn), exact desired rates: with the
+    waypoints' default yaw the tangent heading turns during the hold and the vehicle faces
+    each leg (with a constant yaw, opposing the return leg, R_d flips in one step as it sets
+    off: this flight was then 24 cm RMSE off the path and saturated 20 % of the time)."""
+    import jaxquad
+    from jaxquad import controllers, disturbances, scenarios, trajectories
+
+    w = trajectories.Waypoints(points=((0.0, 0.0, -1.5), (2.0, 0.0, -1.5), (2.0, 0.0, -1.5),
+                                       (0.0, 0.0, -1.5)), times=(0.0, 4.0, 6.0, 10.0))
+    sc = scenarios.Scenario("reversal", w, disturbances.NoWind(), 10.0, 1.0)
+    res = jaxquad.simulate(sc, controllers.super_twisting(rates="jvp"))
+    assert not bool(res.metrics.failed)
+    assert float(res.metrics.rmse_m) < 0.01
+    t = np.asarray(res.log.t)
+    yaw = np.asarray(jax.vmap(so3.euler_zyx)(jnp.asarray(res.log.R)))[:, 0]
+    for t_mid, want in ((2.0, 0.0), (8.0, np.pi)):  # mid-leg: facing the leg
+        k = int(np.argmin(np.abs(t - t_mid)))
+        assert abs(np.angle(np.exp(1j * (yaw[k] - want)))) < np.radians(5.0), (t_mid, yaw[k])

@@ -210,6 +210,83 @@ def test_waypoints_moving_between_points():
     np.testing.assert_allclose(np.linalg.norm(r.v), 35 / 16 * math.sqrt(5.25) / 3.0, rtol=1e-5)
 
 
+# An out-and-back path: east, then back west (a 180 deg reversal), then north-west, then a
+# vertical leg; a heading test over it, with the default yaw (along the legs) and a constant one.
+REVERSAL = ((0.0, 0.0, -1.5), (2.0, 0.0, -1.5), (0.0, 0.0, -1.5), (-1.0, 1.0, -1.5),
+            (-1.0, 1.0, -2.5))
+
+
+def _headings(w, n=80001):
+    """(t, reference, unwrapped tangent heading angle, |h|) on a dense grid over w's times."""
+    from jaxquad import guidance
+
+    ts = jnp.linspace(w.times[0], w.times[-1], n)
+    r = evaluate(w, ts)
+    h = np.asarray(jax.vmap(guidance.heading_vector)(r.v, r.yaw))
+    return np.asarray(ts), r, np.unwrap(np.arctan2(h[:, 1], h[:, 0])), np.linalg.norm(h, axis=1)
+
+
+def test_waypoints_default_yaw_follows_the_legs_and_turns_at_the_waypoints():
+    w = tr.Waypoints(points=REVERSAL, times=(0.0, 4.0, 8.0, 12.0, 14.0))
+    mids = jnp.asarray([2.0, 6.0, 10.0, 13.0])  # mid-leg: the leg's own direction (the climb
+    # at the end keeps the last one's)
+    np.testing.assert_allclose(evaluate(w, mids).yaw,
+                               (0.0, math.pi, 0.75 * math.pi, 0.75 * math.pi), atol=1e-6)
+    # at a waypoint, half of the turn is done: (0 + pi) / 2 and (pi + 3 pi / 4) / 2
+    knots = evaluate(w, jnp.asarray([0.0, 4.0, 8.0, 12.0, 14.0, 20.0]))
+    np.testing.assert_allclose(knots.yaw, [0.0, 0.5 * math.pi, 0.875 * math.pi, 0.75 * math.pi,
+                                           0.75 * math.pi, 0.75 * math.pi], atol=1e-6)
+    np.testing.assert_allclose(knots.yaw_rate, 0.0, atol=1e-6)
+    # the yaw rate is the derivative of the yaw (jvp against a central difference)
+    t, r, _, _ = _headings(w, n=2001)  # a grid coarse enough for float32 differences
+    dt = t[1] - t[0]
+    fd = (np.asarray(r.yaw)[2:] - np.asarray(r.yaw)[:-2]) / (2 * dt)
+    np.testing.assert_allclose(np.asarray(r.yaw_rate)[1:-1], fd, atol=5e-3)
+    assert np.abs(r.yaw_rate).max() > 1.0  # (the turns are there to be checked)
+    # the yaw stays within 90 deg of the horizontal motion, so the tangent heading's blend
+    # v_xy + sigma e_yaw cannot vanish
+    vxy = np.asarray(r.v)[:, :2]
+    e_yaw = np.stack([np.cos(r.yaw), np.sin(r.yaw)], axis=1)
+    assert np.min(np.sum(vxy * e_yaw, axis=1)) > -1e-4  # (float32 rounding at 90 deg)
+
+
+def test_tangent_heading_turns_smoothly_at_a_reversal_unless_the_yaw_opposes_the_leg():
+    """The default yaw keeps the tangent heading continuous through the 180 deg reversal; a
+    constant yaw that opposes a leg flips it in one step (`guidance.heading_vector`)."""
+    times = (0.0, 4.0, 8.0, 12.0, 14.0)
+    _, _, psi, h = _headings(tr.Waypoints(points=REVERSAL, times=times))
+    rate = np.abs(np.diff(psi)) / (times[-1] / (psi.size - 1))
+    assert h.min() > 0.04  # |h| >= min(|v_xy|, sigma), sigma = 0.05 m/s at rest
+    # the turn happens while the speed is below ~blend_speed: ~3 x the turn angle per second
+    assert rate.max() < 12.0
+    _, _, psi, h = _headings(tr.Waypoints(points=REVERSAL, times=times, yaw=0.0))
+    assert h.min() < 1e-3 and np.abs(np.diff(psi)).max() > 3.0  # one step turns by ~pi
+
+
+def test_waypoints_turn_over_a_hold_and_a_constant_yaw_is_kept():
+    up = ((0.0, 0.0, -1.0), (0.0, 0.0, -2.0), (0.0, -1.0, -2.0))
+    w = tr.Waypoints(points=up, times=(0.0, 2.0, 4.0))  # a climb first: the first leg's yaw
+    np.testing.assert_allclose(evaluate(w, jnp.linspace(0.0, 4.0, 9)).yaw, -0.5 * math.pi,
+                               atol=1e-6)
+    np.testing.assert_allclose(
+        evaluate(tr.Waypoints(points=up[:2], times=(0.0, 1.0)), jnp.linspace(0.0, 1.0, 3)).yaw,
+        0.0, atol=1e-7)  # never moves horizontally
+    # out east, hold 2 s, back west: the whole turn during the hold, none at its ends
+    hold = tr.Waypoints(points=((0.0, 0.0, -1.5), (2.0, 0.0, -1.5), (2.0, 0.0, -1.5),
+                                (0.0, 0.0, -1.5)), times=(0.0, 4.0, 6.0, 10.0))
+    r = evaluate(hold, jnp.asarray([3.9, 4.0, 5.0, 6.0, 6.1, 8.0]))
+    np.testing.assert_allclose(r.yaw, (0.0, 0.0, 0.5 * math.pi, math.pi, math.pi, math.pi),
+                               atol=1e-6)
+    np.testing.assert_allclose(r.yaw_rate[2], 35 / 16 * math.pi / 2.0, rtol=1e-5)  # septic peak
+    _, _, psi, _ = _headings(hold)
+    rate = np.abs(np.diff(psi)) / (10.0 / (psi.size - 1))
+    assert rate.max() < 1.05 * 35 / 16 * math.pi / 2.0  # the hold's own turn, no faster
+    r = evaluate(tr.Waypoints(points=REVERSAL, times=(0.0, 4.0, 8.0, 12.0, 14.0), yaw=0.3),
+                 jnp.linspace(0.0, 14.0, 15))
+    np.testing.assert_allclose(r.yaw, 0.3, rtol=1e-6)
+    np.testing.assert_allclose(r.yaw_rate, 0.0, atol=1e-7)
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.floats(0.0, 1.0))
 def test_septic_step_monotone_and_bounded(tau):
