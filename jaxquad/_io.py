@@ -1,7 +1,11 @@
-"""Atomic output files: write to a temporary file in the same folder, then rename."""
+"""Atomic output files: write to a temporary file in the same folder, then rename; and sets of
+them (`output_set`) that are renamed into place only once every one of them is written."""
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import errno as _errno
 import io
 import json
 import math
@@ -9,11 +13,38 @@ import os
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
 from .errors import JaxquadError
+
+
+class OutputError(OSError):
+    """An output set could not be written (a full disk, an I/O error); str() is one line.
+
+    None of the set was put in place and the folder's earlier files are as they were, unless a
+    rename failed partway (its message says how many landed).
+    """
+
+
+class _PendingSet:
+    """The outputs `output_set` holds back: absolute path -> temporary file beside it."""
+
+    def __init__(self, folder: Path, names: tuple[str, ...]):
+        self.folder = Path(os.path.abspath(folder))
+        self.names = frozenset(names)
+        self.pending: dict[Path, str] = {}
+
+    def holds(self, path: Path) -> bool:
+        """Whether `path` is one of the set's files."""
+        p = Path(os.path.abspath(path))
+        return p.parent == self.folder and p.name in self.names
+
+
+# A ContextVar, not a global: a set opened by one thread (or task) leaves another's writes alone.
+_ACTIVE_SET: contextvars.ContextVar[_PendingSet | None] = contextvars.ContextVar(
+    "jaxquad_output_set", default=None)
 
 
 def _umask() -> int:
@@ -31,8 +62,25 @@ def _umask() -> int:
     return mask
 
 
+def _unlink_quietly(path: str | os.PathLike) -> None:
+    """Remove a temporary file if it is there."""
+    try:
+        os.unlink(path)
+    except OSError:  # already gone, or the disk's error that brought us here
+        pass
+
+
 def atomic_write(path: str | os.PathLike, writer: Callable[[Any], None], mode: str = "wb") -> None:
-    """Call writer(file) on a temporary file beside `path`, then rename it over `path`."""
+    """Call writer(file) on a temporary file beside `path`, then rename it over `path`.
+
+    Inside an `output_set` that names `path`, the temporary file is kept and renamed when the
+    set closes (with the rest of the set), not now.
+
+    Args:
+      path: the file to write.
+      writer: called with the open temporary file; writes the content.
+      mode: the temporary file's open mode ("wb" or "w").
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -43,13 +91,103 @@ def atomic_write(path: str | os.PathLike, writer: Callable[[Any], None], mode: s
             # mkstemp creates the file 0600; give it the mode open() would (0666 less the umask)
             os.fchmod(f.fileno(), 0o666 & ~_umask())
             os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
+        pending = _ACTIVE_SET.get()
+        if pending is not None and pending.holds(path):
+            key = Path(os.path.abspath(path))
+            earlier = pending.pending.pop(key, None)
+            if earlier is not None:  # written twice in the set: the last content wins
+                _unlink_quietly(earlier)
+            pending.pending[key] = tmp
+        else:
+            os.replace(tmp, path)
+    except BaseException as e:
+        _unlink_quietly(tmp)
+        if isinstance(e, OSError) and e.filename in (None, tmp):
+            e.filename = str(path)  # a writer's error names no file; the temporary is no help
         raise
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make the folder's renames durable (where the platform can open a folder)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def os_error_line(e: OSError) -> str:
+    """One line for an OSError: its message and the file it names.
+
+    (str() of an OSError from the os module shows the errno and quotes the name with repr.)
+
+    Args:
+      e: the error.
+    """
+    if isinstance(e, OutputError) or e.strerror is None:
+        return str(e).splitlines()[0] if str(e) else type(e).__name__
+    name = e.filename if e.filename is not None else ""
+    return f"{e.strerror}: {name}" if name != "" else e.strerror
+
+
+@contextlib.contextmanager
+def output_set(folder: str | os.PathLike, names: tuple[str, ...]) -> Iterator[None]:
+    """Write the files `names` in `folder` as one set: all of them renamed into place, or none.
+
+    Inside the block, `atomic_write` (and every helper here built on it) leaves each of them as
+    a temporary file; when the block ends normally they are renamed into place together.  If
+    the block raises, the temporaries are removed and the folder keeps its earlier files
+    (folders the set created are removed again while empty); an OSError comes out as a
+    one-line `OutputError`.
+
+    Renames within one folder cannot fail for lack of space, so a set lands whole or not at all
+    except for an I/O error between two renames (no filesystem renames several files at once).
+
+    Args:
+      folder: the output folder.
+      names: the file names in it that form the set (other files are written at once, e.g. a
+        checkpoint that must be on disk when it is written).
+    """
+    folder = Path(folder)
+    created = []  # the folders a write in the set may create, innermost first
+    p = Path(os.path.abspath(folder))
+    while not os.path.lexists(p) and p.parent != p:
+        created.append(p)
+        p = p.parent
+    pending = _PendingSet(folder, tuple(names))
+    token = _ACTIVE_SET.set(pending)
+    try:
+        yield
+    except BaseException as e:
+        _ACTIVE_SET.reset(token)
+        for tmp in pending.pending.values():
+            _unlink_quietly(tmp)
+        for d in created:  # only while empty: rmdir refuses a folder with anything in it
+            try:
+                d.rmdir()
+            except OSError:
+                break
+        if isinstance(e, OSError) and not isinstance(e, OutputError):
+            raise OutputError(f"cannot write the outputs in {folder}: {os_error_line(e)} "
+                              f"(none of them written; earlier ones kept)") from e
+        raise
+    _ACTIVE_SET.reset(token)
+    # the set's own order, so that the last-written file (e.g. the metrics) lands last
+    items = list(pending.pending.items())
+    for i, (path, tmp) in enumerate(items):
+        try:
+            os.replace(tmp, path)
+        except OSError as e:
+            for _, rest in items[i:]:
+                _unlink_quietly(rest)
+            raise OutputError(f"cannot put {path.name} in place in {folder}: "
+                              f"{os_error_line(e)} ({i} of {len(items)} outputs renamed)") from e
+    _fsync_dir(pending.folder)
 
 
 def to_jsonable(x: Any) -> Any:
@@ -71,11 +209,13 @@ def to_jsonable(x: Any) -> Any:
 
 
 def write_json(path, obj: Any) -> None:
+    """`obj` as strict JSON (indented; non-finite floats as null), written atomically."""
     text = json.dumps(to_jsonable(obj), indent=2, allow_nan=False) + "\n"
     atomic_write(path, lambda f: f.write(text.encode()))
 
 
 def write_text(path, text: str) -> None:
+    """`text` as UTF-8, written atomically."""
     atomic_write(path, lambda f: f.write(text.encode()))
 
 
@@ -115,6 +255,7 @@ def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
 
 
 def save_figure(fig, path, **kwargs: Any) -> None:
+    """A matplotlib figure in the format its suffix names (png without one), written atomically."""
     fmt = Path(path).suffix.lstrip(".") or "png"
     atomic_write(path, lambda f: fig.savefig(f, format=fmt, **kwargs))
 
@@ -146,21 +287,66 @@ def read_json_object(path: str | os.PathLike, what: str = "gains") -> dict:
     return data
 
 
+def _shown(path: Path, most: int = 160) -> str:
+    """A path for a one-line message: a name too long for the OS is cut in the middle."""
+    text = str(path)
+    return text if len(text) <= most else f"{text[:most // 2]}...{text[-most // 2:]}"
+
+
+def _dangling_link(path: Path) -> str | None:
+    """Why the symlink `path` leads nowhere ("a symlink loop", ...); None if it is fine.
+
+    Args:
+      path: any path (None comes back for one that is no symlink, or a link that resolves).
+    """
+    if not path.is_symlink():
+        return None
+    try:
+        os.stat(path)
+    except OSError as e:
+        return "a symlink loop" if e.errno == _errno.ELOOP else "a symlink to a missing target"
+    return None
+
+
 def check_out_dir(path: str | os.PathLike, flag: str = "--out", files: tuple[str, ...] = (),
                   folders: tuple[str, ...] = ()) -> Path:
-    """Refuse an output folder that cannot be written *before* a long run starts (nothing is
-    created here): an existing non-folder, an empty name, a folder without write access, or
-    one where an output file's name (`files`) is taken by something that is not a file, or an
-    output subfolder's (`folders`) by something that is not a folder."""
+    """Refuse an output folder that cannot be written, *before* a long run starts.
+
+    Nothing is created here.  Refused, as a one-line `JaxquadError`: an empty name, an existing
+    non-folder, a symlink (the folder or one above it) that leads nowhere, a folder without
+    write access, a name the OS refuses (too long, ...), or one where an output file's name
+    (`files`) is taken by something that is not a file, or an output subfolder's (`folders`)
+    by something that is not a folder.
+
+    Args:
+      path: the folder the command will write.
+      flag: the option that named it, for the message.
+      files: output file names in it.  folders: output subfolder names in it.
+    """
     if str(path).strip() == "":
         raise JaxquadError(f"{flag} must name a folder (got an empty string)")
     if "\x00" in str(path):  # os calls refuse it with ValueError, not OSError
         raise JaxquadError(f"{flag} {str(path)!r} contains a NUL character")
     out = Path(path)
+    try:
+        return _check_out_dir(out, flag, files, folders)
+    except OSError as e:  # ENAMETOOLONG, EACCES on a folder above, ...: the user's path
+        raise JaxquadError(f"{flag} {_shown(out)} cannot be used: {e.strerror or e}")
+
+
+def _check_out_dir(out: Path, flag: str, files: tuple[str, ...], folders: tuple[str, ...]
+                   ) -> Path:
+    """check_out_dir's checks; an OSError from them is the caller's to word."""
     if out.exists() and not out.is_dir():
-        raise JaxquadError(f"{flag} {out} exists and is not a folder")
+        raise JaxquadError(f"{flag} {_shown(out)} exists and is not a folder")
     probe = out
     while not probe.exists():  # the nearest existing ancestor must be a writable folder
+        # exists() is False for a symlink that leads nowhere: mkdir would fail on it only
+        # after the run (FileExistsError), so it is refused here
+        why = _dangling_link(probe)
+        if why is not None:
+            above = "" if probe == out else f": {_shown(probe)}"
+            raise JaxquadError(f"{flag} {_shown(out)}{above} is {why}")
         if probe.parent == probe:
             break
         probe = probe.parent
@@ -169,11 +355,15 @@ def check_out_dir(path: str | os.PathLike, flag: str = "--out", files: tuple[str
         os.close(fd)
         os.unlink(tmp)
     except OSError as e:
-        raise JaxquadError(f"{flag} {out} cannot be written ({probe}: {e.strerror or e})")
+        raise JaxquadError(f"{flag} {_shown(out)} cannot be written ({_shown(probe)}: "
+                           f"{e.strerror or e})")
     for name in files:
         if (out / name).exists() and not (out / name).is_file():
-            raise JaxquadError(f"{flag} {out}: its output {name} exists and is not a file")
+            raise JaxquadError(f"{flag} {_shown(out)}: its output {name} exists and is not a file")
     for name in folders:
         if (out / name).exists() and not (out / name).is_dir():
-            raise JaxquadError(f"{flag} {out}: {name} exists and is not a folder")
+            raise JaxquadError(f"{flag} {_shown(out)}: {name} exists and is not a folder")
+        why = _dangling_link(out / name)  # a file's link is replaced by the rename; not a folder's
+        if why is not None:
+            raise JaxquadError(f"{flag} {_shown(out)}: {name} is {why}")
     return out

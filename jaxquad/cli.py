@@ -1,7 +1,9 @@
 """The `jaxquad` command line: scenarios, simulate, compare, tune, bench.
 
 A user's mistake (unknown scenario, bad gains file, ...) prints one line `jaxquad: error: ...`
-and exits with status 2; outputs are written atomically (temporary file, then rename).
+and exits with status 2; outputs are written atomically (temporary files, renamed into place
+together once all are written), and a failure to write them (a full disk) prints one line and
+exits with status 1, leaving the folder's earlier files as they were.
 """
 
 from __future__ import annotations
@@ -18,9 +20,14 @@ import numpy as np
 from .errors import JaxquadError
 
 EXIT_USAGE = 2
+EXIT_IO = 1                  # the input was fine; writing the outputs failed (disk full, ...)
 SEED_MAX = 2 ** 63 - 1       # jax.random.key takes a 64-bit integer
 MIN_DURATION_S = 5e-3        # one control step (200 Hz)
 SIMULATE_OUTPUTS = ("log.npz", "flight.png", "metrics.json")
+COMPARE_OUTPUTS = ("comparison.json", "comparison.md")
+# scenarios.WINDS: not "constant", whose default velocity is zero (it flew the undisturbed run);
+# its velocity can be given only in Python (ConstantWind(velocity=...)).
+SIMULATE_WINDS = ("none", "persistent", "gust", "fan", "dryden")
 MAX_SIM_DURATION_S = 36000.0  # 10 h: the 200 Hz log alone then needs ~2.5 GB
 
 
@@ -73,8 +80,30 @@ def cmd_scenarios(args) -> int:
     width = max(len(n) for n in scn.SCENARIOS)
     for name, sc in scn.SCENARIOS.items():
         print(f"{name:<{width}}  {sc.duration:5.1f} s  {sc.description}  [{sc.paper}]")
-    print(f"\nwinds (--wind): {', '.join(scn.WINDS)}")
+    print(f"\nwinds (simulate --wind): {', '.join(SIMULATE_WINDS)}  (a constant wind needs a "
+          "velocity: jaxquad.disturbances.ConstantWind(velocity=...) in Python)")
     return 0
+
+
+def wind_name(disturbance: Any, given: str | None = None) -> str:
+    """The name metrics.json records for a flight's disturbance.
+
+    Args:
+      disturbance: the scenario's disturbance family (an instance).
+      given: the --wind the user gave, if any; it is the name.
+
+    Returns `given`, else the `scenarios.WINDS` name whose family `disturbance` is, else (a
+    family with no name, e.g. a sum of families) its class name.
+    """
+    if given is not None:
+        return given
+    from . import disturbances as dist
+    from . import scenarios as scn
+
+    for name in scn.WINDS:
+        if type(disturbance) is dist.FAMILIES.get(name):
+            return name
+    return type(disturbance).__name__
 
 
 def metrics_dict(m) -> dict[str, Any]:
@@ -88,6 +117,9 @@ def metrics_dict(m) -> dict[str, Any]:
         "saturation_fraction": float(m.saturation_fraction),
         "heading_error_max_deg": float(m.heading_error_max_deg),
         "failed": bool(m.failed),
+        # when it failed: a failure before the transient's end leaves every metric above 0
+        # (none counted).  Rounded: the float32 clock's digits past the microsecond are noise.
+        "fail_time_s": round(float(m.fail_time), 6) if bool(m.failed) else None,
     }
 
 
@@ -111,21 +143,33 @@ def cmd_simulate(args) -> int:
     res = simulate(sc, con, gains, key=key, integrator=args.integrator)
     m = metrics_dict(res.metrics)
     m.update(scenario=sc.name, controller=args.controller,
-             wind=args.wind or type(sc.disturbance).__name__, duration_s=sc.duration,
+             wind=wind_name(sc.disturbance, args.wind), duration_s=sc.duration,
              transient_s=sc.transient, seed=args.seed, integrator=args.integrator)
     log = jax.tree_util.tree_map(np.asarray, res.log)
     arrays = {k: v for k, v in log._asdict().items() if k != "ref"}
     arrays.update({f"ref_{k}": v for k, v in log.ref._asdict().items()})
+    import matplotlib.pyplot as plt
+
     from .plots import flight_figure
 
-    fig = flight_figure(log, f"{sc.name}, {m['wind']}, {args.controller}: RMSE "
-                             f"{m['rmse_m'] * 100:.2f} cm after {sc.transient:g} s")
-    _io.write_npz(out / "log.npz", **arrays)
-    _io.save_figure(fig, out / "flight.png")
-    _io.write_json(out / "metrics.json", m)
+    if m["failed"] and m["fail_time_s"] <= sc.transient:  # its metrics are 0, not a result
+        score = f"no metrics, which start after {sc.transient:g} s"
+    else:
+        score = f"RMSE {m['rmse_m'] * 100:.2f} cm after {sc.transient:g} s"
+    fig = flight_figure(log, f"{sc.name}, {m['wind']}, {args.controller}: {score}",
+                        fail_time=m["fail_time_s"])
+    try:
+        # all three or none: a failed write must not leave new files beside an old run's
+        with _io.output_set(out, SIMULATE_OUTPUTS):
+            _io.write_npz(out / "log.npz", **arrays)
+            _io.save_figure(fig, out / "flight.png")
+            _io.write_json(out / "metrics.json", m)
+    finally:
+        plt.close(fig)  # written, not shown: a notebook calling main would display it
+    failed = "no" if not m["failed"] else f"at {m['fail_time_s']:g} s"
     print(f"{sc.name} ({args.controller}): RMSE {m['rmse_m'] * 100:.2f} cm, max error "
           f"{[round(x * 100, 2) for x in m['max_abs_error_m']]} cm, saturated "
-          f"{m['saturation_fraction'] * 100:.2f} %, failed {m['failed']} -> {out}")
+          f"{m['saturation_fraction'] * 100:.2f} %, failed {failed} -> {out}")
     return 0
 
 
@@ -135,14 +179,15 @@ def cmd_compare(args) -> int:
 
     _duration(args.duration)
     if args.out is not None:
-        _io.check_out_dir(args.out, files=("comparison.json", "comparison.md"))
+        _io.check_out_dir(args.out, files=COMPARE_OUTPUTS)
     rows = run_comparison(duration=args.duration, integrator=args.integrator)
     table = comparison_table(rows)
     print(table)
     if args.out:
         out = Path(args.out)
-        _io.write_json(out / "comparison.json", rows)
-        _io.write_text(out / "comparison.md", table + "\n")
+        with _io.output_set(out, COMPARE_OUTPUTS):  # both or neither
+            _io.write_json(out / "comparison.json", rows)
+            _io.write_text(out / "comparison.md", table + "\n")
     return 0
 
 
@@ -167,8 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "flight.png")
     s.add_argument("scenario")
     s.add_argument("--controller", default="st", choices=["st", "pd", "smc", "lee"])
-    s.add_argument("--wind", default=None,
-                   choices=["none", "persistent", "gust", "fan", "dryden", "constant"])
+    s.add_argument("--wind", default=None, choices=SIMULATE_WINDS,
+                   help="disturbance instead of the preset's (a constant wind needs a velocity: "
+                   "jaxquad.disturbances.ConstantWind(velocity=...) in Python)")
     s.add_argument("--gains", default=None, help="JSON object of gain values (or gains.json "
                    "from `jaxquad tune`)")
     s.add_argument("--duration", type=float, default=None, help="seconds")
@@ -221,6 +267,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         msg = str(e).replace("\r", "\\r").replace("\n", "\\n").replace("\x00", "\\x00")
         print(f"jaxquad: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as e:  # the system failed, not the input: a full disk while writing, ...
+        from ._io import os_error_line
+
+        msg = (os_error_line(e).replace("\r", "\\r").replace("\n", "\\n")
+               .replace("\x00", "\\x00"))
+        print(f"jaxquad: error: {msg}", file=sys.stderr)
+        return EXIT_IO
     except KeyboardInterrupt:
         print("jaxquad: interrupted", file=sys.stderr)
         return 130

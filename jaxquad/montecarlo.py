@@ -77,7 +77,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     "": {
         "scenario": (str, "circle", _ANY, "a preset name (jaxquad scenarios)"),
         "wind": (str, None, _ANY, "override the preset's disturbance (none, persistent, gust, "
-                 "fan, dryden, constant)"),
+                 "fan, dryden)"),
         "duration": (float, 30.0, ("in (0, 1e5] s", lambda v: 0 < v <= 1e5),
                      "seconds per flight (at least one control period)"),
         "draws": (int, 10000, ("in [1, 1e7]", lambda v: 1 <= v <= 10 ** 7),

@@ -21,7 +21,7 @@ def add_montecarlo_parser(sub) -> None:
 
 
 def cmd_montecarlo(args) -> int:
-    from ._io import check_out_dir
+    from ._io import check_out_dir, output_set
     from .montecarlo import OUTPUTS, StopForTest, load, run_study
 
     study = load(args.config)  # validated before anything is written
@@ -30,8 +30,11 @@ def cmd_montecarlo(args) -> int:
     stop = os.environ.get("JAXQUAD_MC_STOP_AFTER_CHUNKS")  # test hook: simulate a crash
     t0 = time.perf_counter()
     try:
-        summary = run_study(study, out, progress=not args.quiet, resume=args.resume,
-                            _stop_after_chunks=int(stop) if stop else None)
+        # summary.json, draws.npz and the plots land together or not at all (the chunk
+        # checkpoints are not in the set: --resume needs them on disk as they are written)
+        with output_set(out, OUTPUTS):
+            summary = run_study(study, out, progress=not args.quiet, resume=args.resume,
+                                _stop_after_chunks=int(stop) if stop else None)
     except StopForTest:  # die as a SIGKILL would, checkpoints on disk
         os.kill(os.getpid(), signal.SIGKILL)
     wall = time.perf_counter() - t0

@@ -52,8 +52,15 @@ def _altitude(z):
     return -np.asarray(z)
 
 
-def flight_figure(log, title: str = ""):
-    """3D path (NED shown with altitude up) and per-axis tracking of one logged run."""
+def flight_figure(log, title: str = "", fail_time: float | None = None):
+    """3D path (NED shown with altitude up) and per-axis tracking of one logged run.
+
+    Args:
+      log: the run's log (t, p, ref.p).
+      title: the figure's title.
+      fail_time: s, when the run failed (None: it did not): the title says "failed at X s" and
+        the time panels mark the moment.
+    """
     style()
     t = np.asarray(log.t)
     p, r = np.asarray(log.p), np.asarray(log.ref.p)
@@ -73,11 +80,17 @@ def flight_figure(log, title: str = ""):
         a.plot(t, sgn * r[:, i], "k--", lw=1, label="reference")
         a.plot(t, sgn * p[:, i], "C0", lw=1.2, label="vehicle")
         a.set_ylabel(labels[i])
+        if fail_time is not None:
+            a.axvline(fail_time, color="C3", ls=":", lw=1.2, label=f"failed ({fail_time:g} s)")
         if i == 0:
             legend_above(a)
     a.set_xlabel("time (s)")
+    if fail_time is not None:
+        # a failed run's metrics stop at the failure (all 0 if it came in the transient): the
+        # title must not read like a result
+        title = f"{title} (failed at {fail_time:g} s)" if title else f"failed at {fail_time:g} s"
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, **({"color": "C3"} if fail_time is not None else {}))
     fig.tight_layout()
     # tight_layout does not see a 3D axes' labels: room for its altitude label
     fig.subplots_adjust(wspace=0.35)

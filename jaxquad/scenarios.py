@@ -72,6 +72,8 @@ class Scenario:
 
     def with_wind(self, wind: str | Any) -> "Scenario":
         """The same flight under another disturbance family (a name from `WINDS` or a family)."""
+        if isinstance(wind, str) and wind not in WINDS:
+            raise JaxquadError(f"unknown wind {wind!r}; choose one of {', '.join(WINDS)}")
         family = dist.make(wind) if isinstance(wind, str) else wind
         return dataclasses.replace(self, disturbance=family)
 
@@ -79,8 +81,10 @@ class Scenario:
         return dataclasses.replace(self, **changes)
 
 
-# Disturbance names a user can give on the command line (DESIGN §4).
-WINDS = ("none", "persistent", "gust", "fan", "dryden", "constant")
+# Disturbance names a user can give on the command line and in config files (DESIGN §4).  Not
+# "constant": `ConstantWind`'s default velocity is zero, so by name it flew the undisturbed run;
+# a constant wind is given as a family, `ConstantWind(velocity=...)`, in Python.
+WINDS = ("none", "persistent", "gust", "fan", "dryden")
 
 # The paper's §3.3-3.4 simulations do not state their reference; we use a climbing helix (it
 # exercises all three axes and every yaw), started 0.3 m off the path so the convergence shows.

@@ -1,4 +1,6 @@
+import errno
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -7,6 +9,7 @@ import numpy as np
 import pytest
 
 from jaxquad.cli import main
+from jaxquad.errors import JaxquadError
 
 
 def test_simulate_writes_outputs(tmp_path):
@@ -16,6 +19,9 @@ def test_simulate_writes_outputs(tmp_path):
     for k in ["rmse_m", "max_abs_error_m", "attitude_error_mean", "chattering_index",
               "saturation_fraction", "failed"]:
         assert k in m
+    assert m["failed"] is False and m["fail_time_s"] is None
+    # the preset's own disturbance is recorded by its --wind name, not its class (was "NoWind")
+    assert m["wind"] == "none" and m["transient_s"] == 3.0  # capped at half the flight
     assert len(m["max_abs_error_m"]) == 3 and m["rmse_m"] < 0.01
     log = np.load(out / "log.npz")
     assert log["p"].shape == (1200, 3) and log["ref_p"].shape == (1200, 3)
@@ -159,3 +165,190 @@ def test_main_restores_the_callers_gc_thresholds(monkeypatch, capsys, tmp_path):
         assert gc.get_threshold() == (1234, 5, 6)
     finally:
         gc.set_threshold(*before)
+
+
+def _no_run(monkeypatch):
+    """Make a simulation that starts fail the test: a refusal must come before the run."""
+    import jaxquad.rollout
+
+    def ran(*a, **k):
+        raise AssertionError("the simulation ran before --out was refused")
+
+    monkeypatch.setattr(jaxquad.rollout, "simulate", ran)
+
+
+@pytest.mark.parametrize("make, word", [
+    (lambda t: (t / "link").symlink_to(t / "missing") or t / "link",
+     "link is a symlink to a missing target"),
+    (lambda t: (t / "link").symlink_to(t / "link") or t / "link", "link is a symlink loop"),
+    # a link above the folder: mkdir(parents=True) failed on it the same way
+    (lambda t: (t / "link").symlink_to(t / "missing") or t / "link" / "run",
+     "link is a symlink to a missing target"),
+    (lambda t: t / ("x" * 300), "cannot be used"),            # ENAMETOOLONG from exists()
+    (lambda t: t / ("x" * 300) / "run", "cannot be used"),
+], ids=["dangling", "loop", "dangling-above", "too-long", "too-long-above"])
+def test_out_that_cannot_be_made_is_refused_before_the_run(tmp_path, capsys, monkeypatch,
+                                                           make, word):
+    """A dangling symlink or a symlink loop as --out (or above it) passed the check and failed
+    in mkdir after the whole run (a FileExistsError traceback); a name too long for the OS was an
+    OSError traceback from exists(): now one line, exit 2, before the run, the link untouched."""
+    _no_run(monkeypatch)
+    out = make(tmp_path)
+    before = sorted(os.listdir(tmp_path))
+    assert main(["simulate", "circle", "--duration", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("jaxquad: error: --out") and len(err.splitlines()) == 1, err
+    assert word in err and len(err) < 400, err  # a 300-character name is shown cut
+    assert sorted(os.listdir(tmp_path)) == before and not (tmp_path / "missing").exists()
+
+
+def _full_disk_writer(f):
+    f.write(b"the first bytes")
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def test_simulate_outputs_land_as_a_set_or_not_at_all(tmp_path, capsys, monkeypatch):
+    """A write that fails (the disk full) in the middle of simulate's outputs: one line, exit 1,
+    and the folder holds the earlier run's three files, byte for byte, and no temporaries (it
+    held the new log.npz beside the old metrics.json, after a traceback); a fresh folder is not
+    left behind.  Then a good run replaces all three."""
+    import jaxquad._io as _io
+    from jaxquad.cli import SIMULATE_OUTPUTS
+
+    out = tmp_path / "run"
+    assert main(["simulate", "circle", "--duration", "1", "--out", str(out)]) == 0
+    old = {n: (out / n).read_bytes() for n in SIMULATE_OUTPUTS}
+    # another wind: every new file differs from the old one (a leaked one would show)
+    argv = ["simulate", "circle", "--duration", "1", "--wind", "persistent"]
+    failing = {"save_figure": lambda fig, path, **k: _io.atomic_write(path, _full_disk_writer),
+               "write_json": lambda path, obj: _io.atomic_write(path, _full_disk_writer)}
+    for helper, name in [("save_figure", "flight.png"), ("write_json", "metrics.json")]:
+        with monkeypatch.context() as mp:
+            mp.setattr(_io, helper, failing[helper])
+            for target in (out, tmp_path / "fresh" / "run"):
+                capsys.readouterr()
+                assert main(argv + ["--out", str(target)]) == 1, helper
+                err = capsys.readouterr().err.strip()
+                assert err.startswith("jaxquad: error:") and len(err.splitlines()) == 1, err
+                assert os.strerror(errno.ENOSPC) in err and name in err, err
+        assert sorted(os.listdir(out)) == sorted(SIMULATE_OUTPUTS), helper
+        assert {n: (out / n).read_bytes() for n in SIMULATE_OUTPUTS} == old, helper
+        assert not (tmp_path / "fresh").exists(), helper
+    assert main(argv + ["--out", str(out)]) == 0
+    assert sorted(os.listdir(out)) == sorted(SIMULATE_OUTPUTS)
+    assert all((out / n).read_bytes() != old[n] for n in SIMULATE_OUTPUTS)
+    assert json.loads((out / "metrics.json").read_text())["wind"] == "persistent"
+
+
+def test_output_set_defers_only_its_files(tmp_path):
+    """Inside `output_set` the set's files stay temporaries (the old content is what a reader
+    sees) and other files are written at once; at the end all are renamed; an error removes the
+    temporaries, keeps the old files, and an OSError becomes a one-line OutputError."""
+    from jaxquad import _io
+
+    (tmp_path / "a.json").write_text("old a")
+    with _io.output_set(tmp_path, ("a.json", "b.txt")):
+        _io.write_json(tmp_path / "a.json", {"new": 1})
+        _io.write_text(tmp_path / "b.txt", "first")
+        _io.write_text(tmp_path / "b.txt", "second")  # written twice: the last one lands
+        _io.write_text(tmp_path / "checkpoint.txt", "now")
+        assert (tmp_path / "a.json").read_text() == "old a" and not (tmp_path / "b.txt").exists()
+        assert (tmp_path / "checkpoint.txt").read_text() == "now"
+        assert len([p for p in os.listdir(tmp_path) if p.endswith(".tmp")]) == 2
+    assert json.loads((tmp_path / "a.json").read_text()) == {"new": 1}
+    assert (tmp_path / "b.txt").read_text() == "second"
+    assert sorted(os.listdir(tmp_path)) == ["a.json", "b.txt", "checkpoint.txt"]
+
+    for exc in (OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)), RuntimeError("a bug")):
+        with pytest.raises(_io.OutputError if isinstance(exc, OSError) else RuntimeError) as e:
+            with _io.output_set(tmp_path, ("a.json", "b.txt")):
+                _io.write_text(tmp_path / "a.json", "lost")
+                raise exc
+        assert len(str(e.value).splitlines()) == 1
+        assert sorted(os.listdir(tmp_path)) == ["a.json", "b.txt", "checkpoint.txt"]
+        assert json.loads((tmp_path / "a.json").read_text()) == {"new": 1}
+    # outside a set, a helper writes at once again
+    _io.write_text(tmp_path / "a.json", "direct")
+    assert (tmp_path / "a.json").read_text() == "direct"
+
+
+def test_montecarlo_outputs_land_as_a_set(tmp_path, capsys, monkeypatch):
+    """montecarlo's five outputs go through the same set: a plot that cannot be written leaves
+    none of them (the draws and the first plot were on disk), one line, exit 1."""
+    import jaxquad._io as _io
+    from jaxquad.montecarlo import OUTPUTS
+
+    cfg = tmp_path / "m.toml"
+    cfg.write_text("duration = 0.5\ndraws = 2\n")
+    real = _io.save_figure
+
+    def full_disk(fig, path, **kw):
+        if Path(path).name == "error_envelope.png":
+            return _io.atomic_write(path, _full_disk_writer)
+        return real(fig, path, **kw)
+
+    monkeypatch.setattr(_io, "save_figure", full_disk)
+    out = tmp_path / "mc"
+    assert main(["montecarlo", str(cfg), "--quiet", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "error_envelope.png" in err, err
+    left = os.listdir(out) if out.exists() else []
+    assert not [n for n in left if n in OUTPUTS or n.endswith(".tmp")], left
+
+
+def test_simulate_wind_choices_do_nothing_silently(capsys):
+    """`--wind constant` flew ConstantWind's zero velocity, the run of `--wind none`: no wind
+    name means that now (simulate, config files, scenarios.get), and `jaxquad scenarios` lists
+    the names simulate offers."""
+    from jaxquad import scenarios as scn
+    from jaxquad.cli import SIMULATE_WINDS
+
+    assert SIMULATE_WINDS == scn.WINDS and "constant" not in scn.WINDS
+    with pytest.raises(JaxquadError, match="unknown wind 'constant'; choose one of none, "):
+        scn.get("circle", wind="constant")
+    assert main(["simulate", "circle", "--wind", "constant", "--out", "never"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "invalid choice: 'constant'" in err and len(err.splitlines()) == 1
+    assert main(["scenarios"]) == 0
+    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("winds")]
+    assert line and f": {', '.join(SIMULATE_WINDS)} " in line[0] and "velocity" in line[0]
+    assert not Path("never").exists()
+
+
+def test_wind_name_is_the_cli_name():
+    """metrics.json's wind: the --wind given, else the WINDS name of the preset's family (it
+    was the class name, "NoWind", beside "none" for the same flight); a family with no name
+    keeps its class name."""
+    from jaxquad import disturbances as dist
+    from jaxquad import scenarios as scn
+    from jaxquad.cli import wind_name
+
+    assert wind_name(scn.get("circle").disturbance) == "none"
+    assert wind_name(scn.get("hover-fan").disturbance) == "fan"
+    assert wind_name(scn.get("sim-gust").disturbance) == "gust"
+    assert wind_name(scn.get("hover-fan").disturbance, "dryden") == "dryden"
+    assert wind_name(dist.Combined((dist.PersistentWind(), dist.NoWind()))) == "Combined"
+
+
+def test_failed_run_records_when_and_says_so_in_the_title(tmp_path, monkeypatch):
+    """A run that fails inside the transient has every metric 0: metrics.json's fail_time_s
+    (before transient_s) tells it from a perfect run, and the figure's title says it failed."""
+    import jaxquad.plots as plots
+
+    titles, real = [], plots.flight_figure
+
+    def recording(*a, **k):
+        fig = real(*a, **k)
+        titles.append(fig._suptitle.get_text())
+        return fig
+
+    monkeypatch.setattr(plots, "flight_figure", recording)
+    gf = tmp_path / "g.json"
+    gf.write_text(json.dumps({"H_a": 1e7}))  # diverges within a second
+    out = tmp_path / "o"
+    assert main(["simulate", "circle", "--duration", "2", "--integrator", "euler",
+                 "--gains", str(gf), "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["failed"] is True and m["rmse_m"] == 0.0
+    assert 0 < m["fail_time_s"] < m["transient_s"] == 1.0, m
+    assert f"failed at {m['fail_time_s']:g} s" in titles[0] and "RMSE" not in titles[0], titles

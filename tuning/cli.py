@@ -14,14 +14,18 @@ def add_tune_parser(sub) -> None:
 
 
 def cmd_tune(args) -> int:
-    from jaxquad._io import check_out_dir
+    from jaxquad._io import check_out_dir, output_set
 
     from .config import load
     from .loop import OUTPUTS, run
 
     cfg = load(args.config)  # validated before anything is written
     out = check_out_dir(args.out, files=OUTPUTS)
-    res = run(cfg, out, resume=args.resume, progress=not args.quiet)
+    # The results land together or not at all; the checkpoint files are left out of the set,
+    # since --resume needs each one on disk the moment it is written.
+    results = tuple(n for n in OUTPUTS if not n.startswith("checkpoint."))
+    with output_set(out, results):
+        res = run(cfg, out, resume=args.resume, progress=not args.quiet)
     v = res["validation"]
     print(f"tuned {res['controller']} on {res['scenario']}: validation RMSE "
           f"{v['initial_rmse_m'] * 100:.3f} -> {v['tuned_rmse_m'] * 100:.3f} cm "
