@@ -102,8 +102,18 @@ class Controller(NamedTuple):
 
 
 def _check_gains(obj: Any, positive: tuple[str, ...], nonneg: tuple[str, ...] = ()) -> None:
+    """Validate a gains dataclass in its `__post_init__`, first turning list / tuple gains into
+    float arrays in place (`_sequence_to_array`).
+
+    Args:
+      obj: the gains dataclass being constructed (or `dataclasses.replace`d).
+      positive, nonneg: the names of the gains that must be > 0, >= 0.
+    """
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
+        if type(v) in (list, tuple):
+            v = _sequence_to_array(f.name, v)
+            object.__setattr__(obj, f.name, v)  # frozen dataclass
         if v is None:
             continue
         a = concrete_array(v)
@@ -118,6 +128,32 @@ def _check_gains(obj: Any, positive: tuple[str, ...], nonneg: tuple[str, ...] = 
             raise JaxquadError(f"gain {f.name} must be > 0 (got {a.tolist()})")
         if f.name in nonneg and not np.all(a >= 0):
             raise JaxquadError(f"gain {f.name} must be >= 0 (got {a.tolist()})")
+
+
+def _sequence_to_array(name: str, v: list | tuple) -> Array:
+    """A gain given as a Python list or tuple, as a JAX array of a float dtype.
+
+    Why: the laws apply `jnp.sqrt` and tracer arithmetic to the gains, which a list does not
+    support (`list * Tracer` is a TypeError), so `STGains(k_n=[1, 2, 3])` passed validation and
+    then failed in the first rollout.  Only exact lists and tuples are converted: arrays,
+    scalars, tracers (a `dataclasses.replace` inside a trace runs `__post_init__` too) and
+    other leaf types are left as they are; JAX's unflatten bypasses `__post_init__` altogether
+    (`_pytree.pytree_dataclass`).  `jnp.asarray` rather than NumPy, so that a list holding
+    tracers is stacked, not refused.  Integers become the default float (a gradient needs a
+    float leaf).
+
+    Args:
+      name: the gain's name (for the error message).
+      v: the list or tuple of numbers: 3 per-axis values (or 1), in the gain's own units.
+    """
+    try:
+        a = jnp.asarray(v)
+    except (TypeError, ValueError):
+        raise JaxquadError(f"gain {name} must be a scalar or 3 per-axis values "
+                           f"(got {v!r})") from None
+    if a.dtype.kind not in "iuf":
+        raise JaxquadError(f"gain {name} must be a number or numbers (got {v!r})")
+    return a if a.dtype.kind == "f" else a.astype(float)
 
 
 @pytree_dataclass
@@ -163,8 +199,10 @@ class PDGains:
 
     Attributes: kp_n (1/s^2), kd_n (1/s), kp_a (1/s^2), kd_a (1/s); scalars or per-axis.
     All four are the Ziegler-Nichols gains of `jaxquad.ziegler_nichols.tune()` (cascade ZN;
-    a test checks tune() reproduces them).  Attitude (P rule 0.5 Ku per loop, with the 200 Hz
-    hold and one-period transport delay): rate loop Ku = 200, Tu = 0.030 s -> K_rate = 100 =
+    tests/test_ziegler_nichols.py runs tune()'s two halves, `tune_attitude()` with 20 bisection
+    steps and `tune_navigation()` on its gains, and checks each default within 3 % of the gain
+    they give).  Attitude (P rule 0.5 Ku per loop, with the 200 Hz hold and one-period
+    transport delay): rate loop Ku = 200, Tu = 0.030 s -> K_rate = 100 =
     kd_a; angle loop Ku = 94.6, Tu = 0.050 s -> K_att = 47.3, kp_a = K_rate K_att = 4730.6.
     Navigation (on the flight loop itself, the start of sim-nominal: 0.31 m/s and 0.47 m steps,
     saturations active): velocity Ku = 21.78, ZN "no overshoot" gain 0.2 Ku -> K_vel = 4.356 =
@@ -330,8 +368,10 @@ def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, s
         # the yaw moves at the reference's yaw rate (a fixed heading that turns, or the hover
         # fallback's; without it Omega_d missed that rate)
         yaw_rate = jnp.broadcast_to(jnp.asarray(ref.yaw_rate, yaw.dtype), yaw.shape)
-        tangents = (state.v, jax.lax.stop_gradient(a_est), ref.v, ref.a, ref.j, yaw_rate,
-                    extra_rate)
+        # a_est depends on the gains (through u_n0) and the state: its tangent is carried as
+        # is, so jax.grad of a rates="jvp" rollout is the rollout's own derivative (a
+        # stop_gradient here had cut that path: 14-57 % off central differences for the ST)
+        tangents = (state.v, a_est, ref.v, ref.a, ref.j, yaw_rate, extra_rate)
         R_d, dR_d, (u_n, sat) = jax.jvp(frame, primals, tangents, has_aux=True)
         Omega_d = so3.skew_vee(so3.matTmul(R_d, dR_d))
         dOmega_d = (Omega_d - Omega_d_prev) / dt
@@ -577,15 +617,48 @@ def smc(rates: str = "fd", heading: str = "tangent") -> Controller:
     return Controller(init, update, SMCGains, "smc", heading, batch_last=True)
 
 
+def _lee_attitude(gains: LeeGains, params: VehicleParams, R: Array, Omega: Array, R_d: Array,
+                  Omega_d: Array, dOmega_d: Array) -> tuple[Array, Array, Array, Array]:
+    """Lee, Leok & McClamroch's attitude law (CDC 2010), its gains per unit inertia.
+
+    M = Omega x J Omega + J u_a,  u_a = -k_R e_R - k_Omega e_Omega - hat(Omega) R^T R_d Omega_d
+    + R^T R_d dOmega_d (the paper's k_R e_R, N m, is J (k_R e_R) here: `LeeGains`).  A seam
+    of its own so that a test can drive it with any Omega_d and dOmega_d (`lee`'s default
+    rates="fd" always passes dOmega_d = 0).
+
+    Args:
+      gains: `LeeGains` (k_R 1/s^2, k_Omega 1/s; scalars or (3,) per body axis).
+      params: `VehicleParams` (its inertia J, (3, 3) kg m^2, body).
+      R, R_d: (3, 3) attitude and desired attitude, body FRD -> NED.
+      Omega, Omega_d: (3,) body rate and desired rate (Omega_d in the desired frame), rad/s.
+      dOmega_d: (3,) desired angular acceleration (desired frame), rad/s^2.
+
+    Returns:
+      (torque M (3,) N m body, u_a (3,) rad/s^2 body, e_R (3,), e_Omega (3,) rad/s).
+    """
+    e_R, e_W, Q = attitude_errors(R, R_d, Omega, Omega_d)
+    u_a = (-gains.k_R * e_R - gains.k_Omega * e_W
+           + _geometric_feedforward(Q, Omega, Omega_d, dOmega_d))
+    return _torque(params, Omega, u_a), u_a, e_R, e_W
+
+
 @functools.lru_cache(maxsize=None)
 def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
     """Lee, Leok & McClamroch (CDC 2010) geometric tracking control on SE(3), gains per unit
     mass / inertia: b3d from a PD position law, b1d from the heading (as DESIGN §3c),
-    M = Omega x J Omega + J (-k_R e_R - k_Omega e_Omega + ff).
+    M = Omega x J Omega + J (-k_R e_R - k_Omega e_Omega + ff),
+    ff = -hat(Omega) R^T R_d Omega_d + R^T R_d dOmega_d (`_lee_attitude`).
 
     Args:
       rates, heading: as in `super_twisting` ("fd" or "jvp" desired rates; "tangent" or
-        "fixed" heading).
+        "fixed" heading).  With the default rates="fd", dOmega_d = 0: the law drops Lee's
+        R^T R_d dOmega_d term, so it is not the published controller (rates="jvp" keeps the
+        term, dOmega_d a backward difference of the exact Omega_d).  `_desired`'s reason, "the
+        ST absorbs the rest" (DESIGN §3e), does not hold here: Lee has no robust term, and
+        only the k_R, k_Omega feedback answers for what is dropped.  "fd" stays the default
+        (as for every controller here; the recorded benchmarks use it): it still tracked
+        better, measured on the lemniscate and circle presets (no wind), default gains, rk4:
+        RMSE 0.50 mm fd vs 0.72 mm jvp, and 0.78 vs 1.13 mm.
 
     Returns a `Controller` (its gains: `LeeGains`).
     """
@@ -601,11 +674,10 @@ def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
     def update(gains, params, cs, state, ref, dt):
         R_d, Omega_d, dOmega_d, u_n, sat = _desired(un_fn_of(gains), params, heading, rates,
                                                     state, ref, cs.R_d, cs.Omega_d, dt)
-        e_R, e_W, Q = attitude_errors(state.R, R_d, state.Omega, Omega_d)
-        u_a = (-gains.k_R * e_R - gains.k_Omega * e_W
-               + _geometric_feedforward(Q, state.Omega, Omega_d, dOmega_d))
+        torque, u_a, e_R, e_W = _lee_attitude(gains, params, state.R, state.Omega, R_d,
+                                              Omega_d, dOmega_d)
         s_n = (state.v - ref.v) + gains.k_x / gains.k_v * (state.p - ref.p)
-        out = ControlOutput(_thrust(params, u_n, state.R), _torque(params, state.Omega, u_a),
+        out = ControlOutput(_thrust(params, u_n, state.R), torque,
                             u_n, u_a, s_n, e_W + gains.k_R / gains.k_Omega * e_R, R_d, Omega_d,
                             sat)
         return _CascadeState(R_d, Omega_d), out

@@ -212,9 +212,11 @@ class Log(NamedTuple):
 
     t (s); p, v (3,) NED, m and m/s; R, R_d (3, 3) body FRD -> NED; Omega, Omega_d (3,) body,
     rad/s; ref (`Reference`, NED); s_n (3,) m/s and s_a (3,) rad/s, the sliding variables (or
-    a baseline's error combinations); u_n (3,) m/s^2 NED, u_a (3,) rad/s^2 body; thrust (N);
-    rotor (4,) commanded and clipped rotor thrusts (N); yaw (rad); wind (3,) NED m/s, at the
-    vehicle; sat_rotor, sat_un (bool: a rotor clipped; u_n saturated by the Theorem 1 guard).
+    a baseline's error combinations); u_n (3,) m/s^2 NED, u_a (3,) rad/s^2 body; thrust (N,
+    the command); rotor (4,) rotor thrusts after clipping to [f_min, f_max], the ones the
+    physics flies (N; the commanded, unclipped thrusts are not logged); yaw (rad); wind (3,) NED
+    m/s, at the vehicle; sat_rotor () bool, one flag per step: some rotor was clipped; sat_un
+    () bool: u_n saturated by the Theorem 1 guard.
     """
 
     t: Array
@@ -776,7 +778,8 @@ def simulate(scenario="circle", controller="st", gains=None, params=None, key=No
       controller: "st" | "pd" | "smc" | "lee" or a `Controller`.
       gains: the controller's gains (pytree or {name: value}); None for its defaults.
       params: `VehicleParams` (default AR.Drone 2.0).
-      key: PRNG key for the disturbance draw; None for the nominal (paper) draw.
+      key: PRNG key for the disturbance draw; None for the nominal (paper) draw (in
+        `simulate_batch`, None means random draws from key 0 instead).
       wind: override the scenario's disturbance ("none", "persistent", "gust", "fan", ...).
       duration: fly the scenario for this long, s (None: the preset's).  As
         `scenarios.with_duration`: the metrics' transient is capped at half the flight and a
@@ -810,8 +813,14 @@ def simulate_batch(scenario="circle", controller="st", gains=None, params=None, 
         have a leading axis n (a (n,) or (n, 3) array; a plain number is shared), or a gain
         pytree whose leaves have a leading axis n (`controllers.stack_gains`).
       params: one `VehicleParams` for every run, or with batch_params=True a list of n of
-        them, or one whose leaves have a leading axis n.
-      key: PRNG key of the disturbance draws (default key 0); n: the number of runs.
+        them, or one whose leaves have a leading axis n.  Each run's controller is given that
+        run's true parameters (the same `params` go to the control law and to the physics): a
+        batch over vehicles models no parameter error.  For a controller designed for other
+        parameters than it flies, see `montecarlo.with_sensing(con, model=...)` (the
+        Monte-Carlo study's vehicle uncertainty uses it).
+      key: PRNG key of the disturbance draws; None means random draws from key 0
+        (`jax.random.key(0)`), not the nominal draw that `simulate` flies with key=None.
+        n: the number of runs.
       log: keep the time series (B, steps, ...) as well as the metrics.
 
     Returns:

@@ -33,6 +33,30 @@ def test_gain_validation():
         C.make("pid")
 
 
+@pytest.mark.parametrize("controller, lists", [
+    ("st", {"k_n": [1.5, 2.5, 4.0], "H_n": (3.0, 4.0, 5.0)}),
+    ("lee", {"k_x": [3.0, 4.0, 5.0], "k_R": (100.0, 120.0, 80.0)})])
+def test_list_gains_fly_as_the_same_values_as_arrays(controller, lists):
+    """Per-axis gains given as Python lists / tuples become arrays at construction: the flight
+    is the one with the same values as jnp arrays, bit for bit (a list passed validation and
+    then raised TypeError in the first rollout: jnp.sqrt(H_n), list * Tracer)."""
+    cls = C.make(controller).default_gains
+    g_list = cls(**lists)
+    g_arr = cls(**{k: jnp.asarray(v) for k, v in lists.items()})
+    for k in lists:
+        assert isinstance(getattr(g_list, k), jax.Array), k
+    a = simulate("circle", controller, g_list, duration=1.0).log
+    b = simulate("circle", controller, g_arr, duration=1.0).log
+    assert np.ptp(np.asarray(a.p), axis=0).max() > 0.1  # it flew
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # dataclasses.replace takes the same path; integers become floats (a gradient needs them)
+    g = dataclasses.replace(cls(), **{next(iter(lists)): [1, 2, 3]})
+    assert jnp.issubdtype(getattr(g, next(iter(lists))).dtype, jnp.floating)
+    with pytest.raises(JaxquadError, match="scalar or 3 per-axis"):
+        cls(**{next(iter(lists)): [1.0, [2.0, 3.0]]})
+
+
 def test_st_term_smooth_with_finite_gradient():
     g = jax.grad(lambda s: C.st_term(s, 0.0, 2.0, 20.0))(0.0)
     assert np.isfinite(g) and g == 0.0
@@ -57,6 +81,81 @@ def test_attitude_errors_match_lee(x64):
     np.testing.assert_allclose(e_R, 0.5 * np.array([M[2, 1], M[0, 2], M[1, 0]]), atol=1e-12)
     np.testing.assert_allclose(e_W, np.array([0.1, 0.2, 0.3]) - np.asarray(R).T @ np.asarray(R_d)
                                @ np.array([0.0, 0.1, 0]), atol=1e-12)
+
+
+def _hat(w):
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def _vee(S):
+    return np.array([S[2, 1], S[0, 2], S[1, 0]])
+
+
+def _rotation(w):
+    """exp(hat(w)) by Rodrigues' formula (NumPy, independent of so3)."""
+    th = np.linalg.norm(w)
+    K = _hat(w / th)
+    return np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * K @ K
+
+
+def _lee_moment(J, k_R, k_W, R, W, R_d, W_d, dW_d):
+    """Lee, Leok & McClamroch (CDC 2010)'s moment, written out here with the gains per unit
+    inertia (`LeeGains`): M = W x J W + J (-k_R e_R - k_W e_W - hat(W) R^T R_d W_d
+    + R^T R_d dW_d), e_R = vee(R_d^T R - R^T R_d) / 2, e_W = W - R^T R_d W_d (R body FRD -> NED,
+    W body, W_d and dW_d in the desired frame)."""
+    e_R = 0.5 * _vee(R_d.T @ R - R.T @ R_d)
+    e_W = W - R.T @ R_d @ W_d
+    ff_W, ff_dW = -_hat(W) @ R.T @ R_d @ W_d, R.T @ R_d @ dW_d
+    return np.cross(W, J @ W) + J @ (-k_R * e_R - k_W * e_W + ff_W + ff_dW), (J @ ff_W,
+                                                                              J @ ff_dW)
+
+
+def test_lee_torque_matches_lee_leok_mcclamroch(x64):
+    """Lee's attitude law against the paper's formula written out in the test, at a random
+    state with nonzero Omega, Omega_d and dOmega_d, a full (non-diagonal) inertia and per-axis
+    gains: that pins the feed-forward's signs (the circle tracks even with it negated) and
+    where J enters (the gains are per unit inertia, J^-1 (M - Omega x J Omega) = u_a)."""
+    from jaxquad import rollout as ro
+
+    rng = np.random.default_rng(3)
+    J = np.array([[2.2e-3, 1.0e-4, -6.0e-5], [1.0e-4, 2.9e-3, 8.0e-5],
+                  [-6.0e-5, 8.0e-5, 5.3e-3]])
+    params = ro.default_params().replace(inertia=jnp.asarray(J))
+    k_R, k_W = np.array([120.0, 90.0, 40.0]), np.array([18.0, 15.0, 9.0])
+    gains = C.LeeGains(k_R=k_R, k_Omega=k_W)
+    R = _rotation(rng.normal(size=3))
+    R_d = R @ _rotation(0.6 * rng.normal(size=3))  # an error inside Lee's region (< 90 deg)
+    W, W_d, dW_d = 2.0 * rng.normal(size=3), 2.0 * rng.normal(size=3), 20.0 * rng.normal(size=3)
+    M, u_a, e_R, e_W = C._lee_attitude(gains, params, *map(jnp.asarray, (R, W, R_d, W_d, dW_d)))
+    want, J_ff = _lee_moment(J, k_R, k_W, R, W, R_d, W_d, dW_d)
+    for term in J_ff:  # both feed-forward terms weigh (a sign error moves M by 2 |term|)
+        assert np.linalg.norm(term) > 0.05 * np.linalg.norm(want), (J_ff, want)
+    np.testing.assert_allclose(M, want, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(np.linalg.solve(J, np.asarray(M) - np.cross(W, J @ W)), u_a,
+                               rtol=1e-12)
+    # per unit inertia: the same gains on a vehicle twice as heavy give twice the moment
+    M2 = C._lee_attitude(gains, params.replace(inertia=2.0 * jnp.asarray(J)),
+                         *map(jnp.asarray, (R, W, R_d, W_d, dW_d)))[0]
+    np.testing.assert_allclose(M2, 2.0 * np.asarray(M), rtol=1e-12)
+
+    # and `lee().update` applies that law to its own R_d, Omega_d and dOmega_d: 0 for
+    # rates="fd", the backward difference of Omega_d for "jvp"
+    sc = scn.get("circle")
+    state = ro.initial_state(sc, params)
+    state = state._replace(p=state.p + jnp.array([0.05, -0.02, 0.01]),
+                           R=jnp.asarray(_rotation(np.array([0.1, -0.05, 0.2]))),
+                           Omega=jnp.asarray(W))
+    ref, dt = sc.trajectory(jnp.float64(0.3)), 5e-3
+    for rates in ("fd", "jvp"):
+        con = C.lee(rates=rates)
+        cs = con.init(gains, params, state, sc.trajectory(jnp.float64(0.3 - dt)))
+        _, out = con.update(gains, params, cs, state, ref, dt)
+        dOmega_d = (np.zeros(3) if rates == "fd"
+                    else (np.asarray(out.Omega_d) - np.asarray(cs.Omega_d)) / dt)
+        assert np.abs(out.Omega_d).max() > 0.05, rates
+        want = _lee_moment(J, k_R, k_W, np.asarray(state.R), W, np.asarray(out.R_d),
+                           np.asarray(out.Omega_d), dOmega_d)[0]
+        np.testing.assert_allclose(out.torque, want, rtol=1e-10, atol=1e-14, err_msg=rates)
 
 
 def _hover_with_attitude_error(deg):

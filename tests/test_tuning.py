@@ -156,17 +156,21 @@ def test_reverse_mode_gradient_has_no_index_slice_transposes():
 @pytest.mark.parametrize("scenario, remat, measure", [
     ("circle", {"remat_chunk": 50}, "all"),
     ("sim-gust", {"remat_steps": True, "adjoint": "hand"}, "cost"),  # the tuner's reverse mode
-    ("sim-gust", {"remat_chunk": 12, "adjoint": "hand"}, "cost")])  # bench's reverse_chunked
+    ("sim-gust", {"remat_chunk": 12, "adjoint": "hand"}, "cost"),  # bench's reverse_chunked
+    ("circle", {"rates": "jvp"}, "all")])  # exact desired rates: a_est's tangent carried
 def test_gradient_matches_central_differences_float64(x64, scenario, remat, measure):
     """jax.grad of the objective vs central differences, all four ST gains, 2 s horizon, through
     checkpointed chunks, and as the tuner's reverse mode runs it: checkpointed control steps
     (or chunks of them, `tune.remat_chunk`), the soa physics with its hand-written adjoint
-    (`gradient_config`), the rollouts measuring the objective's terms only."""
+    (`gradient_config`), the rollouts measuring the objective's terms only; and with exact
+    desired rates (rates="jvp")."""
     sc = scn.get(scenario, wind="persistent" if scenario == "circle" else None, duration=2.0)
     if scenario == "sim-gust":  # the gust in mid-horizon, the transient included
         sc = sc.replace(disturbance=dataclasses.replace(sc.disturbance, t_window=(0.6, 1.4)))
     params = ro.default_params(jnp.float64)
-    cfg = ro.RolloutConfig(sc, C.super_twisting(), log=False, integrator="euler", **remat)
+    remat = dict(remat)
+    con = C.super_twisting(rates=remat.pop("rates", "fd"))
+    cfg = ro.RolloutConfig(sc, con, log=False, integrator="euler", **remat)
     if cfg.adjoint == "hand":
         # the tuner's models (`Tuner`: exact_models, gradient_config); with the default
         # aerodynamics="full" the rollout would fall back to JAX's adjoint
