@@ -344,7 +344,9 @@ def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, s
     is saturated with `freeze_extra` (an anti-windup integrator stands still then); exact for
     that estimated acceleration, which leaves out drag); dOmega_d by a backward difference of
     that Omega_d.  rates = "fd" (the controllers' default): the paper's finite difference of
-    R_d (experiments, §4) with dOmega_d = 0, the ST absorbing the rest (DESIGN §3e).
+    R_d (experiments, §4) with dOmega_d = 0, the ST absorbing the rest (DESIGN §3e).  rates =
+    "fd2": the same Omega_d, and dOmega_d by a backward difference of it (both derivatives by
+    finite differences, as the paper's experiments could have taken them).
     `fence`: see `Controller`.
     """
     g = params.gravity
@@ -375,13 +377,16 @@ def _desired(un_fn: Callable, params: VehicleParams, heading: str, rates: str, s
         R_d, dR_d, (u_n, sat) = jax.jvp(frame, primals, tangents, has_aux=True)
         Omega_d = so3.skew_vee(so3.matTmul(R_d, dR_d))
         dOmega_d = (Omega_d - Omega_d_prev) / dt
-    elif rates == "fd":
+    elif rates in ("fd", "fd2"):
         R_d, (u_n, sat) = frame(*primals)
         R_d, u_n = fence((R_d, u_n))
         Omega_d = fence(_rates_fd(R_d, R_d_prev, dt))
-        dOmega_d = jnp.zeros_like(Omega_d)
+        if rates == "fd":
+            dOmega_d = jnp.zeros_like(Omega_d)
+        else:
+            dOmega_d = (Omega_d - Omega_d_prev) / dt
     else:
-        raise ValueError(f"unknown desired-rate method {rates!r}; use 'jvp' or 'fd'")
+        raise ValueError(f"unknown desired-rate method {rates!r}; use 'fd', 'fd2' or 'jvp'")
     return R_d, Omega_d, dOmega_d, u_n, sat
 
 
@@ -394,9 +399,11 @@ def _initial_frame(un_fn, params, heading, state, ref, extra):
 
 def _initial_rates(un_fn, params, heading, rates, state, ref, R_d, extra=None, extra_rate=None,
                    freeze_extra: bool = False):
-    """Omega_d before the first step: 0 for rates="fd"; for "jvp" the exact Omega_d of the first
-    step itself, so that its backward difference dOmega_d starts at 0 (from 0 it was a one-step
-    spike of Omega_d / dt: 50 rad/s^2 in yaw at the circle's start, past the rotors' range)."""
+    """Omega_d before the first step: 0 for rates="fd" / "fd2" (the first step's R_d is the
+    initial frame, so its finite difference starts at 0); for "jvp" the exact Omega_d of the
+    first step itself, so that its backward difference dOmega_d starts at 0 (from 0 it was a
+    one-step spike of Omega_d / dt: 50 rad/s^2 in yaw at the circle's start, past the rotors'
+    range)."""
     z = jnp.zeros_like(state.p)
     if rates != "jvp":
         return z
@@ -425,8 +432,9 @@ def _c_times(Q: Array, e_W: Array) -> Array:
 
 def _check_options(rates: str, heading: str) -> None:
     """A factory's options, checked where the controller is built (not deep in a trace)."""
-    if rates not in ("fd", "jvp"):
-        raise JaxquadError(f"unknown desired-rate method rates={rates!r}; use 'fd' or 'jvp'")
+    if rates not in ("fd", "fd2", "jvp"):
+        raise JaxquadError(f"unknown desired-rate method rates={rates!r}; use 'fd', 'fd2' or "
+                           f"'jvp'")
     if heading not in ("tangent", "fixed"):
         raise JaxquadError(f"unknown heading mode heading={heading!r}; use 'tangent' or "
                            f"'fixed'")
@@ -452,12 +460,15 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
 
     Args:
       surface: "corrected" (default) or "paper".
-      rates: "fd" (default) -- the paper's finite difference of R_d with dOmega_d = 0 -- or
-        "jvp" (Omega_d exact by forward-mode differentiation of the guidance map).  "fd" is the
-        default because it measured better in every preset (circle with the persistent wind,
-        rk4: RMSE 1.0 vs 2.4 mm, chattering 0.09 vs 0.47 N/s): the exact derivative also carries
-        the fast ST switching term into Omega_d, and its backward-differenced dOmega_d adds
-        noise, while the one-step lag of "fd" is absorbed by the ST.
+      rates: "fd" (default) -- the paper's finite difference of R_d with dOmega_d = 0 --,
+        "fd2" (the same Omega_d, and dOmega_d by a finite difference of it) or "jvp" (Omega_d
+        exact by forward-mode differentiation of the guidance map, dOmega_d by a finite
+        difference of it).  "fd" is the default because it measured better in every preset
+        (circle with the persistent wind, rk4: RMSE 1.0 vs 2.4 mm, chattering 0.09 vs 0.47
+        N/s): the exact derivative also carries the fast ST switching term into Omega_d, and
+        its backward-differenced dOmega_d adds noise, while the one-step lag of "fd" is
+        absorbed by the ST.  Its dOmega_d = 0 for the same reason: the second difference of
+        R_d is mostly noise ("fd2": RMSE 1.03 mm as "fd"'s, chattering 1.08 N/s, 12x).
       heading: "tangent" (default; yaw along the path) or "fixed" (the reference's yaw).
       anti_windup: freeze the position integrator w_n while u_n is saturated.
     """
@@ -542,7 +553,7 @@ def pd(rates: str = "fd", heading: str = "tangent") -> Controller:
     tau = Omega x J Omega + J (kp_a e_eta - kd_a (Omega - Omega_d)).
 
     Args:
-      rates, heading: as in `super_twisting` ("fd" or "jvp" desired rates; "tangent" or
+      rates, heading: as in `super_twisting` ("fd", "fd2" or "jvp" desired rates; "tangent" or
         "fixed" heading).
 
     Returns a `Controller` (its gains: `PDGains`).
@@ -585,7 +596,7 @@ def smc(rates: str = "fd", heading: str = "tangent") -> Controller:
     replaced by -K sat(s / phi): discontinuous-like switching, hence chattering when phi is thin.
 
     Args:
-      rates, heading: as in `super_twisting` ("fd" or "jvp" desired rates; "tangent" or
+      rates, heading: as in `super_twisting` ("fd", "fd2" or "jvp" desired rates; "tangent" or
         "fixed" heading).
 
     Returns a `Controller` (its gains: `SMCGains`).
@@ -650,7 +661,7 @@ def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
     ff = -hat(Omega) R^T R_d Omega_d + R^T R_d dOmega_d (`_lee_attitude`).
 
     Args:
-      rates, heading: as in `super_twisting` ("fd" or "jvp" desired rates; "tangent" or
+      rates, heading: as in `super_twisting` ("fd", "fd2" or "jvp" desired rates; "tangent" or
         "fixed" heading).  With the default rates="fd", dOmega_d = 0: the law drops Lee's
         R^T R_d dOmega_d term, so it is not the published controller (rates="jvp" keeps the
         term, dOmega_d a backward difference of the exact Omega_d).  `_desired`'s reason, "the

@@ -139,20 +139,21 @@ def test_lee_torque_matches_lee_leok_mcclamroch(x64):
     np.testing.assert_allclose(M2, 2.0 * np.asarray(M), rtol=1e-12)
 
     # and `lee().update` applies that law to its own R_d, Omega_d and dOmega_d: 0 for
-    # rates="fd", the backward difference of Omega_d for "jvp"
+    # rates="fd", the backward difference of Omega_d for "fd2" and "jvp"
     sc = scn.get("circle")
     state = ro.initial_state(sc, params)
     state = state._replace(p=state.p + jnp.array([0.05, -0.02, 0.01]),
                            R=jnp.asarray(_rotation(np.array([0.1, -0.05, 0.2]))),
                            Omega=jnp.asarray(W))
     ref, dt = sc.trajectory(jnp.float64(0.3)), 5e-3
-    for rates in ("fd", "jvp"):
+    for rates in ("fd", "fd2", "jvp"):
         con = C.lee(rates=rates)
         cs = con.init(gains, params, state, sc.trajectory(jnp.float64(0.3 - dt)))
         _, out = con.update(gains, params, cs, state, ref, dt)
         dOmega_d = (np.zeros(3) if rates == "fd"
                     else (np.asarray(out.Omega_d) - np.asarray(cs.Omega_d)) / dt)
         assert np.abs(out.Omega_d).max() > 0.05, rates
+        assert rates == "fd" or np.abs(dOmega_d).max() > 0.01, rates  # a term that shows
         want = _lee_moment(J, k_R, k_W, np.asarray(state.R), W, np.asarray(out.R_d),
                            np.asarray(out.Omega_d), dOmega_d)[0]
         np.testing.assert_allclose(out.torque, want, rtol=1e-10, atol=1e-14, err_msg=rates)
@@ -186,9 +187,9 @@ def test_every_controller_tracks_the_circle(controller):
     assert float(m.rmse_m) < 0.02, float(m.rmse_m)
 
 
-def test_both_desired_rate_methods_converge():
+def test_every_desired_rate_method_converges():
     sc = scn.get("sim-nominal", duration=10.0)
-    for rates in ("fd", "jvp"):
+    for rates in ("fd", "fd2", "jvp"):
         m = simulate(sc, C.super_twisting(rates=rates)).metrics
         assert float(m.rmse_m) < 0.01, (rates, float(m.rmse_m))
 
