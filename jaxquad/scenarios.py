@@ -110,13 +110,15 @@ def _presets() -> dict[str, Scenario]:
                            description="circle r = 1.5 m, 2.4 rpm, altitude 1.5 m (two laps)",
                            paper="§4.1, Figs. 10-14"),
         "circle-fan": Scenario("circle-fan", _CIRCLE, dist.FanJet(), 50.0, 5.0,
-                               description="the circle with the fan at (0, 3.6, 1.5) m",
+                               description="the circle with the fan at (0, 3.6, 1.5) m "
+                               "(mean jet 6 m/s where it meets the circle, 15 % turbulence)",
                                paper="§4.2, Figs. 15-20"),
         "lemniscate": Scenario("lemniscate", _LEMNISCATE, dist.NoWind(), 40.0, 5.0,
                                description="lemniscate, foci +-1.25 m, 1.5 m wide, 1.75 laps/min",
                                paper="§4.3, Figs. 21-25"),
         "hover-fan": Scenario("hover-fan", _HOVER, dist.FanJet(), 30.0, 5.0,
-                              description="hover at 1.5 m in the fan's jet",
+                              description="hover at 1.5 m in the steady fan's jet (mean "
+                              "4.8 m/s, 15 % turbulence)",
                               paper="§4.4, Figs. 26-29"),
     }
 

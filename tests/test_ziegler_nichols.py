@@ -39,6 +39,12 @@ def test_cascade_zn_attitude_loops_and_pd_defaults(attitude):
     assert all(np.isfinite([Ku_r, Tu_r, Ku_t, Tu_t]))
     # rate loop with the hold and a one-period delay: z^2 - z + K dt = 0, Ku = 1/dt, Tu = 6 dt
     assert abs(Ku_r - 200.0) / 200.0 < 0.01 and abs(Tu_r - 0.03) < 0.002
+    # the angle loop around it: the numbers the docstrings record (the exact discrete limit is
+    # 94.43; the growth criterion lands 0.2 % above it)
+    assert abs(Ku_t - 94.6) / 94.6 < 0.01 and abs(Tu_t - 0.050) < 0.005
+    # the classic PD rule on the angle loop, recorded as kp_a = 7568, kd_a = 147.3
+    kp_a, kd_a = Z.classic_pd_from_cascade(K_r, Ku_t, Tu_t)
+    assert abs(kp_a - 7568) / 7568 < 0.02 and abs(kd_a - 147.3) / 147.3 < 0.05
     # the defaults are tune()'s numbers
     d = PDGains()
     assert abs(d.kd_a - K_r) / K_r < 0.03
@@ -59,6 +65,7 @@ def navigation(attitude):
 def test_cascade_zn_navigation_loops_on_the_flight_and_pd_defaults(navigation):
     kp_a, kd_a, (Ku_v, Tu_v, Ku_p, Tu_p, K_v, K_p) = navigation
     assert np.isfinite(Ku_v) and np.isfinite(Ku_p)
+    assert np.isnan(Tu_v) and np.isnan(Tu_p)  # above Ku these loops latch, not oscillate
     assert abs(Ku_v - 21.78) / 21.78 < 0.03 and abs(Ku_p - 0.964) / 0.964 < 0.05
     assert abs(K_v - Z.ZN_VEL_RULE * Ku_v) < 1e-9 and abs(K_p - Z.ZN_P_RULE * Ku_p) < 1e-9
     # the defaults are tune()'s numbers
@@ -84,6 +91,9 @@ def test_relay_experiment_and_why_the_classic_pd_rule_is_not_used():
     Ku_flight, Tu_flight = Z.relay_position(Z.CLASSIC_RELAY_AMPLITUDE)
     assert 0.2 < Tu_small < Tu_flight < 1.0
     assert Ku_small > 2.0 * Ku_flight > 20.0
+    # the recorded relay table's entries at these amplitudes: 52.5, 0.43 s and 20.4, 0.75 s
+    assert abs(Ku_small - 52.5) / 52.5 < 0.03 and abs(Tu_small - 0.43) < 0.03
+    assert abs(Ku_flight - 20.4) / 20.4 < 0.03 and abs(Tu_flight - 0.75) < 0.03
     kp, kd = Z.classic_pd_from_cascade(2.0, 10.0, 0.4)
     assert kp == pytest.approx(2.0 * 8.0) and kd == pytest.approx(2.0 * (1.0 + 8.0 * 0.05))
     # the classic PD rule at the flight's speed loses the vehicle where the defaults fly
