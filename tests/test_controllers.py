@@ -291,3 +291,19 @@ def test_st_update_fences_its_shared_values_without_changing_them(options):
     assert len(calls) >= 4
     for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(fenced)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_st_coefficients_set_apart_from_the_rule_reach_the_loop():
+    """c and b settable independently of the paper's rule (c = 1.5 sqrt(H), b = 1.1 H): the
+    rule's own values given explicitly fly the default flight exactly; c = b = 0 on the
+    position loop (no ST term: the equivalent control alone) flies it measurably worse."""
+    sc = scn.get("circle", wind="persistent", duration=8.0)
+    d = C.STGains()
+    rule = dataclasses.replace(d, c_n=1.5 * jnp.sqrt(jnp.float32(d.H_n)),
+                               b_n=1.1 * jnp.float32(d.H_n))
+    off = dataclasses.replace(d, c_n=jnp.float32(0.0), b_n=jnp.float32(0.0))
+    base = simulate(sc, "st", d, log=False).metrics
+    same = simulate(sc, "st", rule, log=False).metrics
+    worse = simulate(sc, "st", off, log=False).metrics
+    np.testing.assert_allclose(float(same.rmse_m), float(base.rmse_m), rtol=1e-5)
+    assert float(worse.rmse_m) > 10.0 * float(base.rmse_m), (worse.rmse_m, base.rmse_m)
