@@ -306,7 +306,9 @@ BATCH_LAST_CASES = [
     ("lemniscate", "fan", "st", {"rates": "jvp", "heading": "fixed"}, "euler", True),
     ("hover-fan", None, "smc", {}, "rk4", False),
     ("circle", "dryden", "pd", {}, "euler", True),
-    ("lemniscate", "constant", "lee", {}, "rk4", True),
+    # a constant wind is a family (by name it would be ConstantWind's zero default)
+    ("lemniscate", D.ConstantWind(velocity=(1.5, -1.0, 0.2), speed_spread=0.3,
+                                  direction_spread=0.5), "lee", {}, "rk4", True),
 ]
 
 
