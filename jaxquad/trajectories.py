@@ -440,21 +440,22 @@ class Waypoints(Trajectory):
     (compare-all: elementwise, no branching on t), so it is jittable and vmappable.
 
     Yaw.  By default (`yaw=None`) the yaw follows the legs: on each leg it is the leg's
-    horizontal direction, and at each interior waypoint it turns from one leg's direction to
-    the next's by the shorter way, half of the turn on the last `TURN_FRACTION` of the arriving
-    leg and half on the first `TURN_FRACTION` of the leaving one, each half a septic step (C^3,
-    zero yaw rate at the waypoint).  Legs that do not move horizontally (a hold: the same point
-    twice; a climb) turn from the last moving leg's direction to the next one's over their
-    whole duration, in one septic step.  This is the fallback of the tangent heading
+    horizontal direction, and at each interior waypoint it turns from one leg's direction to the
+    next's by the shorter way, half of the turn on the last `TURN_FRACTION` of the arriving leg
+    and half on the first `TURN_FRACTION` of the leaving one, each half a septic step (C^3, zero
+    yaw rate at the waypoint).  Legs that do not move horizontally (a hold: the same point
+    twice; a climb) turn from the last moving leg's direction to the next one's over their whole
+    duration, in one septic step.  This is the fallback of the tangent heading
     (`guidance.heading_vector`) where the path stops, so that heading stays continuous: a
     constant yaw opposite a leg makes v_xy + sigma e_yaw pass through zero as the vehicle sets
-    off, and the heading flips by 180 deg in one step there (a 179 deg leg asked for 1069 rad/s
-    of yaw rate).  With the default the yaw is never more than 90 deg from the leg it is on, so
-    the blend cannot vanish.  Without a hold the tangent heading still has to turn while the
-    speed is below ~blend_speed, near the waypoint (peaks of about 3 rad/s per rad of turn
-    on 2 m legs of 4 s), more than a small vehicle's yaw authority gives for a reversal; give the
-    turn a hold (repeat the waypoint with a later time) and it is spread over the hold.  A
-    float holds that yaw throughout (heading="fixed").
+    off, and the heading flips by 180 deg in one step there (a leg at 179 deg to the yaw asked
+    for over 1,000 rad/s of yaw rate).  With the default the yaw is never more than 90 deg from
+    the leg it is on, so the blend cannot vanish.  Without a hold the tangent heading still has
+    to turn while the speed is below ~blend_speed, near the waypoint: peaks of about 3 rad/s per
+    rad of turn on 2 m legs of 4 s, which for a reversal saturates this vehicle's rotors (the ST
+    flew such a reversal 25 cm RMSE off, saturated 28 % of the time).  Give the turn a hold
+    (repeat the waypoint with a later time) and it is spread over the hold (with 2 s: 0.09 mm
+    RMSE, never saturated).  A float holds that yaw throughout (heading="fixed").
 
     Args:
       points: ((x, y, z), ...) N >= 2 waypoints, NED, m.
