@@ -454,7 +454,7 @@ class Waypoints(Trajectory):
     to turn while the speed is below ~blend_speed, near the waypoint: peaks of about 3 rad/s per
     rad of turn on 2 m legs of 4 s, which for a reversal saturates this vehicle's rotors (the ST
     flew such a reversal 25 cm RMSE off, saturated 28 % of the time).  Give the turn a hold
-    (repeat the waypoint with a later time) and it is spread over the hold (with 2 s: 0.09 mm
+    (repeat the waypoint with a later time) and it is spread over the hold (with 2 s: 0.07 mm
     RMSE, never saturated).  A float holds that yaw throughout (heading="fixed").
 
     Args:
