@@ -663,8 +663,8 @@ def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
     Args:
       rates, heading: as in `super_twisting` ("fd", "fd2" or "jvp" desired rates; "tangent" or
         "fixed" heading).  With the default rates="fd", dOmega_d = 0: the law drops Lee's
-        R^T R_d dOmega_d term, so it is not the published controller (rates="jvp" keeps the
-        term, dOmega_d a backward difference of the exact Omega_d).  `_desired`'s reason, "the
+        R^T R_d dOmega_d term, so it is not the published controller (rates="fd2" and "jvp"
+        keep the term, dOmega_d a backward difference of their Omega_d).  `_desired`'s reason, "the
         ST absorbs the rest" (DESIGN §3e), does not hold here: Lee has no robust term, and
         only the k_R, k_Omega feedback answers for what is dropped.  "fd" stays the default
         (as for every controller here; the recorded benchmarks use it): it still tracked
