@@ -18,6 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import JaxquadError
+from .scenarios import WINDS
 
 EXIT_USAGE = 2
 EXIT_IO = 1                  # the input was fine; writing the outputs failed (disk full, ...)
@@ -25,9 +26,8 @@ SEED_MAX = 2 ** 63 - 1       # jax.random.key takes a 64-bit integer
 MIN_DURATION_S = 5e-3        # one control step (200 Hz)
 SIMULATE_OUTPUTS = ("log.npz", "flight.png", "metrics.json")
 COMPARE_OUTPUTS = ("comparison.json", "comparison.md")
-# scenarios.WINDS: not "constant", whose default velocity is zero (it flew the undisturbed run);
-# its velocity can be given only in Python (ConstantWind(velocity=...)).
-SIMULATE_WINDS = ("none", "persistent", "gust", "fan", "dryden")
+# the wind names (no "constant": its velocity can be given only in Python)
+SIMULATE_WINDS = WINDS
 MAX_SIM_DURATION_S = 36000.0  # 10 h: the 200 Hz log alone then needs ~2.5 GB
 
 
@@ -263,20 +263,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         finally:
             gc.set_threshold(*thresholds)
     except JaxquadError as e:
-        # one line even when the message quotes a user's value with a line break (or a NUL) in it
-        msg = str(e).replace("\r", "\\r").replace("\n", "\\n").replace("\x00", "\\x00")
-        print(f"jaxquad: error: {msg}", file=sys.stderr)
+        _print_error(str(e))
         return EXIT_USAGE
     except OSError as e:  # the system failed, not the input: a full disk while writing, ...
         from ._io import os_error_line
 
-        msg = (os_error_line(e).replace("\r", "\\r").replace("\n", "\\n")
-               .replace("\x00", "\\x00"))
-        print(f"jaxquad: error: {msg}", file=sys.stderr)
+        _print_error(os_error_line(e))
         return EXIT_IO
     except KeyboardInterrupt:
         print("jaxquad: interrupted", file=sys.stderr)
         return 130
+
+
+def _print_error(msg: str) -> None:
+    """`jaxquad: error: msg` on stderr, one line even when the message quotes a user's value
+    with a line break (or a NUL) in it."""
+    msg = msg.replace("\r", "\\r").replace("\n", "\\n").replace("\x00", "\\x00")
+    print(f"jaxquad: error: {msg}", file=sys.stderr)
 
 
 if __name__ == "__main__":
