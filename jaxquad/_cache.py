@@ -47,4 +47,5 @@ class BoundedCache(Generic[V]):
         return self._d[key]
 
     def clear(self) -> None:
+        """Drop every entry."""
         self._d.clear()

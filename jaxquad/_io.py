@@ -191,7 +191,15 @@ def output_set(folder: str | os.PathLike, names: tuple[str, ...]) -> Iterator[No
 
 
 def to_jsonable(x: Any) -> Any:
-    """NumPy / JAX values to plain JSON types (non-finite floats become null)."""
+    """A value with NumPy / JAX arrays and scalars turned into plain JSON types.
+
+    Args:
+      x: dicts, lists, tuples, arrays, NumPy scalars and Python values, nested.
+
+    Returns:
+      The same structure of dicts, lists, bools, ints, floats and strings; non-finite floats
+      become None (JSON null).
+    """
     if isinstance(x, dict):
         return {str(k): to_jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
@@ -220,9 +228,16 @@ def write_text(path, text: str) -> None:
 
 
 def write_npz(path, **arrays: Any) -> None:
-    """A compressed .npz (np.load reads it) whose bytes depend only on the arrays: the zip
-    entries get a fixed timestamp (np.savez_compressed stamps the current time, so two equal
-    runs wrote different bytes)."""
+    """Arrays as a compressed .npz (np.load reads it), written atomically, whose bytes depend
+    only on the arrays.
+
+    The zip entries get a fixed timestamp: np.savez_compressed stamps the current time, so two
+    equal runs would write different bytes.
+
+    Args:
+      path: the file to write.
+      **arrays: name -> array (no pickled objects).
+    """
 
     def writer(f):
         with zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
@@ -238,8 +253,17 @@ def write_npz(path, **arrays: Any) -> None:
 
 
 def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
-    """Delete the temporary files `atomic_write` leaves behind when a process is killed (SIGKILL,
-    power loss) between creating and renaming them: `.<name>.<random>.tmp`.  Returns them."""
+    """Delete the temporary files `atomic_write` leaves behind when a process is killed.
+
+    A process killed (SIGKILL, power loss) between creating and renaming a temporary file
+    leaves `.<name>.<random>.tmp` in the folder.
+
+    Args:
+      folder: the output folder (nothing happens if it is not a folder).
+
+    Returns:
+      The paths of the files found (each removed where it could be).
+    """
     folder = Path(folder)
     if not folder.is_dir():
         return []
@@ -271,8 +295,19 @@ def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict:
 
 
 def read_json_object(path: str | os.PathLike, what: str = "gains") -> dict:
-    """Read a JSON object from `path`; a missing, unreadable or malformed file, or one that holds
-    something other than an object, is a one-line `JaxquadError` naming `what` and the path."""
+    """Read a JSON object from a file, with user-facing errors.
+
+    Args:
+      path: the file.
+      what: what the file holds, for the messages (e.g. "gains").
+
+    Returns:
+      The object, as a dict.
+
+    Raises:
+      JaxquadError: one line naming `what` and the path, for a missing, unreadable or malformed
+        file, a key given twice, or one that holds something other than an object.
+    """
     try:
         with open(path) as f:
             data = json.load(f, object_pairs_hook=_no_duplicate_keys)

@@ -27,16 +27,26 @@ CONTROLLER_NAMES = {"st": "super-twisting", "pd": "PD", "smc": "conventional SMC
 
 def run_comparison(duration: float | None = None, integrator: str = "rk4",
                    controllers=tuple(ENTRIES)) -> list[dict[str, Any]]:
-    """Run every entry of `ENTRIES` (or those named) on every case; one dict per
-    (case, entry), with the entry's key as "controller"."""
+    """Fly the comparison: every entry of `ENTRIES` (or those named) on every case of `CASES`.
+
+    Args:
+      duration: flight length, s (None: each preset's).
+      integrator: "rk4" or "euler".
+      controllers: keys of `ENTRIES` to fly.
+
+    Returns:
+      One dict per (case, entry): "scenario", "disturbance", "controller" (the entry's key),
+      "rmse_m" and "max_error_m" (m), "chattering_index" (N/s), "failed" and "fail_time_s"
+      (s, None unless failed).
+    """
     from .scenarios import get
 
     rows = []
     for scenario, label in CASES:
         for key in controllers:
             con, gains = ENTRIES[key]
-            # metrics only: they are accumulated inside the scan, so no log is needed (the
-            # same values; ~10 % faster to compile)
+            # metrics only: they are accumulated inside the scan, so the log is not needed
+            # (the metrics are the same without it, and the program is smaller)
             m = simulate(get(scenario, duration=duration), con, gains=gains,
                          integrator=integrator, log=False).metrics
             rows.append({"scenario": scenario, "disturbance": label, "controller": key,
@@ -49,8 +59,17 @@ def run_comparison(duration: float | None = None, integrator: str = "rk4",
 
 
 def comparison_table(rows: list[dict[str, Any]]) -> str:
-    """A Markdown table: RMSE, max error (cm) and chattering (N/s) per disturbance; a failed
-    run shows when it failed instead (its figures would cover only the flight before it)."""
+    """The comparison as a Markdown table: RMSE, max error (cm) and chattering (N/s).
+
+    A failed run shows when it failed instead of its figures (they would cover only the flight
+    before the failure).
+
+    Args:
+      rows: `run_comparison`'s rows.
+
+    Returns:
+      The table, one line per row after the two header lines.
+    """
     lines = ["| disturbance | controller | RMSE (cm) | max error (cm) | chattering (N/s) |",
              "|---|---|---:|---:|---:|"]
     for r in rows:

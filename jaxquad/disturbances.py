@@ -55,6 +55,8 @@ __all__ = [
     "make",
     "KNOT",
     "FOOT",
+    "PERSISTENT_OMEGA",
+    "PERSISTENT_OFFSET",
 ]
 
 KNOT = 0.514444  # m/s per knot
@@ -86,6 +88,7 @@ def _trailing(x: Any, ndim: int) -> Array:
 
 
 def _golden_phases(shape: tuple[int, ...]) -> Array:
+    """Deterministic phases in [0, 2 pi) of the given shape, rad (`_GOLDEN`: equidistributed)."""
     n = math.prod(shape)
     return jnp.asarray([_TWO_PI * ((k + 1) * _GOLDEN % 1.0) for k in range(n)]).reshape(shape)
 
@@ -117,6 +120,8 @@ def _float(name: str, value: Any, lo: float | None = None, strict: bool = False)
 
 
 def _interval(name: str, value: Any, lo: float, strict: bool = False) -> tuple[float, float]:
+    """value as an interval (low, high) of finite floats with low <= high and low >= lo (> lo
+    if strict), else JaxquadError."""
     a, b = _floats(name, value, 2)
     if a > b or (a <= lo if strict else a < lo):
         bound = "" if lo == -math.inf else f" and low {'>' if strict else '>='} {lo}"
@@ -126,6 +131,7 @@ def _interval(name: str, value: Any, lo: float, strict: bool = False) -> tuple[f
 
 
 def _count(name: str, value: Any, lo: int = 1) -> int:
+    """value as a Python int >= lo (not a bool), else JaxquadError."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < lo:
         raise JaxquadError(f"{name} must be an integer >= {lo}, got {value!r}")
     return int(value)
@@ -141,8 +147,8 @@ def _set(obj: Any, **fields: Any) -> None:
 def _uniform(key: Array, shape: tuple[int, ...], lo: float = 0.0, hi: float = 1.0) -> Array:
     """Uniform numbers in [lo, hi) of the given shape from ONE flat PRNG call.
 
-    One call per sample: each is a separate threefry computation; and a flat shape, because
-    the (default) partitionable threefry compiles several times slower for n-d shapes.
+    One call per sample, because each call is a separate threefry computation; and a flat
+    shape, because the (default) partitionable threefry is slower to compile for n-d shapes.
     """
     u = jax.random.uniform(key, (math.prod(shape),), minval=lo, maxval=hi)
     return u.reshape(shape)
@@ -169,10 +175,10 @@ class Disturbance:
     (3, B).  The rollout's batch-last blocks then call them directly; otherwise (a user's family
     written for one vehicle) under a `vmap` over the last axis.  A subclass that overrides one
     of the three methods without setting `batch_last` in its own body is taken to be written
-    for one vehicle (False), whatever its base declares.  Why: under that `vmap` a draw's
-    (3, 4, B) leaves are computed on as (B, 3, 4), and XLA kept that vehicle-major layout in
-    reverse-mode gradients, summing the persistent wind's modes across each vehicle's row at
-    every physics step (BENCHMARKS.md, session 26).
+    for one vehicle (False), whatever its base declares.  Why batch-last at all: under that
+    `vmap` a draw's (3, 4, B) leaves are computed on as (B, 3, 4), and XLA keeps that
+    vehicle-major layout in reverse-mode gradients, summing the persistent wind's modes across
+    each vehicle's row at every physics step.
     """
 
     batch_last: ClassVar[bool] = False
@@ -286,10 +292,12 @@ class ConstantWind(Disturbance):
 
 # --- 3. persistent wind (paper §3.4) ------------------------------------------------------------
 
-# v(t) = sin(0.8 pi t) + cos(0.2 pi t) + sin(0.4 pi t) + cos(0.6 pi t): angular frequencies, rad/s,
-# and the phase offsets that turn every term into a sine (cos x = sin(x + pi/2)).
-_PERSISTENT_OMEGA = (0.8 * math.pi, 0.2 * math.pi, 0.4 * math.pi, 0.6 * math.pi)
-_PERSISTENT_OFFSET = (0.0, 0.5 * math.pi, 0.0, 0.5 * math.pi)
+#: The paper's persistent wind (§3.4), v(t) = sin(0.8 pi t) + cos(0.2 pi t) + sin(0.4 pi t)
+#: + cos(0.6 pi t) m/s, as sum_k sin(PERSISTENT_OMEGA[k] t + PERSISTENT_OFFSET[k]): the
+#: angular frequencies of its four terms, rad/s ...
+PERSISTENT_OMEGA = (0.8 * math.pi, 0.2 * math.pi, 0.4 * math.pi, 0.6 * math.pi)
+#: ... and the phase offsets that turn every term into a sine (cos x = sin(x + pi/2)), rad.
+PERSISTENT_OFFSET = (0.0, 0.5 * math.pi, 0.0, 0.5 * math.pi)
 
 
 class PersistentDraw(NamedTuple):
@@ -339,8 +347,8 @@ class PersistentWind(Disturbance):
     def wind(self, draw: PersistentDraw, t: Any, p: Array) -> Array:
         """(3,) wind velocity, m/s NED, at time t s (independent of p); (3, B) for a block."""
         batch = draw.phase.ndim - 2  # 0, or 1 for a batch-last block of (3, 4, B) phases
-        omega = jnp.asarray(_PERSISTENT_OMEGA)
-        offset = jnp.asarray(_PERSISTENT_OFFSET)
+        omega = jnp.asarray(PERSISTENT_OMEGA)
+        offset = jnp.asarray(PERSISTENT_OFFSET)
         # sin(w t + o + phi) = sin(w t + o) cos(phi) + cos(w t + o) sin(phi): the sines of
         # time are shared by a whole batch (t is) and cos/sin(phi) are constant over a flight
         # (XLA hoists them out of the time loop), so no sine is evaluated per vehicle and step.
@@ -655,10 +663,12 @@ def _inv_cdf_trans(q: Array, iters: int = 6) -> Array:
 
 
 def _cdf_long(x: float) -> float:
+    """CDF of x = L Omega under the longitudinal Dryden PSD (the inverse of `_inv_cdf_long`)."""
     return 2.0 / math.pi * math.atan(x)
 
 
 def _cdf_trans(x: float) -> float:
+    """CDF of x = L Omega under the transverse Dryden PSD (the inverse of `_inv_cdf_trans`)."""
     return (2.0 * math.atan(x) - x / (1.0 + x * x)) / math.pi
 
 
@@ -747,7 +757,7 @@ class Dryden(Disturbance):
         return su, su, sw
 
     def _band(self) -> tuple[float, float, float]:
-        """CDF value at the top of the band, per component."""
+        """CDF value at max_frequency_hz (the top of the band), per component (u, v, w)."""
         om_max = _TWO_PI * self.max_frequency_hz / self.airspeed  # rad/m
         lu, lv, lw = self.length_scales
         return _cdf_long(lu * om_max), _cdf_trans(lv * om_max), _cdf_trans(lw * om_max)
@@ -825,6 +835,7 @@ class Combined(Disturbance):
         return tuple(part.sample(k) for part, k in zip(self.parts, keys))
 
     def _sum(self, method: str, draw: tuple[Any, ...], t: Any, p: Array) -> Array:
+        """Sum over the parts of `part.<method>(part_draw, t, p)`, shaped like p."""
         out = _zeros(t, p)
         for part, d in zip(self.parts, draw):
             out = out + getattr(part, method)(d, t, p)

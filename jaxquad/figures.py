@@ -42,6 +42,7 @@ CONTROLLER_LABELS = {"st": "super-twisting", "pd": "PD", "smc": "conventional SM
 
 
 def _plt():
+    """matplotlib.pyplot with jaxquad's plot style applied (imported on first use)."""
     from . import plots
 
     plots.style()
@@ -57,13 +58,21 @@ def _log_headroom(ax, decades: float = 1.5) -> None:
 
 
 def _legend_above(ax, **kw):
+    """`plots.legend_above` (imported on first use)."""
     from . import plots
 
     return plots.legend_above(ax, **kw)
 
 
 def _dec(*arrays):
-    """Every k-th sample so that a line has at most MAX_POINTS points."""
+    """Every k-th sample of each array, k chosen so that a line has at most MAX_POINTS points.
+
+    Args:
+      *arrays: arrays of equal length along axis 0.
+
+    Returns:
+      The decimated array, or a tuple of them when several were given.
+    """
     n = len(arrays[0])
     k = max(1, int(np.ceil(n / MAX_POINTS)))
     out = tuple(np.asarray(a)[::k] for a in arrays)
@@ -89,21 +98,29 @@ class Flight:
 
     @property
     def label(self) -> str:
+        """The controller's name for legends and titles."""
         return CONTROLLER_LABELS.get(self.controller, self.controller)
 
     @property
     def error_cm(self) -> np.ndarray:
+        """(n,) position error |p - p_d| at every logged step, cm."""
         return 100 * np.linalg.norm(self.log.p - self.log.ref.p, axis=-1)
 
 
 class Flights:
-    """Simulate on demand, once per (scenario, controller, wind); numpy logs."""
+    """Flights simulated on demand, once per (scenario, controller, wind), with numpy logs.
+
+    Args:
+      duration: every flight's length, s (None: the presets').
+      integrator: "rk4" or "euler".
+    """
 
     def __init__(self, duration: float | None = None, integrator: str = "rk4"):
         self.duration, self.integrator = duration, integrator
         self._cache: dict[tuple, Flight] = {}
 
     def __call__(self, scenario: str, controller: str = "st", wind: str | None = None) -> Flight:
+        """The `Flight` of a preset (`scenarios.get`) with a controller and a wind name."""
         k = (scenario, controller, wind)
         if k not in self._cache:
             import jax
@@ -121,7 +138,8 @@ class Flights:
 
 
 # ----------------------------------------------------------------------------- panels
-# Each draws into given axes or a new figure; the notebooks call them directly too.
+# `*_axes` draw into given axes, `*_figure` return a new matplotlib Figure; the notebooks call
+# them directly too.
 
 def tracking_axes(axs, flight: Flight, label: str = "vehicle", ref: bool = True, **kw):
     """Per-axis position (north, east, altitude) against the reference on three axes."""
@@ -185,6 +203,7 @@ def tracking_figure(flight: Flight, title: str = ""):
 
 
 def path3d_axes(ax, flight: Flight, label: str = "vehicle", ref: bool = True, **kw):
+    """The 3D path (north, east, altitude; m) on a 3D axes, with the reference if `ref`."""
     p, r = _dec(flight.log.p * ALT, flight.log.ref.p * ALT)
     if ref:
         ax.plot(r[:, 0], r[:, 1], r[:, 2], label="reference", **REF)
@@ -303,6 +322,7 @@ def sliding_figure(flight: Flight, title: str = ""):
 # ----------------------------------------------------------------------------- figures
 
 def _fig04(F: Flights):
+    """Fig. 4: the ST on the helix without and with each disturbance, and its error."""
     plt = _plt()
     cases = (("sim-nominal", "(a) ST"), ("sim-gust", "(b) ST + Gaussian gust"),
              ("sim-wind", "(c) ST + persistent wind"))
@@ -330,6 +350,7 @@ def _fig04(F: Flights):
 
 
 def _fig05(F: Flights):
+    """Fig. 5: R's and R_d's columns, the control and the wind under the persistent wind."""
     plt = _plt()
     f = F("sim-wind")
     log = f.log
@@ -365,6 +386,8 @@ def _fig05(F: Flights):
 
 
 def _comparison(scenario: str, number: int, what: str):
+    """The builder of Figs. 6-8: ST, PD and SMC on one case (3D paths), and every controller's
+    error."""
     def build(F: Flights):
         plt = _plt()
         fig = plt.figure(figsize=(11, 8))
@@ -394,6 +417,8 @@ def _comparison(scenario: str, number: int, what: str):
 
 
 def _family(scenario: str, numbers: tuple[int, int, int, int, int], what: str, wrapped: bool):
+    """The five figures of one experiment (3D path, axes, yaw, vectors, sliding), numbered as
+    given: {name: (builder, flights)}."""
     n3, nax, nyaw, nvec, nsl = numbers
     return {
         f"fig{n3:02d}-{scenario}-3d": (
@@ -414,6 +439,7 @@ def _family(scenario: str, numbers: tuple[int, int, int, int, int], what: str, w
 
 
 def _fig20(F: Flights):
+    """Fig. 20: the circle with and without the fan, per axis."""
     plt = _plt()
     fig, axs = plt.subplots(3, 2, figsize=(11, 6.5), sharex=True)
     # the fan first, so that the smaller undisturbed error is drawn on top of it
@@ -432,6 +458,7 @@ def _fig20(F: Flights):
 
 
 def _fig26(F: Flights):
+    """Fig. 26: the hover in the fan's jet, 3D positions around the set point."""
     plt = _plt()
     f = F("hover-fan")
     fig = plt.figure(figsize=(7, 6))
@@ -450,6 +477,7 @@ def _fig26(F: Flights):
 
 
 def _fig28(F: Flights):
+    """Fig. 28: the hover in the fan's jet, maximum error per axis."""
     plt = _plt()
     f = F("hover-fan")
     m = 100 * np.asarray(f.metrics.max_abs_error_m)
@@ -475,6 +503,7 @@ class FigureSpec:
 
 
 def _registry() -> dict[str, FigureSpec]:
+    """Every paper figure by name (file stem), sorted: the paper's order."""
     raw: dict[str, tuple[Callable, tuple]] = {
         "fig04-st-disturbances": (_fig04, ("sim-nominal", "sim-gust", "sim-wind")),
         "fig05-st-wind-vectors": (_fig05, ("sim-wind",)),
@@ -508,8 +537,18 @@ def names() -> list[str]:
 
 
 def resolve(only: list[str] | None) -> list[str]:
-    """Figure names from `--only` values: a full name (fig12-circle-yaw) or its prefix
-    `figNN`; None: all.  Unknown names raise JaxquadError."""
+    """The figure names that `--only` values select, in the paper's order.
+
+    Args:
+      only: values, each a full name (fig12-circle-yaw), its prefix `figNN`, or several of
+        them comma-separated; None or empty: all.
+
+    Returns:
+      The selected names.
+
+    Raises:
+      JaxquadError: an unknown name.
+    """
     if not only:
         return names()
     chosen: list[str] = []
@@ -528,7 +567,20 @@ def resolve(only: list[str] | None) -> list[str]:
 def make_figures(out: str | Path, only: list[str] | None = None, duration: float | None = None,
                  integrator: str = "rk4", dpi: int | None = None, progress: bool = True,
                  formats=("png", "pdf")) -> list[Path]:
-    """Build the chosen figures and write `out/<name>.<fmt>` atomically; returns the paths."""
+    """Build the chosen figures and write each as `out/<name>.<fmt>`, atomically.
+
+    Args:
+      out: the output folder.
+      only: `--only` values (`resolve`); None: all.
+      duration: every flight's length, s (None: the presets').
+      integrator: "rk4" or "euler".
+      dpi: PNG resolution (None: the style's).
+      progress: show a progress bar.
+      formats: file formats, each "png", "pdf" or "svg".
+
+    Returns:
+      The paths written.
+    """
     import matplotlib.pyplot as plt
 
     from . import _io
@@ -558,6 +610,7 @@ def make_figures(out: str | Path, only: list[str] | None = None, duration: float
 
 
 def _cmd_figures(args) -> int:
+    """`jaxquad figures`: validate the arguments, then build and write the figures."""
     if args.list:
         for n in names():
             print(n)

@@ -96,8 +96,18 @@ _PIECEWISE_CONSTANT = ("n", "sat", "fail_time")  # zero derivative in the gains
 
 
 def sums_for(names) -> frozenset[str] | None:
-    """The `Accumulator` sums that the metrics `names` (`Metrics` field names) are made from;
-    None (all) for None.  Unknown names are a `JaxquadError`."""
+    """The `Accumulator` sums that some metrics are made from.
+
+    Args:
+      names: `Metrics` field names (one name or a sequence), or None for all.
+
+    Returns:
+      The set of `Accumulator` field names to compute (the sample count and the failure flag
+      and time always among them), or None (all) for None.
+
+    Raises:
+      JaxquadError: an unknown metric name.
+    """
     if names is None:
         return None
     if isinstance(names, str):
@@ -110,20 +120,44 @@ def sums_for(names) -> frozenset[str] | None:
 
 
 def settle(acc: "Accumulator", sums: frozenset[str] | None) -> "Accumulator":
-    """`acc` with the derivative of each sum that has none (piecewise constant) or is not
-    computed stopped: the values are unchanged, and a derivative of the rollout carries no
-    tangent for them through its steps."""
+    """An accumulator whose sums without a derivative carry no tangent.
+
+    The derivative of each sum that has none (piecewise constant) or is not computed is
+    stopped: the values are unchanged, and a derivative of the rollout carries no tangent for
+    them through its steps.
+
+    Args:
+      acc: the `Accumulator`.
+      sums: the sums that are computed (`sums_for`; None: all).
+
+    Returns:
+      `acc` with `stop_gradient` on those sums.
+    """
     return acc._replace(**{f: jax.lax.stop_gradient(getattr(acc, f)) for f in acc._fields
                            if f in _PIECEWISE_CONSTANT or (sums is not None and f not in sums)})
 
 
 def attitude_error(R: Array, R_d: Array) -> Array:
-    """The paper's distance on SO(3), eq. (25): 1/2 tr(I - R R_d^T), in [0, 2]."""
+    """The paper's distance on SO(3), eq. (25): 1/2 tr(I - R R_d^T).
+
+    Args:
+      R, R_d: (3, 3) attitude and desired attitude.
+
+    Returns:
+      The distance, in [0, 2] (0 when R = R_d).
+    """
     return 0.5 * (3.0 - so3.trace(so3.matmulT(R, R_d)))
 
 
 def init(f0: Array) -> Accumulator:
-    """An empty accumulator; f0 (4,) the rotor command before the first step."""
+    """An empty accumulator for one run.
+
+    Args:
+      f0: (4,) the rotor command before the first step, N (its dtype is the sums').
+
+    Returns:
+      An `Accumulator` with every sum 0, not failed, fail_time inf.
+    """
     z = jnp.zeros((), f0.dtype)
     return Accumulator(z, z, jnp.zeros(3, f0.dtype), z, z, z, z, z, z, z, f0,
                        jnp.zeros((), bool), jnp.full((), jnp.inf, f0.dtype))
@@ -144,29 +178,33 @@ def failure_margin(err2: Array, cos_tilt: Array) -> Array:
 
 
 def _wrap(a: Array) -> Array:
+    """An angle wrapped to (-pi, pi], rad."""
     return jnp.arctan2(jnp.sin(a), jnp.cos(a))
 
 
 def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_sat,
                saturated, finite, sums: frozenset[str] | None = None) -> Accumulator:
-    """Add one control step.
+    """Add one control step to the running sums; the rollout calls it inside its scan.
 
     Args:
       acc: the running `Accumulator`.
-      t: time, s.  counting: bool, t is after the transient.
-      p, p_d, v_d: (3,) position, desired position and velocity, NED.
-      R, R_d: (3, 3) attitude and desired attitude.
+      t: time, s.
+      counting: bool, t is after the transient.
+      p, p_d, v_d: (3,) position, desired position and desired velocity, NED, m and m/s.
+      R, R_d: (3, 3) attitude and desired attitude (body FRD to NED).
       f_cmd, f_sat: (4,) rotor command before and after clipping, N.
-      saturated: bool, any saturation this step.  finite: bool, the state is finite.
-      (Or a batch-last block, `rollout._rollout_block`: component-first arrays with the
-      vehicles on their last axis, (3, B), (3, 3, B), (4, B) and (B,); the sums over the
-      rotors are over the first axis, so one per vehicle.)
+      saturated: bool, any saturation this step.
+      finite: bool, the state is finite.
       sums: the sums to compute (`sums_for`; None: all); the others are carried unchanged.
         Why: XLA does not drop an unused sum from the rollout's loop, and a derivative of the
-        rollout carries its tangents through every step too.  For the tuner's objective (the
-        MSE, the saturation excess and the failure flag) XLA counts 5-7 % fewer FLOPs in its
-        gradients; measured at 256 draws x 30 s on 2 devices, 1-4 % faster on a quiet host
-        (BENCHMARKS.md, session 12).
+        rollout carries its tangents through every step too.
+
+      Every array argument may instead be a batch-last block, as the rollout's batch-last path
+      passes: component-first arrays with the vehicles on their last axis, (3, B), (3, 3, B),
+      (4, B) and (B,); the sums over the rotors are over the first axis, so one per vehicle.
+
+    Returns:
+      The updated `Accumulator`: nothing from a step at or after a failure enters a sum.
     """
     def want(f):
         return sums is None or f in sums
@@ -215,8 +253,16 @@ def accumulate(acc: Accumulator, *, t, counting, p, p_d, v_d, R, R_d, f_cmd, f_s
 
 def summarize(acc: Accumulator, control_dt: float,
               sums: frozenset[str] | None = None) -> Metrics:
-    """Metrics from an accumulator (control_dt in s, for per-second rates); those made from a
-    sum that was not computed (`sums`, as given to `accumulate`) are NaN."""
+    """The reported metrics of a run from its accumulated sums.
+
+    Args:
+      acc: the `Accumulator` after the last step.
+      control_dt: the control period, s (for per-second rates and the failure integral).
+      sums: the sums that were computed, as given to `accumulate` (None: all).
+
+    Returns:
+      `Metrics`; those made from a sum that was not computed are NaN.
+    """
     n = jnp.maximum(acc.n, 1.0)
     mse = acc.sq_err / n
     # double where: sqrt(0) has an infinite gradient (a perfect run)

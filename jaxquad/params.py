@@ -110,6 +110,8 @@ def ardrone2(**overrides: Any) -> VehicleParams:
 
 
 def _validate(p: VehicleParams) -> None:
+    """Check the concrete fields of `p` (traced ones are skipped), turning list / tuple fields
+    into float64 arrays in place; a bad value raises `JaxquadError`."""
     def check(name: str, cond, msg: str) -> None:
         if not cond:
             raise JaxquadError(f"vehicle parameter {name}: {msg}")
@@ -120,8 +122,8 @@ def _validate(p: VehicleParams) -> None:
         if not is_concrete(x):
             vals[f.name] = None  # traced: validation is skipped
             continue
-        # a value that is not numeric was let through and failed in the first physics call
-        # (a str, a bool, None); a list or tuple (inertia as nested lists) becomes an array,
+        # a value that is not numeric (a str, a bool, None) would otherwise fail only in the
+        # first physics call; a list or tuple (inertia as nested lists) becomes an array,
         # which the physics needs (it reads .shape)
         bad = isinstance(x, (str, bytes, bool, np.bool_)) or x is None
         if not bad and isinstance(x, (list, tuple)):

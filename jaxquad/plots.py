@@ -24,9 +24,16 @@ STYLE = {
 
 
 def set_min_zspan(ax, *zs, span: float = 0.5) -> None:
-    """Give a 3D axes' vertical axis at least `span` (m) around the data `zs`: autoscaled, a
-    flight that holds its altitude to a millimetre draws its take-off transient as a tall spike
-    beside metres of horizontal path."""
+    """Give a 3D axes' vertical axis at least `span` (m) around the data `zs`.
+
+    Why: autoscaled, a flight that holds its altitude to a millimetre draws its take-off
+    transient as a tall spike beside metres of horizontal path.
+
+    Args:
+      ax: a 3D axes.
+      *zs: the plotted vertical coordinates (altitudes), m, any shapes; NaNs are ignored.
+      span: the least vertical range shown, m.
+    """
     z = np.concatenate([np.ravel(np.asarray(a, float)) for a in zs])
     z = z[np.isfinite(z)]
     if z.size and z.max() - z.min() < span:
@@ -35,8 +42,19 @@ def set_min_zspan(ax, *zs, span: float = 0.5) -> None:
 
 
 def legend_above(ax, ncol: int | None = None, **kw):
-    """The axes' legend in one row above its top right corner, outside the data: inside,
-    dense time series leave no free corner (a panel's title sits at the left)."""
+    """The axes' legend in one row above its top right corner, outside the data.
+
+    Why outside: dense time series leave no free corner inside (a panel's title sits at the
+    top left).
+
+    Args:
+      ax: the axes.
+      ncol: legend columns (default: one row).
+      **kw: further `Axes.legend` arguments.
+
+    Returns:
+      The legend.
+    """
     handles, labels = ax.get_legend_handles_labels()
     return ax.legend(handles, labels, loc="lower right", bbox_to_anchor=(1.0, 1.0),
                      ncol=ncol or len(labels), borderaxespad=0.1, handlelength=1.8,
@@ -49,6 +67,7 @@ def style() -> None:
 
 
 def _altitude(z):
+    """Altitude h = -z, m, from NED z."""
     return -np.asarray(z)
 
 
@@ -60,6 +79,9 @@ def flight_figure(log, title: str = "", fail_time: float | None = None):
       title: the figure's title.
       fail_time: s, when the run failed (None: it did not): the title says "failed at X s" and
         the time panels mark the moment.
+
+    Returns:
+      The matplotlib Figure.
     """
     style()
     t = np.asarray(log.t)

@@ -19,7 +19,7 @@ __all__ = ["Scenario", "SCENARIOS", "get", "with_duration", "names", "WINDS"]
 
 
 def _seconds(x: Any) -> float:
-    """x as a float (NaN for a bool or a non-number, which every range check then refuses)."""
+    """x as a float, s (NaN for a bool or a non-number, which every range check then refuses)."""
     if isinstance(x, bool):
         return math.nan
     try:
@@ -68,26 +68,35 @@ class Scenario:
         object.__setattr__(self, "transient", tr)
         for field in ("initial_offset", "initial_attitude_error"):
             object.__setattr__(self, field,
-                               traj._vec(f"Scenario {self.name}: {field}", getattr(self, field), 3))
+                               traj.float_tuple(f"Scenario {self.name}: {field}",
+                                                getattr(self, field), 3))
 
     def with_wind(self, wind: str | Any) -> "Scenario":
-        """The same flight under another disturbance family (a name from `WINDS` or a family)."""
+        """The same flight under another disturbance family.
+
+    Args:
+      wind: a name from `WINDS`, or a `disturbances.Disturbance` family.
+
+    Returns:
+      The new `Scenario`.
+    """
         if isinstance(wind, str) and wind not in WINDS:
             raise JaxquadError(f"unknown wind {wind!r}; choose one of {', '.join(WINDS)}")
         family = dist.make(wind) if isinstance(wind, str) else wind
         return dataclasses.replace(self, disturbance=family)
 
     def replace(self, **changes: Any) -> "Scenario":
+        """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
 
 # Disturbance names a user can give on the command line and in config files (DESIGN §4).  Not
-# "constant": `ConstantWind`'s default velocity is zero, so by name it flew the undisturbed run;
-# a constant wind is given as a family, `ConstantWind(velocity=...)`, in Python.
+# "constant": `ConstantWind`'s default velocity is zero, so by name it would fly the undisturbed
+# run; a constant wind is given as a family, `ConstantWind(velocity=...)`, in Python.
 WINDS = ("none", "persistent", "gust", "fan", "dryden")
 
-# The paper's §3.3-3.4 simulations do not state their reference; we use a climbing helix (it
-# exercises all three axes and every yaw), started 0.3 m off the path so the convergence shows.
+# The paper's §3.3-3.4 simulations do not state their reference: a climbing helix exercises all
+# three axes and every yaw; the presets start 0.3 m off the path so that the convergence shows.
 _SIM_PATH = traj.Helix(radius=1.0, period=20.0, climb_rate=0.05, altitude=1.0)
 _CIRCLE = traj.Circle(radius=1.5, period=25.0, altitude=1.5)
 _LEMNISCATE = traj.Lemniscate(c=1.25, stretch=1.2, laps_per_min=1.75, altitude=1.5)
@@ -95,6 +104,7 @@ _HOVER = traj.Hover(position=(0.0, 0.0, -1.5))
 
 
 def _presets() -> dict[str, Scenario]:
+    """The paper's scenarios by name (DESIGN §4)."""
     off = (0.3, -0.3, 0.2)
     return {
         "sim-nominal": Scenario("sim-nominal", _SIM_PATH, dist.NoWind(), 20.0, 5.0, off,
@@ -141,7 +151,11 @@ def get(name: str, wind: str | None = None, duration: float | None = None) -> Sc
       duration: s (None: the preset's); applied with `with_duration` (the metrics' transient
         capped at half the flight, a Gaussian gust window moved inside it).
 
-    Returns the `Scenario`; an unknown name or wind, or a bad duration, is a `JaxquadError`.
+    Returns:
+      The `Scenario`.
+
+    Raises:
+      JaxquadError: an unknown name or wind, or a bad duration.
     """
     if name not in SCENARIOS:
         raise JaxquadError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
@@ -154,8 +168,19 @@ def get(name: str, wind: str | None = None, duration: float | None = None) -> Sc
 
 
 def with_duration(sc: Scenario, duration: float) -> Scenario:
-    """`sc` flown for `duration` s: the metric transient capped at half of it, and Gaussian
-    gusts that would fall past the end moved into the flight (`_gusts_within`)."""
+    """A scenario flown for another duration, its transient and gusts kept inside the flight.
+
+    Args:
+      sc: the scenario.
+      duration: the new flight length, s, in (0, 1e6).
+
+    Returns:
+      `sc` with that duration, the metric transient capped at half of it, and Gaussian gusts
+      that would fall past the end moved into the flight (`_gusts_within`).
+
+    Raises:
+      JaxquadError: a duration that is not a positive number of seconds.
+    """
     try:
         d = float(duration)
     except (TypeError, ValueError):
@@ -167,10 +192,21 @@ def with_duration(sc: Scenario, duration: float) -> Scenario:
 
 
 def _gusts_within(family: Any, before: Scenario, after: Scenario) -> Any:
-    """Gaussian gusts whose window no longer fits a shortened flight (their centre plus two of
-    the widest sigmas past its end) moved into it: the window keeps its place relative to the
-    measured part of the flight, [transient, duration], so `--duration 6` on sim-gust still
-    has its gust (at 10 s it came after the end, and the run was the undisturbed one)."""
+    """A disturbance family for a shortened flight: Gaussian gusts moved into it.
+
+    Gusts whose window no longer fits (their centre plus two of the widest sigmas past the
+    end) are moved into the flight, keeping their place relative to its measured part,
+    [transient, duration]: so `--duration 6` on sim-gust still has its gust (its centre at
+    10 s would fall after the end, and the run would be the undisturbed one).
+
+    Args:
+      family: the disturbance family of `before`.
+      before: the scenario as it was.
+      after: the shortened scenario.
+
+    Returns:
+      `family` itself, or a `GaussianGusts` with its `t_window` moved.
+    """
     if not isinstance(family, dist.GaussianGusts):
         return family
     (lo, hi), w = family.t_window, family.width[1]

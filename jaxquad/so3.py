@@ -3,31 +3,25 @@
 Every 3-vector / 3x3 operation inside a rollout goes through the few helpers here (`dot`,
 `cross`, `matvec`, `matmul`, ...), never through `@`.  Under `vmap` XLA then sees only
 elementwise arithmetic, broadcasts, small sums, slices and concatenations -- no small `dot` ops
--- and fuses a whole closed-loop step into one loop (a prototype measured 3.7x more steps/s than
-the same code with `@`).  Changing the layout later means changing this file only.
+-- and fuses a whole closed-loop step into one loop.  Changing the layout means changing this
+file only.
 
 The products (`dot`, `matvec`, `matTvec`, `matmul`, `matTmul`, `matmulT`) are one broadcast
-multiply and one `jnp.sum` over the contracted axis: a 3x3 product is 2 operations where, written
-out by components, it was 27 products, 18 sums and the splits and stacks around them.  Measured
-against the written-out form (separate processes, alternating, 2 devices; BENCHMARKS.md, session
-22): the tuner's reverse-mode gradient at 32 draws x 30 s compiled in 6.8-7.5 s against
-9.3-10.4 s and ran 3.3-3.4x a rollout against 3.6-3.7x; at 256 draws 8.2-8.9 s against
-10.2-11.2 s and 5.0-5.1x against 5.2-5.7x; the forward-mode gradient compiled 20-30 % faster
-but ran 11-20 % slower; rollouts compiled 10-30 % faster and ran the same at batch 1024-4096,
-while on the reference physics at batch 1 Euler ran 9 % faster and RK4 17 % slower.  The sums
-need XLA's YNNPACK fusions off, as `jaxquad.devices.use_cpu_cores` sets them: those fusions
-take large sums (13,824 elements; not 3,456) out of the loop kernels.  The other helpers read
-the entries of their operands once each, with `components` / `entries` (one `split`), never by
-indexing entry by entry: see `components` for what indexing costs a reverse-mode gradient.
+multiply and one `jnp.sum` over the contracted axis: two operations per product, where a
+written-out form has 27 products, 18 sums and the splits and stacks around them.  The sums need
+XLA's YNNPACK fusions off, as `jaxquad.devices.use_cpu_cores` sets them: those fusions take
+large sums out of the loop kernels.  The other helpers read the entries of their operands once
+each, with `components` / `entries` (one `split`), never by indexing entry by entry: see
+`components` for what indexing costs a reverse-mode gradient.
 
 Conventions: one vehicle's vectors have shape (3,) and its matrices (3, 3); batch with
 `jax.vmap`.  The component-form helpers (`dot`, `cross`, `matvec`, `matmul`, `hat`, ...) read
 entries along the *first* axes (`components`, or a sum over axis 0 or 1), so they also take
 component-first arrays, (3, ...) and (3, 3, ...), never (..., 3), with trailing axes that
-broadcast as NumPy's do, and so do `normalize` and `reorthonormalize` (`rollout_batch` runs the
-control law on such batch-last arrays: `rollout._rollout_block`); `exp`, `exp_small` and `log`
-take one (3,) vector or one (3, 3) matrix only (a (3, 3) batch of three vectors would be read as
-one matrix: vmap them).  `R` maps body (FRD) to inertial (NED).
+broadcast as NumPy's do, and so do `normalize` and `reorthonormalize` (the rollout runs the
+control law on such batch-last arrays); `exp`, `exp_small` and `log` take one (3,) vector or
+one (3, 3) matrix only (a (3, 3) batch of three vectors would be read as one matrix: vmap
+them).  `R` maps body (FRD) to inertial (NED).
 
 NaN safety: where a norm or an angle meets zero (normalize, exp, log), the double-`where` pattern
 is used: the unsafe branch is evaluated on a harmless substitute input, so that neither its value
@@ -78,22 +72,30 @@ __all__ = [
 
 
 def components(a: Array) -> list[Array]:
-    """The entries of `a` along its first axis: a (n, ...) -> n arrays of shape (...).
+    """The entries of `a` along its first axis, read with one `split`.
 
-    One `split` instead of n index slices: in reverse mode each slice `a[i]` transposes into a
-    zero array of a's shape with one entry set (a pad) and an add, so a function that reads
-    the 9 entries of two matrices one by one pays ~10x its own arithmetic in its gradient;
-    a split transposes into one concatenate (measured: reverse-mode FLOPs of a closed-loop
-    step 33-40x -> 3.4-3.7x the forward pass)."""
+    Use it (or `entries`) wherever a helper needs the components of a vector or matrix: in
+    reverse mode each index slice `a[i]` transposes into a zero array of a's shape with one
+    entry set (a pad) and an add, so reading the 9 entries of two matrices one by one costs a
+    gradient many times the function's own arithmetic; a split transposes into one
+    concatenate.
+
+    Args:
+      a: (n, ...) array.
+
+    Returns:
+      A list of n arrays of shape (...).
+    """
     return [p.reshape(p.shape[1:]) for p in lax.split(a, (1,) * a.shape[0])]
 
 
 def entries(A: Array) -> list[list[Array]]:
-    """The entries A[i][j] of a (3, 3) matrix (see `components`)."""
+    """The entries A[i][j] of a (3, 3) (or (3, 3, ...)) matrix, as nested lists (`components`)."""
     return [components(r) for r in components(A)]
 
 
 def _v(*parts: Array) -> Array:
+    """Stack scalar (or equally broadcastable) parts into a component-first vector."""
     return jnp.stack(jnp.broadcast_arrays(*parts))
 
 
@@ -114,7 +116,16 @@ def cross(a: Array, b: Array) -> Array:
 
 
 def norm(a: Array, eps: float = 0.0) -> Array:
-    """Euclidean norm of a 3-vector; with eps > 0, sqrt(|a|^2 + eps^2) (smooth at 0)."""
+    """Euclidean norm of a (3,) vector; with eps > 0, sqrt(|a|^2 + eps^2) (smooth at 0).
+
+    Args:
+      a: (3,) vector, or component-first (3, ...).
+      eps: smoothing length in a's units; 0 gives the plain norm (value 0 and a finite
+        gradient at a = 0).
+
+    Returns:
+      The norm, shape () (or (...)).
+    """
     sq = dot(a, a) + eps * eps
     # Double where: the gradient of sqrt at 0 is infinite; evaluate it on 1 instead and zero it.
     pos = sq > 0
@@ -145,6 +156,7 @@ def normalize(a: Array, fallback: Array | None = None, tol: float = 1e-9) -> tup
 
 
 def _m(rows: list[list[Array]]) -> Array:
+    """Stack rows of entries into a component-first (3, 3, ...) matrix."""
     return jnp.stack([_v(*r) for r in rows])
 
 
@@ -238,7 +250,8 @@ _SMALL_SQ = 1e-3
 
 
 def _exp_coeffs(theta_sq: Array) -> tuple[Array, Array]:
-    """A = sin(t)/t and B = (1 - cos(t))/t^2, finite with finite gradients at t = 0."""
+    """Rodrigues' A = sin(t)/t and B = (1 - cos(t))/t^2 of t^2; finite, with finite gradients,
+    at t = 0."""
     small = theta_sq < _SMALL_SQ
     ts = jnp.where(small, 1.0, theta_sq)  # double where: keep 0 away from the division
     t = jnp.sqrt(ts)
@@ -251,7 +264,14 @@ def _exp_coeffs(theta_sq: Array) -> tuple[Array, Array]:
 
 
 def exp(w: Array) -> Array:
-    """Rotation exp(hat(w)) (Rodrigues' formula); w (3,) rotation vector in rad -> (3, 3)."""
+    """Rotation matrix exp(hat(w)) by Rodrigues' formula, for any angle.
+
+    Args:
+      w: (3,) rotation vector, rad.
+
+    Returns:
+      (3, 3) rotation matrix; value and gradient finite at w = 0 (Taylor branch).
+    """
     a, b = _exp_coeffs(dot(w, w))
     W = hat(w)
     W2 = outer(w, w) - dot(w, w) * eye(w.dtype)  # hat(w)^2 = w w^T - |w|^2 I
@@ -262,7 +282,7 @@ EXP_SMALL_MAX = 1.0  # rad: the range of `exp_small`
 
 
 def exp_small(w: Array) -> Array:
-    """exp(hat(w)) for a rotation vector with |w| <= EXP_SMALL_MAX (1 rad), w (3,) -> (3, 3).
+    """Rotation matrix exp(hat(w)) for a small rotation, |w| <= EXP_SMALL_MAX (1 rad).
 
     Rodrigues' coefficients A = sin(t)/t and B = (1 - cos(t))/t^2 are entire functions of
     t^2; their Taylor series, cut where the first dropped term is below the dtype's rounding
@@ -271,6 +291,12 @@ def exp_small(w: Array) -> Array:
     physics step turns the body by dt |Omega| (5e-3 rad at 5 rad/s and 1 kHz); the rollout
     counts a run whose dt |Omega| exceeds the range as failed.  Beyond 1 rad it degrades; use
     `exp`.
+
+    Args:
+      w: (3,) rotation vector, rad, |w| <= 1.
+
+    Returns:
+      (3, 3) rotation matrix.
     """
     x = dot(w, w)
     terms = 4 if jnp.result_type(w) == jnp.float32 else 8
@@ -285,10 +311,16 @@ def exp_small(w: Array) -> Array:
 
 
 def log(R: Array) -> Array:
-    """Rotation vector w (3,) with exp(hat(w)) = R, for R in SO(3); |w| in [0, pi].
+    """Rotation vector of a rotation matrix: the inverse of `exp`.
 
     Finite value and gradient at angle 0 (Taylor branch) and near pi (the axis is then taken
     from the symmetric part of R instead of the vanishing skew part).
+
+    Args:
+      R: (3, 3) rotation matrix.
+
+    Returns:
+      (3,) rotation vector w, rad, with exp(hat(w)) = R and |w| in [0, pi].
     """
     c = jnp.clip(0.5 * (trace(R) - 1.0), -1.0, 1.0)
     s_vec = skew_vee(R)  # = sin(theta) * axis
@@ -342,9 +374,13 @@ def orthogonality_error(R: Array) -> tuple[Array, Array]:
 
 
 def euler_zyx(R: Array) -> Array:
-    """ZYX Euler angles (yaw psi, pitch theta, roll phi) in rad of R = Rz(psi) Ry(theta) Rx(phi).
+    """ZYX Euler angles of a rotation matrix, for plots and reports (the state is R itself).
 
-    For plots and reports only: the state is the rotation matrix.
+    Args:
+      R: (3, 3) rotation matrix, R = Rz(psi) Ry(theta) Rx(phi).
+
+    Returns:
+      (3,) (yaw psi, pitch theta, roll phi), rad.
     """
     yaw = jnp.arctan2(R[1, 0], R[0, 0])
     # atan2 rather than asin: finite gradient at pitch = +-90 deg (asin' is infinite there)
@@ -357,7 +393,14 @@ def euler_zyx(R: Array) -> Array:
 
 
 def from_euler_zyx(yaw: Array | float, pitch: Array | float, roll: Array | float) -> Array:
-    """R = Rz(yaw) Ry(pitch) Rx(roll) (the paper's R in §2, angles in rad)."""
+    """Rotation matrix R = Rz(yaw) Ry(pitch) Rx(roll) (the paper's R in §2).
+
+    Args:
+      yaw, pitch, roll: angles, rad (scalars, or arrays that broadcast together).
+
+    Returns:
+      (3, 3) rotation matrix (component-first (3, 3, ...) for array angles).
+    """
     yaw, pitch, roll = (jnp.asarray(a) for a in jnp.broadcast_arrays(yaw, pitch, roll))
     cy, sy = jnp.cos(yaw), jnp.sin(yaw)
     cp, sp = jnp.cos(pitch), jnp.sin(pitch)
@@ -385,10 +428,17 @@ def inverse(A: Array) -> Array:
 
 
 def dexp_inv(u: Array, w: Array) -> Array:
-    """du/dt for R = R0 exp(hat(u)) moving with body rate w, truncated after the u^2 term.
+    """Rate of the local coordinates u of R = R0 exp(hat(u)) that moves with body rate w.
 
     du/dt = w + u x w / 2 + u x (u x w) / 12 + O(|u|^4 |w|) (the inverse right Jacobian of SO(3));
     the truncation keeps the RKMK method of order 4 (Munthe-Kaas: terms up to order p - 2).
+
+    Args:
+      u: (3,) local rotation vector, rad.
+      w: (3,) body rate, rad/s (body frame).
+
+    Returns:
+      (3,) du/dt, rad/s.
     """
     uw = cross(u, w)
     return w + 0.5 * uw + cross(u, uw) / 12.0
@@ -399,7 +449,13 @@ def reorthonormalize(R: Array) -> Array:
 
     Cheap (two component-form products) and quadratically convergent: applied once per step it
     keeps |R^T R - I| at rounding level in float32 over millions of steps, where the plain product
-    of exponentials random-walks away from SO(3) (4e-4 after 10^6 steps, measured).
+    of exponentials random-walks away from SO(3).
+
+    Args:
+      R: (3, 3) matrix near SO(3), or component-first (3, 3, ...).
+
+    Returns:
+      The corrected matrix, same shape.
     """
     S = matTmul(R, R)
     return matmul(R, 1.5 * eye(R.dtype).reshape((3, 3) + (1,) * (R.ndim - 2)) - 0.5 * S)
@@ -407,21 +463,27 @@ def reorthonormalize(R: Array) -> Array:
 
 @jax.custom_jvp
 def reorthonormalize_rotation(R: Array) -> Array:
-    """`reorthonormalize` of a matrix that is a rotation to rounding, differentiated as the
-    identity: its derivative on SO(3)'s tangent space (a perturbation hat(phi) R of a rotation
-    R, which is what a flight's dynamics generate) is exactly the identity, and the identity
-    costs no arithmetic and no residuals.  (The derivative of `reorthonormalize` itself also
-    removes a perturbation's normal part, R S with S symmetric; this one keeps it.)
+    """`reorthonormalize` for a rotation (to rounding), differentiated as the identity.
 
-    Used by the rollout after each control period's substeps: a reverse-mode gradient then
+    The derivative of `reorthonormalize` on SO(3)'s tangent space (a perturbation hat(phi) R
+    of a rotation R, which is what a flight's dynamics generate) is exactly the identity, and
+    the identity costs no arithmetic and no residuals.  (The derivative of `reorthonormalize`
+    itself also removes a perturbation's normal part, R S with S symmetric; this one keeps it.)
+    The rollout uses it after each control period's substeps, so that a reverse-mode gradient
     neither stacks the two products' broadcast operands (81 floats per vehicle and step) nor
-    transposes them.  Measured at 256 draws x 30 s, chunks of 12 (one process, alternating):
-    the gradient 0.89-0.98x the time (BENCHMARKS.md, session 29).
+    transposes them.
+
+    Args:
+      R: (3, 3) rotation matrix (to rounding), or component-first (3, 3, ...).
+
+    Returns:
+      `reorthonormalize(R)`; its JVP passes the tangent through unchanged.
     """
     return reorthonormalize(R)
 
 
 @reorthonormalize_rotation.defjvp
 def _reorthonormalize_rotation_jvp(primals, tangents):
+    """The identity JVP of `reorthonormalize_rotation`."""
     (R,), (dR,) = primals, tangents
     return reorthonormalize(R), dR

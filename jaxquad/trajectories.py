@@ -41,6 +41,7 @@ __all__ = [
     "TRAJECTORIES",
     "make",
     "septic_step",
+    "float_tuple",
 ]
 
 
@@ -82,6 +83,8 @@ def _const_like(t: Array, value: float) -> Array:
 
 
 def _float(name: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
+    """`value` as a finite Python float (> 0 if `positive`, >= 0 if `nonneg`), else a
+    `JaxquadError` that names it `name`."""
     try:
         x = float(value)
     except (TypeError, ValueError):
@@ -95,7 +98,25 @@ def _float(name: str, value: Any, *, positive: bool = False, nonneg: bool = Fals
     return x
 
 
-def _vec(name: str, value: Any, n: int) -> tuple[float, ...]:
+def float_tuple(name: str, value: Any, n: int) -> tuple[float, ...]:
+    """A configuration vector as a tuple of n finite Python floats, validated.
+
+    Use it to normalise a vector field of a frozen dataclass (a point, an offset) in its
+    `__post_init__`: the tuple is hashable, so equal configurations hash equally and `jit`
+    does not retrace.
+
+    Args:
+      name: what the value is, for the error message (e.g. "Hover position").
+      value: a sequence of n real numbers.
+      n: the number of components.
+
+    Returns:
+      The components as a tuple of floats.
+
+    Raises:
+      JaxquadError: `value` is not a sequence, has another length, or a component is not a
+        finite real number.
+    """
     try:
         items = tuple(value)
     except TypeError:
@@ -112,7 +133,14 @@ def _set(obj: Any, name: str, value: Any) -> None:
 def septic_step(tau: Array) -> Array:
     """Smooth step s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7 on [0, 1].
 
-    s(0) = 0, s(1) = 1, and s', s'', s''' vanish at both ends (rest-to-rest, minimum-snap-like).
+    s(0) = 0, s(1) = 1, and s', s'', s''' vanish at both ends (rest-to-rest, minimum-snap-like):
+    the timing of `Waypoints`' segments and of their yaw turns.
+
+    Args:
+      tau: fraction of the segment flown, in [0, 1] (any shape).
+
+    Returns:
+      s(tau), same shape (the polynomial itself outside [0, 1]: clip tau first).
     """
     return tau**4 * (35.0 + tau * (-84.0 + tau * (70.0 - 20.0 * tau)))
 
@@ -200,7 +228,7 @@ class Hover(Trajectory):
         value = point if point is not None else position
         if value is None:
             value = (0.0, 0.0, -1.5)
-        _set(self, "point", _vec("Hover position", value, 3))
+        _set(self, "point", float_tuple("Hover position", value, 3))
         _set(self, "yaw", _float("Hover yaw", yaw))
 
     def position(self, t: Array) -> Array:
@@ -228,10 +256,13 @@ def _orbit(t: Array, radius: float, omega: float, phase: float,
 
 
 def _omega(period: float, clockwise: bool) -> float:
-    # Sense (recorded choice): clockwise=False makes the angle omega t + phase increase, i.e.
-    # the vehicle moves from north (x) toward east (y): a positive rotation about +z (down).
-    # That is counter-clockwise on an x-right / y-up plot (the paper's figures) but CLOCKWISE
-    # when seen from above, because NED's z points down.  clockwise=True reverses it.
+    """Signed angular rate 2 pi / period, rad/s, of an orbit of the given sense.
+
+    clockwise=False makes the angle omega t + phase increase, i.e. the vehicle moves from
+    north (x) toward east (y): a positive rotation about +z (down).  That is counter-clockwise
+    on an x-right / y-up plot (the paper's figures) but clockwise seen from above, because
+    NED's z points down.  clockwise=True reverses it.
+    """
     w = 2.0 * math.pi / period
     return -w if clockwise else w
 
@@ -247,10 +278,11 @@ class _Orbit(Trajectory):
     clockwise: bool
 
     def _check_orbit(self, kind: str) -> None:
+        """Validate and normalise the orbit's fields; `kind` names the class in errors."""
         _set(self, "radius", _float(f"{kind} radius", self.radius, positive=True))
         _set(self, "period", _float(f"{kind} period", self.period, positive=True))
         _set(self, "altitude", _float(f"{kind} altitude", self.altitude))
-        _set(self, "center", _vec(f"{kind} center", self.center, 2))
+        _set(self, "center", float_tuple(f"{kind} center", self.center, 2))
         _set(self, "phase", _float(f"{kind} phase", self.phase))
         _set(self, "clockwise", bool(self.clockwise))
         _set(self, "yaw", _float(f"{kind} yaw", self.yaw))
@@ -265,6 +297,7 @@ class _Orbit(Trajectory):
         return self.period
 
     def _xy(self, t: Array) -> tuple[Array, Array]:
+        """Horizontal position (x, y), m NED, at time t (s)."""
         th = self.omega * t + self.phase
         return (self.center[0] + self.radius * jnp.cos(th),
                 self.center[1] + self.radius * jnp.sin(th))
@@ -404,7 +437,7 @@ class Lemniscate(Trajectory):
         _set(self, "laps_per_min",
              _float("Lemniscate laps_per_min", self.laps_per_min, positive=True))
         _set(self, "altitude", _float("Lemniscate altitude", self.altitude))
-        _set(self, "center", _vec("Lemniscate center", self.center, 2))
+        _set(self, "center", float_tuple("Lemniscate center", self.center, 2))
         _set(self, "yaw", _float("Lemniscate yaw", self.yaw))
 
     @property
@@ -448,14 +481,13 @@ class Waypoints(Trajectory):
     duration, in one septic step.  This is the fallback of the tangent heading
     (`guidance.heading_vector`) where the path stops, so that heading stays continuous: a
     constant yaw opposite a leg makes v_xy + sigma e_yaw pass through zero as the vehicle sets
-    off, and the heading flips by 180 deg in one step there (a leg at 179 deg to the yaw asked
-    for over 1,000 rad/s of yaw rate).  With the default the yaw is never more than 90 deg from
-    the leg it is on, so the blend cannot vanish.  Without a hold the tangent heading still has
-    to turn while the speed is below ~blend_speed, near the waypoint: peaks of about 3 rad/s per
-    rad of turn on 2 m legs of 4 s, which for a reversal saturates this vehicle's rotors (the ST
-    flew such a reversal 25 cm RMSE off, saturated 28 % of the time).  Give the turn a hold
-    (repeat the waypoint with a later time) and it is spread over the hold (with 2 s: 0.07 mm
-    RMSE, never saturated).  A float holds that yaw throughout (heading="fixed").
+    off, and the heading flips by 180 deg in one step there.  With the default the yaw is never
+    more than 90 deg from the leg it is on, so the blend cannot vanish.  Without a hold the
+    tangent heading still has to turn while the speed is below ~blend_speed, near the waypoint:
+    peaks of about 3 rad/s per rad of turn on 2 m legs of 4 s, which for a reversal saturates
+    this vehicle's rotors.  For a sharp turn, give it a hold (repeat the waypoint with a later
+    time): the turn is then spread over the hold.  A float holds that yaw throughout
+    (heading="fixed").
 
     Args:
       points: ((x, y, z), ...) N >= 2 waypoints, NED, m.
@@ -480,7 +512,7 @@ class Waypoints(Trajectory):
         if len(ts) != len(pts):
             raise JaxquadError(
                 f"Waypoints: {len(pts)} points but {len(ts)} times (need one time per point)")
-        pts = tuple(_vec(f"Waypoints points[{i}]", p, 3) for i, p in enumerate(pts))
+        pts = tuple(float_tuple(f"Waypoints points[{i}]", p, 3) for i, p in enumerate(pts))
         ts = tuple(_float(f"Waypoints times[{i}]", x) for i, x in enumerate(ts))
         for i in range(len(ts) - 1):
             if not ts[i + 1] > ts[i]:
@@ -493,11 +525,16 @@ class Waypoints(Trajectory):
             _set(self, "yaw", _float("Waypoints yaw", self.yaw))
 
     def _yaw_plan(self) -> tuple[tuple, ...]:
-        """Per leg: (moves horizontally, direction theta, turn at its start, turn at its end,
-        run start time, run end time, yaw from, yaw to), rad and s.  Directions are unwrapped
-        so that consecutive moving legs differ by the shorter turn (in [-pi, pi]).  A run of
-        legs that do not move horizontally (a hold, a climb) turns from the last moving leg's
-        direction to the next one's over the whole run."""
+        """The default yaw's schedule, per leg, from the static waypoints (Python floats).
+
+        Directions are unwrapped so that consecutive moving legs differ by the shorter turn
+        (in [-pi, pi]).  A run of legs that do not move horizontally (a hold, a climb) turns
+        from the last moving leg's direction to the next one's over the whole run.
+
+        Returns:
+          One tuple per leg: (moves horizontally, direction theta, turn at its start, turn at
+          its end, run start time, run end time, yaw from, yaw to), rad and s.
+        """
         pts, ts = self.points, self.times
         raw = []
         for p0, p1 in zip(pts[:-1], pts[1:]):
@@ -553,9 +590,17 @@ class Waypoints(Trajectory):
         return self.times[-1]
 
     def _segment(self, t: Array) -> tuple[Array, Array]:
-        """(i, tau): the segment [T[i], T[i+1]] holding t and the fraction of it flown, in
-        [0, 1]; clipped to the first / last segment, so that the hold before t_0 / after
-        t_{N-1} falls out of the clip on tau."""
+        """The segment that holds time t and the fraction of it flown.
+
+        Clipped to the first / last segment, so that the hold before t_0 / after t_{N-1} falls
+        out of the clip on tau.
+
+        Args:
+          t: scalar time, s.
+
+        Returns:
+          (i, tau): the index of the segment [T[i], T[i+1]] and tau in [0, 1].
+        """
         T = jnp.asarray(self.times, dtype=t.dtype)  # (N,)
         i = jnp.searchsorted(T, t, side="right", method="compare_all") - 1
         i = jnp.clip(i, 0, T.shape[0] - 2)
@@ -650,6 +695,13 @@ TRAJECTORIES: dict[str, type[Trajectory]] = {
 
 def make(name: str, **kwargs: Any) -> Trajectory:
     """Build a named trajectory from `TRAJECTORIES` with keyword overrides.
+
+    Args:
+      name: a key of `TRAJECTORIES` (case and surrounding spaces ignored).
+      **kwargs: fields of that trajectory's dataclass.
+
+    Returns:
+      The trajectory instance.
 
     Raises:
       JaxquadError: unknown name (the message lists the known ones) or a bad keyword / value.

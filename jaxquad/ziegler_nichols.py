@@ -17,57 +17,48 @@ loop first, each loop an integrator (plus the lags of the loops inside it) under
 4. with that velocity loop closed, the position loop v_ref = K (p_ref - p), i.e. kp_n =
    K_vel K, kd_n = K_vel -> Ku_pos; K_pos by the rule; kp_n = K_vel K_pos, kd_n = K_vel.
 
-Rules.  Attitude loops: the classic ZN *P* rule, K = 0.5 Ku: each loop of the cascade is a P
-loop, and the product of the P gains is the PD that the paper compares against; the ZN PD rule
-(Kp = 0.8 Ku, Td = Tu/8) per loop would put a derivative on the rate loop (an angular
-acceleration feedback) and on the velocity loop, which the PD baseline does not have.  The roll
-axis is tuned and its gains used on all three attitude axes (u_a is an angular acceleration, so
-the inertia is normalised out).  Navigation: the position loop, the outermost, takes the same
-P rule 0.5 Ku; the velocity loop takes the proportional gain of the ZN "no overshoot" variant,
-K = 0.2 Ku (the P part of its PID row 0.2 Ku, Tu/2, Tu/3), a gain margin of 5 instead of 2.
-Why: the attitude loops are linear at flight amplitudes, and a margin of 2 on the rate loop
-survives closing the angle loop around it; the velocity loop is strongly nonlinear at the
-scenarios' amplitudes (tilt limit, thrust and rotor saturation), and a margin of 2 there does
-not survive closing the position loop.  Measured: with K_vel = 0.5 Ku_vel = 10.9 the
-position-loop search found Ku_pos = 0.43 when this was written (session 3) and finds 0.12 on
-the current code (session 17; the search over this saturating loop is sensitive, below).  The
-P-rule gains of the first, kp_n = 2.37, kd_n = 10.9, fly sim-nominal and sim-gust (RMSE 13.6
-/ 13.7 cm) but lose sim-wind; those of the second, kp_n = 0.65, fly all three but 30-38 cm off
-(session 17, euler); a hand sweep on the three cases (kp_n = 0.4-0.8 kd_n) puts the flight
-limit of kd_n at 5-7.  With
-0.2 Ku on both navigation loops (kp_n = 0.840, kd_n = 4.356) every case flies but slowly (RMSE
-9-10 cm, circle 2.6 cm): the outermost loop has no loop closed around it, so its margin need
-not be kept for one, and 0.5 Ku is the rule there.  Both rules need Ku only (no Tu), which
-matters here (below).  The choice of rule per loop was made with the three comparison cases in
-view; it is the one departure from a uniform rule.
+Rules.  Attitude loops: the classic ZN *P* rule, K = 0.5 Ku (`ZN_P_RULE`): each loop of the
+cascade is a P loop, and the product of the P gains is the PD that the paper compares against;
+the ZN PD rule (Kp = 0.8 Ku, Td = Tu/8) per loop would put a derivative on the rate loop (an
+angular acceleration feedback) and on the velocity loop, which the PD baseline does not have.
+The roll axis is tuned and its gains used on all three attitude axes (u_a is an angular
+acceleration, so the inertia is normalised out).  Navigation: the position loop, the outermost,
+takes the same P rule 0.5 Ku; the velocity loop takes the proportional gain of the ZN "no
+overshoot" variant, K = 0.2 Ku (`ZN_VEL_RULE`; the P part of its PID row 0.2 Ku, Tu/2, Tu/3),
+a gain margin of 5 instead of 2.  Why: the attitude loops are linear at flight amplitudes, and
+a margin of 2 on the rate loop survives closing the angle loop around it; the velocity loop is
+strongly nonlinear at the scenarios' amplitudes (tilt limit, thrust and rotor saturation), and
+a margin of 2 there does not survive closing the position loop.  The outermost loop has no loop
+closed around it, so its margin need not be kept for one, and 0.5 Ku is the rule there.  Both
+rules need Ku only (no Tu), which matters here (below).  The choice of rule per loop was made
+with the three comparison cases in view; it is the one departure from a uniform rule.
 
-Loop delays. The attitude experiments run on the simulated vehicle with the delays a real ZN
+Loop delays.  The attitude experiments run on the simulated vehicle with the delays a real ZN
 experiment on a 200 Hz digital loop sees: the zero-order hold, and the one-period transport
-delay (sample, compute, actuate: the rotor command computed at step k acts from step k+1). The
-AR.Drone 2.0 preset has ideal motors (motor_tau = 0), so there is no motor lag. Without the
+delay (sample, compute, actuate: the rotor command computed at step k acts from step k+1).  The
+AR.Drone 2.0 preset has ideal motors (motor_tau = 0), so there is no motor lag.  Without the
 transport delay the rate loop's ultimate gain is the hold's own limit 2 / control_dt = 400 (Tu =
 2 control_dt), the angle loop's 400 again (Tu = 0.02 s), and the P-rule PD (kp_a ~ 40000, kd_a =
-200) is dead-beat on paper and fails in flight within 15 s (rotor saturation); the flight loop
-of `jaxquad.simulate` has no transport delay, so tuning with it leaves the gain margin that the
-idealised loop needs. (The navigation experiments below run on that flight loop as it is.)
+200) is dead-beat on paper and saturates the rotors in flight; the flight loop of
+`jaxquad.simulate` has no transport delay, so tuning with it leaves the gain margin that the
+idealised loop needs.  (The navigation experiments below run on that flight loop as it is.)
 
 Navigation experiments on the flight loop.  ZN's Ku is meant to be found on the real plant, at
 the operating amplitude.  A small-step experiment (`loop_sims`, 5 mm/s and 5 mm hover steps)
 gives velocity Ku = 42.9, Tu = 0.077 s but no clean position Ku (growth not monotone in K), and
 its P-rule gains kp_n = 134.9, kd_n = 21.5 fail every comparison case within 0.6 s: at the
-scenarios' initial conditions (at rest, 0.3 m off a helix moving at 0.31 m/s) u_n saturates,
-R_d jumps by the tilt limit and the rotors saturate.  So `tune()` runs loops 3-4 on the flight
-itself (`flight_sims`): the first 4 s of sim-nominal through `jaxquad.rollout` (the compared
-controller `controllers.pd`, fd desired rates, 1 kHz euler / 200 Hz, every saturation), a
-0.31 m/s velocity step and a 0.47 m position step.  Instability there is measured as the growth
-of the speed error |v - v_ref| (`oscillation_growth` > 1), for the position loop too: a slow
-but stable position loop lags the moving reference, which inflates the position error but not
-the speed error.  Above Ku the loop does not oscillate: the rotors latch into saturation and
-the speed error grows steadily, so Tu is not defined (nan) and only rules that need Ku alone
-apply.  Near Ku the large-signal loop has stable islands above the first unstable gain
-(bisection over [1, 200] landed at 23.27, over [1, 100] at 21.78), so the search raises K in
-2 % steps from below until the first unstable gain and bisects that step, as the procedure is
-run by hand.
+scenarios' initial conditions (at rest, 0.3 m off a helix moving at 0.31 m/s) u_n saturates, R_d jumps by the tilt limit and the rotors saturate.  So `tune()` runs loops 3-4 on
+the flight itself (`flight_sims`): the first `NAV_DURATION` s of `NAV_SCENARIO` through
+`jaxquad.rollout` (the compared controller `controllers.pd`, fd desired rates, 1 kHz euler /
+200 Hz, every saturation), a 0.31 m/s velocity step and a 0.47 m position step.  Instability
+there is the growth of the speed error |v - v_ref| (`oscillation_growth` > 1), for the position
+loop too: a slow but stable position loop lags the moving reference, which inflates the
+position error but not the speed error.  Above Ku the loop does not oscillate: the rotors latch
+into saturation and the speed error grows steadily, so Tu is not defined (nan) and only rules
+that need Ku alone apply.  Near Ku the large-signal loop has stable islands above the first
+unstable gain, where a bisection over a bracket lands on a gain that depends on the bracket, so
+the search raises K in 2 % steps from below until the first unstable gain and bisects that
+step, as the procedure is run by hand (`_ultimate_flight`).
 
 Numbers (AR.Drone 2.0 preset, `tune()`):
   rate     Ku = 200.0 rad/s^2 per rad/s, Tu = 0.030 s  -> K_rate = 0.5 Ku = 100.0
@@ -76,32 +67,27 @@ Numbers (AR.Drone 2.0 preset, `tune()`):
   velocity Ku = 21.78 m/s^2 per m/s (Tu: none, latch) -> K_vel = 0.2 Ku = 4.356
   position Ku = 0.964 m/s per m (Tu: none, latch)     -> K_pos = 0.5 Ku = 0.482
            => kp_n = 2.100 1/s^2, kd_n = 4.356 1/s
-  (the `PDGains` defaults; they fly sim-nominal, sim-gust and sim-wind, RMSE 1.2-3.6 cm).
-Sensitivity of the navigation numbers: rk4 instead of euler 21.84 / 0.939; 6 s instead of 4 s
-21.78 / 1.098 (1.044 in session 3; 1.073 with kp_a, kd_a rounded to 4730.6, 100.0: the position
-loop's Ku moves by percents with the sixth digit of the attitude gains); the start of sim-wind
-instead of sim-nominal 14.78 / 1.85 (the wind adds to the step), i.e. kp_n 2.05-2.73, kd_n
-2.96-4.37.
+  (the `PDGains` defaults; they fly sim-nominal, sim-gust and sim-wind).
+The navigation numbers depend on the experiment: rk4 instead of euler gives Ku 21.84 / 0.939
+(velocity / position), 6 s instead of 4 s 21.78 / 1.098, the start of sim-wind instead of
+sim-nominal 14.78 / 1.85 (the wind adds to the step), i.e. kp_n 2.05-2.73, kd_n 2.96-4.37; and
+the position loop's Ku moves by percents with the sixth digit of the attitude gains.
 
 Why not the classic ZN PD rule (Kp = 0.8 Ku, Td = Tu/8) on the navigation loops.  It needs
 Tu, which the flight experiment does not have (latch, above).  A relay experiment
 (`relay_position`: the position loop around the closed velocity loop, hovering) does give a
 limit cycle, but the loop is far from linear: relay amplitude 0.01 / 0.02 / 0.05 / 0.1 / 0.3 /
 0.5 m/s gives Ku = 84.3 / 52.5 / 38.8 / 29.4 / 20.4 / 9.7 and Tu = 0.32 / 0.43 / 0.50 / 0.58 /
-0.75 s / none (measured).  At the flight's own speed (0.3 m/s) the classic PD rule on the
-position loop (`classic_pd_from_cascade`) gives kp_n = 71.2, kd_n = 11.0, and with them the PD
-loses the vehicle in all three comparison cases (sim-nominal, sim-gust, sim-wind: failed),
-with either the P-rule attitude gains above or the classic PD rule on the angle loop
-(Ku = 94.6, Tu = 0.050 s: kp_a = 7568, kd_a = 147.3).  Nor do exact desired rates rescue
-it (`rates="jvp"`: failed at 0.54-0.58 s), nor a softer yaw loop (per-axis gains, yaw kp_a
-473 or 100 and kd_a 30 or 20 beside roll and pitch's 4730.6 and 100; the yaw torque is the
-first demand to saturate the rotors, and the clipped mixer then loses roll and pitch): that
-fails at 6.7-7.1 s, saturated all the time (sim-nominal and sim-wind, rk4, measured).  So
-the navigation gains keep the Ku-only rules.  (The classic PD rule on the angle loop alone,
-kp_a = 7568, kd_a = 147.3 with the `PDGains` navigation gains, does fly: RMSE 1.22 / 2.69 /
-3.65 cm in the three cases against 1.18 / 2.67 / 3.63 cm, chattering 0.34 against 0.19 N/s,
-measured (session 17, with the gust after the transient; `disturbances.GaussianGusts`).  The
-defaults keep one rule, the P rule, on every attitude loop.)
+0.75 s / none.  At the flight's own speed (`CLASSIC_RELAY_AMPLITUDE`, 0.3 m/s) the classic PD
+rule on the position loop (`classic_pd_from_cascade`) gives `CLASSIC_PD_NAV`, kp_n = 71.2,
+kd_n = 11.0, and with them the PD loses the vehicle in all three comparison cases
+(`jaxquad compare` flies them as its "pd-classic" row), with either attitude rule, with exact
+desired rates (`rates="jvp"`) and with a softer yaw loop too (the yaw torque is the first
+demand to saturate the rotors, and the clipped mixer then loses roll and pitch).  So the
+navigation gains keep the Ku-only rules.  (The classic
+PD rule on the angle loop alone, Ku = 94.6, Tu = 0.050 s: kp_a = 7568, kd_a = 147.3, with the
+`PDGains` navigation gains, does fly, with more chattering; the defaults keep one rule, the P
+rule, on every attitude loop.)
 
 Attitude ultimate gains are found by bisection in log K on `oscillation_growth` of a small step
 response (small enough that rotors and tilt do not saturate: the attitude loops are linear in
@@ -109,8 +95,8 @@ flight too).  Its criterion, the late error grown past the initial step, sits sl
 the onset of a sustained oscillation when the marginal cycle is smaller than the step: for the
 angle loop it returns 94.61 where the exact discrete-time limit (200 Hz hold, one-period delay,
 K_rate = 100) is 94.43, 0.2 % (the rate loop's 200.0 is exact).  `tune()` returns every
-Ku, Tu and the gains (`ZNResult`); `tune_attitude()` runs
-the first two loops only, `tune_navigation()` the last two.
+Ku, Tu and the gains (`ZNResult`); `tune_attitude()` runs the first two loops only,
+`tune_navigation()` the last two.
 """
 
 from __future__ import annotations
@@ -135,12 +121,13 @@ ZN_VEL_RULE = 0.2  # Ziegler-Nichols "no overshoot" proportional gain K = 0.2 Ku
 NAV_SCENARIO = "sim-nominal"  # the flight whose start is the navigation loops' experiment
 NAV_DURATION = 4.0  # s of it
 # The classic ZN PD rule on the position loop, from the relay experiment at the flight's own
-# speed: relay_position(CLASSIC_RELAY_AMPLITUDE) -> classic_pd_from_cascade(K_vel, Ku, Tu), as
-# measured (a test reproduces them).  It loses the vehicle: `jaxquad compare` shows it.
+# speed: relay_position(CLASSIC_RELAY_AMPLITUDE) -> classic_pd_from_cascade(K_vel, Ku, Tu),
+# rounded (a test reproduces them).  It loses the vehicle: `jaxquad compare` shows it.
 CLASSIC_RELAY_AMPLITUDE = 0.3  # m/s
 CLASSIC_PD_NAV = {"kp_n": 71.2, "kd_n": 11.0}
 
-
+# The small-step experiments' step sizes (`loop_sims`' amp): rate rad/s, angle rad, velocity
+# m/s, position m.
 STEPS = (0.002, 0.002, 0.005, 0.005)
 
 
@@ -173,12 +160,15 @@ def _apply(params, carry, thrust, u_a, dt, nsub):
 
 
 def _physics(params, x, f, dt, nsub):
+    """`nsub` RK4 physics steps of dt s with the rotor forces f (4,) N held; the state is
+    re-orthonormalised on the last one."""
     for i in range(nsub):
         x = dynamics.step(params, x, f, None, dt, "rk4", renormalize=(i == nsub - 1))
     return x
 
 
 def _x0(params):
+    """The experiments' initial carry: hover, and the hover rotor command as the previous one."""
     x = dynamics.hover_state(params)
     return x, x.rotor
 
@@ -219,8 +209,19 @@ class _Gains(NamedTuple):  # PD gains without PDGains' kp_n > 0 check (the veloc
 
 
 def _nav_loop(params, gains, ref_p, ref_v, dt, control_dt, n_control, pos):
-    """`controllers.pd` itself in closed loop on a small north step of position (pos) or
-    velocity: the north position or velocity error series."""
+    """`controllers.pd` itself in closed loop on a small north step, from hover.
+
+    Args:
+      params: the vehicle.
+      gains: the PD gains (`_Gains`).
+      ref_p, ref_v: (3,) the step: position offset, m, and reference velocity, m/s (NED).
+      dt, control_dt: physics and control steps, s.
+      n_control: control steps to simulate.
+      pos: True for the position error, False for the velocity error.
+
+    Returns:
+      (n_control,) north position (m) or velocity (m/s) error series.
+    """
     from .controllers import pd
 
     con = pd()
@@ -241,15 +242,24 @@ def _nav_loop(params, gains, ref_p, ref_v, dt, control_dt, n_control, pos):
 
 
 def oscillation_growth(err: np.ndarray) -> float:
-    """Largest error in the second half of a step response over the initial error
-    (> 1: the oscillation grew, < 1: it decayed).  Measured against the initial step rather
-    than between late windows because a growing oscillation soon saturates the rotors, which
-    would then look sustained."""
+    """How much a step response's oscillation grew: > 1 it grew, < 1 it decayed.
+
+    Relative to the initial step rather than between late windows because a growing
+    oscillation soon saturates the rotors, which would then look sustained.
+
+    Args:
+      err: (n,) error series of a step response (err[0] the initial error).
+
+    Returns:
+      The largest |error| in the second half over |err[0]|.
+    """
     n = len(err)
     return float(np.abs(err[n // 2:]).max() / max(abs(float(err[0])), 1e-12))
 
 
 def _period(err: np.ndarray, dt: float) -> float:
+    """The oscillation period of an error series sampled every dt s, from its mean crossings
+    after the first third; nan with fewer than three crossings."""
     e = err[len(err) // 3:] - np.mean(err[len(err) // 3:])
     crossings = np.nonzero(np.diff(np.signbit(e)))[0]
     if len(crossings) < 3:
@@ -258,7 +268,20 @@ def _period(err: np.ndarray, dt: float) -> float:
 
 
 def _ultimate(sim, k_lo: float, k_hi: float, dt: float, iters: int = 40) -> tuple[float, float]:
-    """Bisection (in log K) for the gain at which the oscillation neither grows nor decays."""
+    """Bisection in log K for the gain at which the oscillation neither grows nor decays.
+
+    Use it on loops whose growth is monotone in K (the small-signal attitude loops); a flight
+    experiment has stable islands above its first unstable gain (`_ultimate_flight`).
+
+    Args:
+      sim: K -> error series (`loop_sims`).
+      k_lo, k_hi: a bracket, stable at k_lo and unstable at k_hi.
+      dt: the series' sample time, s.
+      iters: bisection steps.
+
+    Returns:
+      (Ku, Tu): the ultimate gain and the period at it, s (`_period`).
+    """
     for _ in range(iters):
         k = float(np.sqrt(k_lo * k_hi))
         growth = oscillation_growth(np.asarray(sim(k)))
@@ -307,7 +330,17 @@ def loop_sims(params: VehicleParams | None = None, dt: float = 1e-3, control_dt:
 
 def tune_attitude(params: VehicleParams | None = None, dt: float = 1e-3,
                   control_dt: float = 5e-3, rule: float = ZN_P_RULE, iters: int = 30):
-    """Loops 1-2 of the cascade: (Ku_rate, Tu_rate, Ku_att, Tu_att, K_rate, K_att)."""
+    """Loops 1-2 of the cascade (module docstring): the rate loop, then the angle loop.
+
+    Args:
+      params: the vehicle (default AR.Drone 2.0); dt, control_dt: physics and control steps, s.
+      rule: K = rule Ku on both loops.
+      iters: bisection steps per loop.
+
+    Returns:
+      (Ku_rate, Tu_rate, Ku_att, Tu_att, K_rate, K_att): rad/s^2 per rad/s, s, rad/s per rad,
+      s, and the two gains.
+    """
     s = loop_sims(params, dt, control_dt)
     Ku_r, Tu_r = _ultimate(s["rate"], 1.0, 4.0 / control_dt, control_dt, iters)
     K_r = rule * Ku_r
@@ -320,12 +353,25 @@ def flight_sims(kp_a: float, kd_a: float, params: VehicleParams | None = None,
                 K_vel: float | None = None, scenario: str = NAV_SCENARIO,
                 duration: float = NAV_DURATION, dt: float = 1e-3, control_dt: float = 5e-3,
                 integrator: str = "euler"):
-    """The navigation ZN experiments on the flight loop itself (module docstring): the
-    `scenario`'s first `duration` s (`jaxquad.rollout`, the `controllers.pd` controller with the
-    attitude PD (kp_a, kd_a), `integrator` (euler by default, as `tune()` measured its
-    numbers; `jaxquad compare` flies rk4), every saturation), with kp_n = 0,
-    kd_n = K ("vel") or kp_n = K_vel K, kd_n = K_vel ("pos").  Each is a jitted function
-    K -> (speed error |v - v_ref| series, north velocity error series)."""
+    """The navigation ZN experiments on the flight loop itself (module docstring).
+
+    Each flies the `scenario`'s first `duration` s through `jaxquad.rollout` with the
+    `controllers.pd` controller, the attitude PD (kp_a, kd_a) and every saturation.
+
+    Args:
+      kp_a, kd_a: the attitude PD's gains, 1/s^2 and 1/s.
+      params: the vehicle (default: the rollout's).
+      K_vel: the velocity loop's gain, m/s^2 per m/s: adds "pos".
+      scenario, duration: the flight (a preset name) and its length, s.
+      dt, control_dt: physics and control steps, s.
+      integrator: "euler" (the integrator of the module docstring's numbers) or "rk4" (what
+        `jaxquad compare` flies).
+
+    Returns:
+      {"vel": ..., "pos": ...} (those K_vel allows): jitted functions K -> (speed error
+      |v - v_ref| series, m/s; north velocity error series, m/s), with kp_n = 0, kd_n = K
+      ("vel") or kp_n = K_vel K, kd_n = K_vel ("pos").
+    """
     from . import controllers, rollout, scenarios
 
     sc = scenarios.get(scenario, duration=duration)
@@ -347,13 +393,26 @@ def flight_sims(kp_a: float, kd_a: float, params: VehicleParams | None = None,
 
 def _ultimate_flight(sim, k_lo: float, k_hi: float, dt: float, iters: int,
                      ratio: float = 1.02) -> tuple[float, float]:
-    """The ZN search on a flight experiment, as the procedure is run by hand: raise K from k_lo
-    by `ratio` steps until the speed error grows (`oscillation_growth` > 1), then bisect that
-    last step `iters` times.  The first crossing, not a bisection over [k_lo, k_hi]: near the
-    limit the large-signal loop has stable islands above the first unstable gain, where a
-    bisection lands anywhere.  The period is read off the north velocity error at the first
-    unstable gain (nan when the loss of stability is not a limit cycle but a saturation latch,
-    as on the AR.Drone preset)."""
+    """The ZN search on a flight experiment, as the procedure is run by hand.
+
+    Raise K from k_lo by `ratio` steps until the speed error grows (`oscillation_growth` > 1),
+    then bisect that last step `iters` times.  The first crossing, not a bisection over
+    [k_lo, k_hi]: near the limit the large-signal loop has stable islands above the first
+    unstable gain, where a bisection lands on a gain that depends on the bracket.
+
+    Args:
+      sim: K -> (speed error series, north velocity error series) (`flight_sims`).
+      k_lo: the gain to start from (stable).
+      k_hi: give up above it.
+      dt: the series' sample time, s.
+      iters: bisection steps in the last ratio step.
+      ratio: the step factor of the search.
+
+    Returns:
+      (Ku, Tu): the first unstable gain (nan, nan if none up to k_hi) and the period read off
+      the north velocity error there, s (nan when the loss of stability is not a limit cycle
+      but a saturation latch, as on the AR.Drone preset).
+    """
     def unstable(k):
         g = oscillation_growth(np.asarray(sim(k)[0]))
         return not np.isfinite(g) or g > 1.0
@@ -373,8 +432,20 @@ def _ultimate_flight(sim, k_lo: float, k_hi: float, dt: float, iters: int,
 def tune_navigation(kp_a: float, kd_a: float, params: VehicleParams | None = None,
                     vel_rule: float = ZN_VEL_RULE, pos_rule: float = ZN_P_RULE,
                     iters: int = 12, **flight):
-    """Loops 3-4 of the cascade on the flight loop (`flight_sims`), K_vel = vel_rule Ku_vel,
-    K_pos = pos_rule Ku_pos: (Ku_vel, Tu_vel, Ku_pos, Tu_pos, K_vel, K_pos)."""
+    """Loops 3-4 of the cascade on the flight loop (`flight_sims`; module docstring).
+
+    Args:
+      kp_a, kd_a: the attitude PD's gains (from `tune_attitude`), 1/s^2 and 1/s.
+      params: the vehicle (default: the rollout's).
+      vel_rule, pos_rule: K_vel = vel_rule Ku_vel, K_pos = pos_rule Ku_pos.
+      iters: bisection steps of each search.
+      **flight: keyword arguments of `flight_sims` (scenario, duration, dt, control_dt,
+        integrator).
+
+    Returns:
+      (Ku_vel, Tu_vel, Ku_pos, Tu_pos, K_vel, K_pos): m/s^2 per m/s, s, m/s per m, s, and the
+      two gains (the Tu are nan where the loop latches).
+    """
     control_dt = flight.get("control_dt", 5e-3)
     s = flight_sims(kp_a, kd_a, params, **flight)
     Ku_v, Tu_v = _ultimate_flight(s["vel"], 2.0, 200.0, control_dt, iters)
@@ -393,7 +464,18 @@ def relay_position(amplitude: float, params: VehicleParams | None = None, K_vel:
     command is a relay v_ref = amplitude sign(p_ref - p) (m/s) around the velocity P loop
     (`controllers.pd` with kp_n = 0, kd_n = K_vel, fixed yaw) and the attitude PD (kp_a, kd_a).
     The limit cycle's half peak-to-peak a (m) of the position error and its period give
-    Ku = 4 amplitude / (pi a) (m/s per m) and Tu (s); Tu is nan when no cycle settles.
+    Ku = 4 amplitude / (pi a) (m/s per m) and Tu (s).
+
+    Args:
+      amplitude: the relay's velocity command, m/s.
+      params: the vehicle (default AR.Drone 2.0).
+      K_vel: the velocity loop's gain, m/s^2 per m/s.
+      kp_a, kd_a: the attitude PD's gains, 1/s^2 and 1/s.
+      dt, control_dt: physics and control steps, s.
+      duration: simulated time, s (the cycle is read off its second half).
+
+    Returns:
+      (Ku, Tu): m/s per m and s; Tu is nan when no cycle settles.
     """
     from .controllers import pd
 
@@ -422,9 +504,18 @@ def relay_position(amplitude: float, params: VehicleParams | None = None, K_vel:
 
 
 def classic_pd_from_cascade(K_inner: float, Ku: float, Tu: float) -> tuple[float, float]:
-    """The classic ZN PD rule (Kp = 0.8 Ku, Td = Tu / 8) on the outer loop of a P cascade,
-    written as the PD baseline's (kp, kd): outer command Kp (e + Td de/dt) into an inner P loop
-    of gain K_inner gives kp = K_inner Kp, kd = K_inner (1 + Kp Td)."""
+    """The classic ZN PD rule (Kp = 0.8 Ku, Td = Tu / 8) on the outer loop of a P cascade.
+
+    The outer command Kp (e + Td de/dt) into an inner P loop of gain K_inner gives the PD
+    baseline's kp = K_inner Kp, kd = K_inner (1 + Kp Td).
+
+    Args:
+      K_inner: the inner loop's P gain.
+      Ku, Tu: the outer loop's ultimate gain and period, s.
+
+    Returns:
+      (kp, kd).
+    """
     Kp = 0.8 * Ku
     return K_inner * Kp, K_inner * (1.0 + Kp * Tu / 8.0)
 

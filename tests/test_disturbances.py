@@ -273,10 +273,11 @@ def test_float64_dtypes_and_gradients_match_finite_differences():
             for x in jax.tree_util.tree_leaves((d, nom, w_nom, w, jt, jp)):
                 assert x.dtype == jnp.float64
             w = np.asarray(w)
-            np.testing.assert_allclose(np.asarray(jt), (w[1] - w[2]) / (2 * h), rtol=1e-5,
-                                       atol=1e-7)
+            # the differences' rounding, ~eps |w| / h: measured at most 5.3e-9 (Dryden's)
+            np.testing.assert_allclose(np.asarray(jt), (w[1] - w[2]) / (2 * h), rtol=0,
+                                       atol=1.5e-8)
             fd_p = np.stack([(w[3 + 2 * i] - w[4 + 2 * i]) / (2 * h) for i in range(3)], axis=1)
-            np.testing.assert_allclose(np.asarray(jp), fd_p, rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(np.asarray(jp), fd_p, rtol=0, atol=1.5e-8)
 
 
 def test_jit_with_family_as_static_argument_does_not_retrace():
@@ -406,13 +407,18 @@ def test_fan_calibration_in_the_flight_area():
     assert np.all((axis >= 3.5) & (axis <= 6.0 + 1e-4))
     assert np.all(np.diff(axis) < 0)  # decays away from the fan
     assert disk.max() == pytest.approx(6.0, rel=1e-3)  # nowhere in the flight area above v_max
-    assert np.all(side < 1.0)
+    # the circle's sides, 1.5 m off the axis 3.6 m from the fan: the Gaussian profile of std
+    # b = 0.3 + 0.08 x 3.6 m on the axial speed there, far below 1 m/s
+    b = 0.3 + 0.08 * 3.6
+    want = FAN.exit_speed * (1 + (3.6 / 3.0) ** 4) ** -0.25 * math.exp(-1.5**2 / (2 * b * b))
+    np.testing.assert_allclose(side, want, rtol=1e-5)  # measured 1e-7 (float32)
+    assert want < 1.0
     # The instantaneous wind at the hover point blows along -y, turbulence 15 % rms.
     _, w = _batch_grid(FAN)(_keys(256), jnp.linspace(0.0, 20.0, 41),
                             jnp.asarray([[0.0, 0.0, -1.5]]))
     wy = np.asarray(w)[..., 1].ravel()
     assert -wy.mean() == pytest.approx(4.78, rel=0.03)
-    assert wy.std() == pytest.approx(0.15 * 4.78, rel=0.15)
+    assert wy.std() == pytest.approx(0.15 * 4.78, rel=0.02)  # measured 0.2 % off
     assert -wy.min() < 7.0  # turbulent peaks at the hover point stay near "up to 6 m/s"
 
 
@@ -426,9 +432,15 @@ def test_fan_decays_with_distance_and_off_axis_and_is_zero_behind():
         np.concatenate([on_axis_pts, off_pts, behind_pts, FAN_POS[None]]))))
     on_axis, off, behind, at_fan = speeds[:80], speeds[80:111], speeds[111:121], speeds[121]
     assert np.all(np.diff(on_axis) < 0)
+    # on the axis the potential core joins the 1/s decay: U_e (1 + (s / L_c)^4)^(-1/4)
+    np.testing.assert_allclose(on_axis, FAN.exit_speed * (1 + (s / 3.0) ** 4) ** -0.25,
+                               rtol=1e-5)  # measured 1.7e-7
     # Far field: 1/s decay (round jet).
-    np.testing.assert_allclose(on_axis[-1] * s[-1] / (on_axis[-10] * s[-10]), 1.0, atol=0.01)
-    assert np.all(np.diff(off) < 0) and off[-1] < 1e-3 * off[0]
+    np.testing.assert_allclose(on_axis[-1] * s[-1] / (on_axis[-10] * s[-10]), 1.0,
+                               atol=2e-4)  # measured 7.6e-5 off at 18-20 m
+    # off the axis (3 m from the fan, where b = 0.3 + 0.08 x 3 m) the profile is a Gaussian
+    b = 0.3 + 0.08 * 3.0
+    np.testing.assert_allclose(off / off[0], np.exp(-r**2 / (2 * b * b)), rtol=1e-5)  # 1.9e-6
     np.testing.assert_array_equal(behind, 0.0)
     assert at_fan == pytest.approx(FAN.exit_speed, rel=1e-6)
 

@@ -66,8 +66,9 @@ def _helpers_chain_jnp(A, B, v):
 
 def test_helpers_gradients_are_right_and_need_no_index_slices(x64):
     """Reverse mode through the component-form helpers.  An index slice a[i] transposes into a
-    pad of a zero array of a's shape plus an add, which made a closed-loop gradient cost ~40x
-    the forward pass's FLOPs; the helpers read their operands with one split each instead."""
+    pad of a zero array of a's shape plus an add, which makes a closed-loop gradient cost many
+    times the forward pass's FLOPs; the helpers read their operands with one split each
+    instead."""
     rng = np.random.default_rng(1)
     args = (jnp.asarray(rng.normal(size=(3, 3))), jnp.asarray(rng.normal(size=(3, 3))),
             jnp.asarray(rng.normal(size=3)))
@@ -99,13 +100,25 @@ def test_exp_matches_matrix_series(x64):
     np.testing.assert_allclose(so3.exp(jnp.array(w)), series, atol=1e-12)
 
 
-def test_value_and_gradient_finite_at_zero_and_near_pi(x64):
+def test_derivatives_are_right_at_zero_and_near_pi(x64):
+    """At the angles where exp and log switch branches (0, small, near pi) their derivatives
+    are the true ones: exp's Jacobian is the matrix exponential's, and log(exp(w)) = w has the
+    identity as Jacobian (measured within 4.1e-16 of both, float64)."""
+    @jax.jit
+    def derivatives(w):
+        return (jax.jacfwd(so3.exp)(w), jax.jacfwd(lambda x: jax.scipy.linalg.expm(so3.hat(x)))(w),
+                jax.jacfwd(lambda x: so3.log(so3.exp(x)))(w),
+                jax.grad(lambda x: so3.log(so3.exp(x)).sum())(w),
+                jax.jacfwd(so3.log)(so3.exp(w)))
+
     for th in [0.0, 1e-9, 1e-4, 0.5, np.pi - 1e-3, np.pi - 1e-7]:
         w = jnp.array([th, 0.0, 0.0]) if th else jnp.zeros(3)
-        g_exp = jax.jacfwd(so3.exp)(w)
-        g_log = jax.jacfwd(so3.log)(so3.exp(w))
-        assert np.all(np.isfinite(g_exp)) and np.all(np.isfinite(g_log)), th
-        assert np.all(np.isfinite(jax.grad(lambda x: so3.log(so3.exp(x)).sum())(w)))
+        d_exp, d_expm, d_log_exp, g_log_exp, d_log = derivatives(w)
+        np.testing.assert_allclose(d_exp, d_expm, rtol=0, atol=1e-15, err_msg=th)
+        np.testing.assert_allclose(d_log_exp, np.eye(3), rtol=0, atol=1e-15, err_msg=th)
+        np.testing.assert_allclose(g_log_exp, np.ones(3), rtol=0, atol=1e-15, err_msg=th)
+        # off SO(3)'s tangent space log's derivative has no reference value: finite, at least
+        assert np.all(np.isfinite(d_log)), th
     # d exp / dw at 0 is hat(.) : exp(eps w) ~ I + eps hat(w)
     J0 = jax.jacfwd(so3.exp)(jnp.zeros(3))
     for i in range(3):
@@ -144,10 +157,12 @@ def test_normalize_is_nan_safe():
     u, n = so3.normalize(jnp.zeros(3))
     np.testing.assert_allclose(u, [0, 0, 1])
     assert n == 0
+    # at 0 the fallback (a constant) is returned, and |a| has a kink: both gradients are 0,
+    # not NaN (the double where)
     g = jax.grad(lambda a: so3.normalize(a)[0].sum())(jnp.zeros(3))
-    assert np.all(np.isfinite(g))
+    np.testing.assert_array_equal(g, np.zeros(3))
     g = jax.grad(lambda a: so3.norm(a))(jnp.zeros(3))
-    assert np.all(np.isfinite(g))
+    np.testing.assert_array_equal(g, np.zeros(3))
 
 
 def test_euler_roundtrip_and_project(x64):
@@ -161,7 +176,7 @@ def test_euler_roundtrip_and_project(x64):
     P = so3.project(jnp.array(noisy))
     err, det = so3.orthogonality_error(P)
     assert err < 1e-12 and det < 1e-12
-    assert np.abs(P - R).max() < 5e-3
+    assert np.abs(P - R).max() < 1.5e-3  # measured 5.7e-4 (noise of 1e-3 per entry)
     # a noisy reflection projects to a rotation (det +1), not to the nearest orthogonal matrix
     F = np.diag([1.0, 1.0, -1.0])
     err, det = so3.orthogonality_error(jnp.array(R @ F))
@@ -179,8 +194,8 @@ def test_dexp_inv_matches_finite_difference(x64):
     h = 1e-6
     lhs = so3.exp(u + h * du)
     rhs = so3.exp(u) @ so3.exp(h * w)
-    # truncation error of dexp_inv is O(|u|^4 |w|) ~ 1e-8 relative
-    assert np.abs(lhs - rhs).max() / h < 1e-7
+    # truncation error of dexp_inv is O(|u|^4 |w|), plus the difference quotient's O(h)
+    assert np.abs(lhs - rhs).max() / h < 2e-9  # measured 7.1e-10
 
 
 def test_euler_gradient_finite_at_gimbal_lock(x64):

@@ -93,7 +93,7 @@ def test_circle_sense_and_center():
     ccw, cw = tr.Circle(), tr.Circle(clockwise=True)
     r0, r1 = ccw(0.0), cw(0.0)
     np.testing.assert_allclose(r0.p, [1.5, 0.0, -1.5], atol=1e-6)
-    assert r0.v[1] > 0.3 and abs(r0.v[0]) < 1e-6
+    np.testing.assert_allclose(r0.v, [0.0, 2 * math.pi * 1.5 / 25.0, 0.0], rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(r1.v, -r0.v, atol=1e-7)
     c = tr.Circle(center=(1.0, -2.0), phase=math.pi / 2)
     np.testing.assert_allclose(c.initial_position(), [1.0, -0.5, -1.5], atol=1e-6)
@@ -130,8 +130,10 @@ def test_lemniscate_extent_and_period():
         p = np.asarray(jax.vmap(lem.position)(ts))
         np.testing.assert_allclose(p[-1], p[0], atol=1e-9)  # one lap
         np.testing.assert_allclose(lem.position(ts[123] + lem.period), p[123], atol=1e-9)
-    assert abs(p[:, 0].max() - 1.77) < 0.01 and abs(p[:, 0].min() + 1.77) < 0.01
-    assert abs(p[:, 1].max() - 0.75) < 0.01 and abs(p[:, 1].min() + 0.75) < 0.01
+    # x spans +-sqrt(2) c = +-1.77 m; y +-stretch sqrt(2) c / (2 sqrt(2)) = +-0.75 m (the grid
+    # holds the x extremes exactly and misses the y ones by 3e-9 m, measured)
+    np.testing.assert_allclose([p[:, 0].max(), -p[:, 0].min()], math.sqrt(2) * 1.25, atol=1e-12)
+    np.testing.assert_allclose([p[:, 1].max(), -p[:, 1].min()], 0.75, atol=1e-8)
     np.testing.assert_allclose(p[:, 2], -1.5)
     np.testing.assert_allclose(p[0], [0.0, 0.0, -1.5], atol=1e-12)  # starts at the crossing
     # Half a lap later it is back at the crossing (figure eight), not before.
@@ -157,7 +159,7 @@ def _fd_check(traj, ts, h=1e-4):
         an = np.asarray(getattr(r, hi))
         scale = max(np.abs(an).max(), 1e-3)  # relative to the derivative's magnitude
         err = np.abs(fd - an).max() / scale
-        assert err < 1e-6, (type(traj).__name__, hi, err)
+        assert err < 3e-8, (type(traj).__name__, hi, err)  # measured 1.3e-8 (waypoints' jerk)
 
 
 @pytest.mark.parametrize("name", list(ALL))
@@ -206,7 +208,7 @@ def test_waypoints_moving_between_points():
     r = jax.tree.map(lambda x: x[0], evaluate(w, jnp.asarray([mid, mid])))
     np.testing.assert_allclose(r.p, 0.5 * (np.asarray(w.points[0]) + np.asarray(w.points[1])),
                                atol=1e-6)
-    assert np.linalg.norm(r.v) > 0.5  # peak speed 35/16 * |dP| / dT
+    # the peak speed 35/16 |dP| / dT
     np.testing.assert_allclose(np.linalg.norm(r.v), 35 / 16 * math.sqrt(5.25) / 3.0, rtol=1e-5)
 
 
@@ -241,13 +243,15 @@ def test_waypoints_default_yaw_follows_the_legs_and_turns_at_the_waypoints():
     t, r, _, _ = _headings(w, n=2001)  # a grid coarse enough for float32 differences
     dt = t[1] - t[0]
     fd = (np.asarray(r.yaw)[2:] - np.asarray(r.yaw)[:-2]) / (2 * dt)
-    np.testing.assert_allclose(np.asarray(r.yaw_rate)[1:-1], fd, atol=5e-3)
-    assert np.abs(r.yaw_rate).max() > 1.0  # (the turns are there to be checked)
+    np.testing.assert_allclose(np.asarray(r.yaw_rate)[1:-1], fd, atol=2e-3)  # measured 7.8e-4
+    # (the turns are there to be checked): the reversal's two halves, each pi / 2 in a septic
+    # step over TURN_FRACTION x 4 s = 1 s, peak at 35/16 pi/2 rad/s
+    np.testing.assert_allclose(np.abs(r.yaw_rate).max(), 35 / 16 * math.pi / 2, rtol=1e-5)
     # the yaw stays within 90 deg of the horizontal motion, so the tangent heading's blend
     # v_xy + sigma e_yaw cannot vanish
     vxy = np.asarray(r.v)[:, :2]
     e_yaw = np.stack([np.cos(r.yaw), np.sin(r.yaw)], axis=1)
-    assert np.min(np.sum(vxy * e_yaw, axis=1)) > -1e-4  # (float32 rounding at 90 deg)
+    assert np.min(np.sum(vxy * e_yaw, axis=1)) > -1e-5  # float32 rounding at 90 deg: -3.4e-6
 
 
 def test_tangent_heading_turns_smoothly_at_a_reversal_unless_the_yaw_opposes_the_leg():
@@ -256,11 +260,14 @@ def test_tangent_heading_turns_smoothly_at_a_reversal_unless_the_yaw_opposes_the
     times = (0.0, 4.0, 8.0, 12.0, 14.0)
     _, _, psi, h = _headings(tr.Waypoints(points=REVERSAL, times=times))
     rate = np.abs(np.diff(psi)) / (times[-1] / (psi.size - 1))
-    assert h.min() > 0.04  # |h| >= min(|v_xy|, sigma), sigma = 0.05 m/s at rest
+    # |h| >= min(|v_xy|, sigma) (measured 0.0498), and at rest |h| = sigma = 0.05 m/s
+    assert 0.04 < h.min() <= 0.05 + 1e-6
     # the turn happens while the speed is below ~blend_speed: ~3 x the turn angle per second
-    assert rate.max() < 12.0
+    assert rate.max() < 12.0  # measured 7.8 rad/s
     _, _, psi, h = _headings(tr.Waypoints(points=REVERSAL, times=times, yaw=0.0))
-    assert h.min() < 1e-3 and np.abs(np.diff(psi)).max() > 3.0  # one step turns by ~pi
+    assert h.min() < 2e-5  # the blend vanishes (measured 6.8e-6 m/s on this grid) ...
+    np.testing.assert_allclose(np.abs(np.diff(psi)).max(), math.pi, atol=1e-3)  # ... and
+    # the heading turns by pi in one step
 
 
 def test_waypoints_turn_over_a_hold_and_a_constant_yaw_is_kept():
@@ -280,7 +287,8 @@ def test_waypoints_turn_over_a_hold_and_a_constant_yaw_is_kept():
     np.testing.assert_allclose(r.yaw_rate[2], 35 / 16 * math.pi / 2.0, rtol=1e-5)  # septic peak
     _, _, psi, _ = _headings(hold)
     rate = np.abs(np.diff(psi)) / (10.0 / (psi.size - 1))
-    assert rate.max() < 1.05 * 35 / 16 * math.pi / 2.0  # the hold's own turn, no faster
+    # the hold's own turn, no faster (measured 1.0044 x its peak: the grid's differences)
+    assert rate.max() < 1.01 * 35 / 16 * math.pi / 2.0
     r = evaluate(tr.Waypoints(points=REVERSAL, times=(0.0, 4.0, 8.0, 12.0, 14.0), yaw=0.3),
                  jnp.linspace(0.0, 14.0, 15))
     np.testing.assert_allclose(r.yaw, 0.3, rtol=1e-6)
@@ -405,7 +413,9 @@ def test_scan_over_time():
         return k + 1, c(t).p
 
     _, ps = jax.lax.scan(step, jnp.zeros(()), None, length=400)
-    assert ps.shape == (400, 3) and np.isfinite(np.asarray(ps)).all()
+    # the positions a vmap over the same times gives (measured 1.8e-7 m apart: XLA's fusion)
+    want = evaluate(c, jnp.arange(400, dtype=jnp.float32) * 0.005).p
+    np.testing.assert_allclose(np.asarray(ps), np.asarray(want), rtol=0, atol=1e-6)
 
 
 def test_registry():

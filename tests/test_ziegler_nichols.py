@@ -36,24 +36,25 @@ def attitude():
 
 def test_cascade_zn_attitude_loops_and_pd_defaults(attitude):
     Ku_r, Tu_r, Ku_t, Tu_t, K_r, K_t = attitude
-    assert all(np.isfinite([Ku_r, Tu_r, Ku_t, Tu_t]))
     # rate loop with the hold and a one-period delay: z^2 - z + K dt = 0, Ku = 1/dt, Tu = 6 dt
-    assert abs(Ku_r - 200.0) / 200.0 < 0.01 and abs(Tu_r - 0.03) < 0.002
-    # the angle loop around it: the numbers the docstrings record (the exact discrete limit is
-    # 94.43; the growth criterion lands 0.2 % above it)
-    assert abs(Ku_t - 94.6) / 94.6 < 0.01 and abs(Tu_t - 0.050) < 0.005
-    # the classic PD rule on the angle loop, recorded as kp_a = 7568, kd_a = 147.3
-    kp_a, kd_a = Z.classic_pd_from_cascade(K_r, Ku_t, Tu_t)
-    assert abs(kp_a - 7568) / 7568 < 0.02 and abs(kd_a - 147.3) / 147.3 < 0.05
-    # the defaults are tune()'s numbers
-    d = PDGains()
-    assert abs(d.kd_a - K_r) / K_r < 0.03
-    assert abs(d.kp_a - K_r * K_t) / (K_r * K_t) < 0.03
-    # at 0.9 Ku the loop decays, at 1.1 Ku it grows
+    assert abs(Ku_r - 200.0) / 200.0 < 1e-4 and abs(Tu_r - 0.03) < 1e-3  # measured 1.5e-5, 0
+    # the angle loop around it: the exact discrete limit is 94.43, and the growth criterion
+    # lands 0.2 % above it (measured 94.61); the cycle takes 10 control periods
+    assert 94.43 < Ku_t < 1.003 * 94.43 and abs(Tu_t - 0.050) < 1e-3
+    # each Ku is a stability boundary: 1 % below it the loop decays, 1 % above it grows ...
     s = Z.loop_sims(K_rate=K_r)
     for sim, Ku in ((s["rate"], Ku_r), (s["att"], Ku_t)):
-        assert Z.oscillation_growth(np.asarray(sim(0.9 * Ku))) < 1.0
-        assert Z.oscillation_growth(np.asarray(sim(1.1 * Ku))) > 1.0
+        assert Z.oscillation_growth(np.asarray(sim(Ku / 1.01))) < 1.0
+        assert Z.oscillation_growth(np.asarray(sim(1.01 * Ku))) > 1.0
+    # ... and, these loops' growth being monotone in K, any bracket finds the same one
+    assert Z._ultimate(s["att"], 10.0, 300.0, 0.005, 20)[0] == pytest.approx(Ku_t, rel=1e-4)
+    # the classic PD rule on the angle loop, recorded as kp_a = 7568, kd_a = 147.3
+    kp_a, kd_a = Z.classic_pd_from_cascade(K_r, Ku_t, Tu_t)
+    assert abs(kp_a - 7568) / 7568 < 1e-3 and abs(kd_a - 147.3) / 147.3 < 1e-3
+    # the defaults are tune()'s numbers (rounded: measured 2e-5 apart)
+    d = PDGains()
+    assert abs(d.kd_a - K_r) / K_r < 1e-4
+    assert abs(d.kp_a - K_r * K_t) / (K_r * K_t) < 1e-4
 
 
 @pytest.fixture(scope="module")
@@ -64,25 +65,33 @@ def navigation(attitude):
 
 def test_cascade_zn_navigation_loops_on_the_flight_and_pd_defaults(navigation):
     kp_a, kd_a, (Ku_v, Tu_v, Ku_p, Tu_p, K_v, K_p) = navigation
-    assert np.isfinite(Ku_v) and np.isfinite(Ku_p)
     assert np.isnan(Tu_v) and np.isnan(Tu_p)  # above Ku these loops latch, not oscillate
-    assert abs(Ku_v - 21.78) / 21.78 < 0.03 and abs(Ku_p - 0.964) / 0.964 < 0.05
     assert abs(K_v - Z.ZN_VEL_RULE * Ku_v) < 1e-9 and abs(K_p - Z.ZN_P_RULE * Ku_p) < 1e-9
-    # the defaults are tune()'s numbers
+
+    def growth(sim, k):
+        return Z.oscillation_growth(np.asarray(sim(k)[0]))
+
+    # each Ku is a stability boundary of the flight: 0.1 % below it the speed error decays,
+    # 0.1 % above it grows (measured 0.0003 / 1.3 on the velocity loop, 0.47 / 1.3 on the
+    # position loop: the latch)
+    s = Z.flight_sims(kp_a, kd_a, K_vel=K_v)
+    for sim, Ku in ((s["vel"], Ku_v), (s["pos"], Ku_p)):
+        assert growth(sim, Ku / 1.001) < 1.0 < growth(sim, 1.001 * Ku)
+    # a search started elsewhere finds a boundary too (the first one on its own 2 % grid: the
+    # loop has stable islands above it, so not necessarily the same gain)
+    Ku, _ = Z._ultimate_flight(s["vel"], 10.0, 200.0, 0.005, 12)
+    assert growth(s["vel"], Ku / 1.001) < 1.0 < growth(s["vel"], 1.001 * Ku)
+    # the defaults are tune()'s numbers (measured 1e-4 apart; the position search moves by
+    # percents with the sixth digit of the attitude gains: the module docstring)
     d = PDGains()
     assert abs(d.kd_n - K_v) / K_v < 0.03
     assert abs(d.kp_n - K_v * K_p) / (K_v * K_p) < 0.03
-    # at 0.9 Ku the flight's speed error decays, at 1.1 Ku it grows (both loops)
-    s = Z.flight_sims(kp_a, kd_a, K_vel=K_v)
-    for sim, Ku in ((s["vel"], Ku_v), (s["pos"], Ku_p)):
-        assert Z.oscillation_growth(np.asarray(sim(0.9 * Ku)[0])) < 1.0
-        assert Z.oscillation_growth(np.asarray(sim(1.1 * Ku)[0])) > 1.0
 
 
 def test_zn_pd_flies_sim_wind():
     m = simulate("sim-wind", "pd", duration=5.0, integrator="euler", log=False).metrics
     assert not bool(m.failed)
-    assert float(m.rmse_m) < 0.2
+    assert float(m.rmse_m) < 0.2  # measured 11.2 cm (5 s, euler; scored after 2.5 s)
 
 
 def test_relay_experiment_and_why_the_classic_pd_rule_is_not_used():
