@@ -1,19 +1,71 @@
-"""The validated TOML configs of `jaxquad tune` and `jaxquad montecarlo`: reading, the walk over
-sections and keys, and the typed checks, shared by both loaders.
+"""The one validation schema of the TOML configs of `jaxquad tune` and `jaxquad montecarlo`.
 
-A schema maps section -> key -> (type, default, (rule text, predicate), help); the top-level keys
-are section "".  Every mistake raises `JaxquadError` with one line naming the key.
+A config declares its keys as a `Schema`: section -> key -> `Key` (type, default, `Rule`, help,
+and the registry of names a key allows); the top-level keys are section "".  `validate` checks a
+parsed document against it and fills the defaults.  Every mistake raises `JaxquadError` with one
+line naming the key:
+
+    config key draws.train must be in [1, 65536] (got 0)
+
+Use `Key.check` for a key whose values are not one scalar type (a number or a table); the
+config's own cross-key rules (one key bounded by another) stay with its loader.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from typing import Any, Callable
 
 from .errors import JaxquadError
 
-Schema = dict[str, dict[str, tuple]]
+__all__ = ["Rule", "Key", "Schema", "ANY", "POSITIVE", "NONNEGATIVE", "key_name", "read_toml",
+           "check_number", "check_value", "validate"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Rule:
+    """A condition on a value of the right type.
+
+    text: what the value must be, as the message completes "config key K must be ..."
+      ("> 0", "in [1, 65536]").
+    ok: the predicate.
+    """
+
+    text: str
+    ok: Callable[[Any], bool]
+
+
+ANY = Rule("", lambda v: True)
+POSITIVE = Rule("> 0", lambda v: v > 0)
+NONNEGATIVE = Rule(">= 0", lambda v: v >= 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Key:
+    """One config key.
+
+    type: float (a finite int or float, stored as float), int (not a bool), or any other type
+      the value must be an instance of (str, bool, list, dict); a tuple of types with `check`.
+    default: the value of a key not given (normalised by `check` when there is one).
+    rule: the condition a value of the right type must meet.
+    help: one line for the docs.
+    choices: the names a string key allows (a registry, e.g. `controllers.CONTROLLERS`); empty:
+      any string.
+    check: `check(dotted name, value) -> normalised value`, raising `JaxquadError`; replaces
+      the type, rule and choices checks.
+    """
+
+    type: type | tuple[type, ...]
+    default: Any
+    rule: Rule
+    help: str
+    choices: tuple[str, ...] = ()
+    check: Callable[[str, Any], Any] | None = None
+
+
+Schema = dict[str, dict[str, Key]]
 
 
 def key_name(section: str, key: str) -> str:
@@ -37,7 +89,8 @@ def read_toml(path) -> dict:
 
 
 def check_number(name: str, value: Any) -> float:
-    """A finite int or float (not a bool), as float."""
+    """`value` as a float if it is a finite int or float (not a bool); `name` is the dotted key
+    the message names."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise JaxquadError(f"config key {name} must be a number (got {value!r})")
     try:
@@ -50,30 +103,40 @@ def check_number(name: str, value: Any) -> float:
     return value
 
 
-def check_typed(schema: Schema, choices: dict, section: str, key: str, value: Any) -> Any:
-    """The schema's type, its rule, and the allowed choices of one key."""
-    typ, _, (rule, ok), _ = schema[section][key]
+def check_value(schema: Schema, section: str, key: str, value: Any) -> Any:
+    """`value` checked against key `section.key` of `schema` (its type, rule and choices, or
+    its own `check`); returns it normalised (an int given for a float key as float)."""
+    spec = schema[section][key]
     name = key_name(section, key)
-    if typ is float:
+    if spec.check is not None:
+        return spec.check(name, value)
+    if spec.type is float:
         value = check_number(name, value)
-    elif typ is int:
+    elif spec.type is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise JaxquadError(f"config key {name} must be an integer (got {value!r})")
-    elif not isinstance(value, typ):
-        raise JaxquadError(f"config key {name} must be a {typ.__name__} (got {value!r})")
-    if not ok(value):
-        raise JaxquadError(f"config key {name} must be {rule.strip()} (got {value!r})")
-    allowed = choices.get((section, key))
-    if allowed and value not in allowed:
-        raise JaxquadError(f"config key {name} must be one of {', '.join(allowed)} "
+    elif not isinstance(value, spec.type):
+        raise JaxquadError(f"config key {name} must be a {spec.type.__name__} (got {value!r})")
+    if not spec.rule.ok(value):
+        raise JaxquadError(f"config key {name} must be {spec.rule.text} (got {value!r})")
+    if spec.choices and value not in spec.choices:
+        raise JaxquadError(f"config key {name} must be one of {', '.join(spec.choices)} "
                            f"(got {value!r})")
     return value
 
 
-def split_sections(data: Any, schema: Schema,
-                   check: Callable[[str, str, Any], Any]) -> dict[str, dict[str, Any]]:
-    """{section: {key: checked value}} of the keys `data` gives (no defaults yet); unknown
-    sections and keys, and a section that is not a table, are errors."""
+def validate(data: Any, schema: Schema) -> dict[str, dict[str, Any]]:
+    """A parsed document checked against `schema`: {section: {key: value}} with every key of
+    the schema present (a key not given has its default).
+
+    Args:
+      data: the document (a dict, as `tomllib` or a caller gives it).
+      schema: the config's keys.
+
+    Raises:
+      JaxquadError: a document that is not a table, an unknown section or key, a section that
+        is not a table, or a value its `Key` refuses; one line naming the key.
+    """
     if not isinstance(data, dict):
         raise JaxquadError("the config must be a TOML table")
     sections: dict[str, dict[str, Any]] = {s: {} for s in schema}
@@ -85,18 +148,17 @@ def split_sections(data: Any, schema: Schema,
                 if k not in schema[key]:
                     raise JaxquadError(f"unknown config key {key}.{k} (known: "
                                        f"{', '.join(schema[key])})")
-                sections[key][k] = check(key, k, v)
+                sections[key][k] = check_value(schema, key, k, v)
         elif key in schema[""]:
-            sections[""][key] = check("", key, value)
+            sections[""][key] = check_value(schema, "", key, value)
         else:
             raise JaxquadError(f"unknown config key {key} (known: "
                                f"{', '.join(list(schema['']) + [s for s in schema if s])})")
-    return sections
-
-
-def fill_defaults(sections: dict[str, dict[str, Any]], schema: Schema) -> dict:
-    """The schema's default for every key not given."""
     for s, keys in schema.items():
-        for k, (_, default, _, _) in keys.items():
-            sections[s].setdefault(k, default)
+        for k, spec in keys.items():
+            if k not in sections[s]:
+                default = spec.default
+                if spec.check is not None and default is not None:
+                    default = spec.check(key_name(s, k), default)
+                sections[s][k] = default
     return sections

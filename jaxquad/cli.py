@@ -1,4 +1,6 @@
-"""The `jaxquad` command line: scenarios, simulate, compare, tune, bench.
+"""The `jaxquad` command line: scenarios, simulate, compare, and the subcommands other modules
+register (tune, montecarlo, figures, bench).  The choices it offers (controllers, winds,
+integrators) are the registries of `controllers`, `scenarios` and `dynamics`.
 
 A user's mistake (unknown scenario, bad gains file, ...) prints one line `jaxquad: error: ...`
 and exits with status 2; outputs are written atomically (temporary files, renamed into place
@@ -17,6 +19,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .controllers import CONTROLLERS
+from .dynamics import INTEGRATORS
 from .errors import JaxquadError
 from .scenarios import WINDS
 
@@ -52,29 +56,41 @@ def enable_compilation_cache() -> None:
 
 
 def _read_gains(path: str | None) -> dict | None:
+    """The JSON object of a --gains file (None without one)."""
     from . import _io
 
     return None if path is None else _io.read_json_object(path, "gains")
 
 
 def _positive(name: str, value: float | None) -> None:
+    """Refuse (one line naming --`name`) a given value that is not a finite number > 0."""
     if value is not None and not (np.isfinite(value) and value > 0):
         raise JaxquadError(f"--{name} must be a positive number (got {value})")
 
 
-def _duration(value: float | None, most: float = MAX_SIM_DURATION_S) -> None:
+def check_duration(value: float | None, most: float = MAX_SIM_DURATION_S) -> None:
+    """Refuse a --duration (s) outside [MIN_DURATION_S, `most`]; None (not given) passes.
+
+    Raises:
+      JaxquadError: one line naming --duration.
+    """
     _positive("duration", value)
     if value is not None and not (MIN_DURATION_S <= value <= most):
         raise JaxquadError(f"--duration must be between {MIN_DURATION_S} s (one control step) "
                            f"and {most:g} s (got {value})")
 
 
+_duration = check_duration  # the name jaxquad/figures.py reads
+
+
 def _seed(value: int | None) -> None:
+    """Refuse a --seed outside [0, SEED_MAX]; None (not given) passes."""
     if value is not None and not (0 <= value <= SEED_MAX):
         raise JaxquadError(f"--seed must be an integer in [0, 2**63 - 1] (got {value})")
 
 
 def cmd_scenarios(args) -> int:
+    """Print the scenario presets and the wind names."""
     from . import scenarios as scn
 
     width = max(len(n) for n in scn.SCENARIOS)
@@ -124,6 +140,7 @@ def metrics_dict(m) -> dict[str, Any]:
 
 
 def cmd_simulate(args) -> int:
+    """Simulate one flight; write log.npz, flight.png and metrics.json into args.out."""
     import jax
 
     from . import controllers as ctl
@@ -131,7 +148,7 @@ def cmd_simulate(args) -> int:
     from . import _io
     from .rollout import simulate
 
-    _duration(args.duration)
+    check_duration(args.duration)
     _seed(args.seed)
     sc = scn.get(args.scenario, wind=args.wind, duration=args.duration)
     con = ctl.make(args.controller)
@@ -174,10 +191,11 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_compare(args) -> int:
+    """Print the paper's controller comparison; with args.out also comparison.json and .md."""
     from . import _io
     from .compare import comparison_table, run_comparison
 
-    _duration(args.duration)
+    check_duration(args.duration)
     if args.out is not None:
         _io.check_out_dir(args.out, files=COMPARE_OUTPUTS)
     rows = run_comparison(duration=args.duration, integrator=args.integrator)
@@ -198,6 +216,7 @@ _PLUGINS = (("tuning.cli", "add_tune_parser"),
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The `jaxquad` argument parser, with every subcommand (those of other modules too)."""
     p = _Parser(prog="jaxquad", description="Differentiable quadrotor navigation on SE(3): "
                 "simulate, compare and tune the paper's super-twisting controllers.")
     from . import __version__
@@ -211,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="simulate one flight; write metrics.json, log.npz, "
                        "flight.png")
     s.add_argument("scenario")
-    s.add_argument("--controller", default="st", choices=["st", "pd", "smc", "lee"])
+    s.add_argument("--controller", default="st", choices=list(CONTROLLERS))
     s.add_argument("--wind", default=None, choices=SIMULATE_WINDS,
                    help="disturbance instead of the preset's (a constant wind needs a velocity: "
                    "jaxquad.disturbances.ConstantWind(velocity=...) in Python)")
@@ -220,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=None, help="seconds")
     s.add_argument("--seed", type=int, default=None, help="random disturbance draw (default: "
                    "the paper's nominal draw)")
-    s.add_argument("--integrator", default="rk4", choices=["rk4", "euler"])
+    s.add_argument("--integrator", default="rk4", choices=list(INTEGRATORS))
     s.add_argument("--out", required=True, help="output folder")
     s.set_defaults(func=cmd_simulate)
 
@@ -228,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "(and PD with the classic ZN PD rule), SMC, Lee under no disturbance, "
                        "gusts, persistent wind")
     s.add_argument("--duration", type=float, default=None)
-    s.add_argument("--integrator", default="rk4", choices=["rk4", "euler"])
+    s.add_argument("--integrator", default="rk4", choices=list(INTEGRATORS))
     s.add_argument("--out", default=None)
     s.set_defaults(func=cmd_compare)
 
@@ -244,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run `jaxquad ARGV` (default: sys.argv[1:]); returns the exit status: 0, 2 for a user's
+    mistake (one line on stderr), 1 for a failed write, 130 when interrupted."""
     try:
         args = build_parser().parse_args(argv)
         from .devices import use_cpu_cores
@@ -251,11 +272,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         use_cpu_cores()  # before JAX starts: one CPU device per core (see jaxquad.devices)
         enable_compilation_cache()
         # Tracing a program allocates millions of short-lived objects, and at Python's default
-        # thresholds (700, 10, 10) the collector ran often enough to cost ~10 % of a trace:
-        # the tuner's reverse-mode gradient traced and lowered in 2.4 s against 2.7 s (32 draws
-        # x 30 s, separate processes, alternating, medians of 4).  Fewer, larger collections,
-        # while the command runs: a caller's own thresholds come back after it (`main` called
-        # in a notebook or a test leaves its process as it was).
+        # thresholds (700, 10, 10) the collector runs often enough to slow a trace down.
+        # Fewer, larger collections while the command runs; a caller's own thresholds come
+        # back after it (`main` called in a notebook or a test leaves its process as it was).
         thresholds = gc.get_threshold()
         gc.set_threshold(100_000, 20, 10)
         try:

@@ -32,12 +32,10 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
 import os
 import shutil
 import sys
-import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -47,6 +45,7 @@ import jaxlib
 import numpy as np
 
 from . import _config, _io
+from ._config import ANY, NONNEGATIVE, POSITIVE, Key, Rule
 from ._cache import BoundedCache
 from . import controllers as ctl
 from . import rollout as ro
@@ -55,85 +54,24 @@ from . import dynamics, so3
 from .errors import JaxquadError
 from .params import ardrone2
 
-__all__ = ["Study", "SCHEMA", "OUTPUTS", "from_dict", "load", "run_study", "with_sensing",
-           "SensingGains", "UNCERTAIN", "sample_study_draw"]
+__all__ = ["Study", "ControllerSpec", "SCHEMA", "OUTPUTS", "from_dict", "load", "run_study",
+           "with_sensing", "SensingGains", "UNCERTAIN", "sample_study_draw", "traced_numbers",
+           "program_key"]
 
 # --- configuration -----------------------------------------------------------------------------
 
-_POS = ("> 0", lambda v: v > 0)
-_NONNEG = (">= 0", lambda v: v >= 0)
-_FRAC = ("in [0, 1)", lambda v: 0 <= v < 1)
-_ANY = ("", lambda v: True)
-_LAT = ("in [0, 1000]", lambda v: 0 <= v <= 1000)
-_NUM_OR_TABLE = "number or table"
+_LATENCY = Rule("in [0, 1000]", lambda v: 0 <= v <= 1000)
 
 # Uncertain vehicle parameters: config key -> VehicleParams field.
 UNCERTAIN = {"mass": "mass", "inertia": "inertia", "arm": "arm",
              "thrust_coeff": "thrust_coeff", "torque_coeff": "torque_coeff",
              "motor_tau": "motor_tau"}
 
-# section -> key -> (type, default, check, help)
-SCHEMA: dict[str, dict[str, tuple]] = {
-    "": {
-        "scenario": (str, "circle", _ANY, "a preset name (jaxquad scenarios)"),
-        "wind": (str, None, _ANY, "override the preset's disturbance (none, persistent, gust, "
-                 "fan, dryden)"),
-        "duration": (float, 30.0, ("in (0, 1e5] s", lambda v: 0 < v <= 1e5),
-                     "seconds per flight (at least one control period)"),
-        "draws": (int, 10000, ("in [1, 1e7]", lambda v: 1 <= v <= 10 ** 7),
-                  "number of random draws N"),
-        "seed": (int, 0, ("in [0, 2^32)", lambda v: 0 <= v < 2 ** 32),
-                 "draw i comes from fold_in(key(seed), i)"),
-        "controllers": (list, ["st"], _ANY, 'names ("st", "pd", "smc", "lee") or tables '
-                        '{name, gains = "gains.json", label}'),
-        "integrator": (str, "euler", _ANY, "euler | rk4 (physics integrator)"),
-        "dt": (float, 1e-3, ("in [1e-5, 0.1] s", lambda v: 1e-5 <= v <= 0.1),
-               "physics step, s"),
-        "control_dt": (float, 5e-3, ("in [1e-5, 1] s", lambda v: 1e-5 <= v <= 1.0),
-                       "control period, s (a whole multiple of dt)"),
-        "chunk": (int, 2048, ("in [1, 65536]", lambda v: 1 <= v <= 65536),
-                  "draws per jitted call (rounded up to a multiple of the device count)"),
-        "envelope_draws": (int, 1000, _NONNEG, "draws whose error series make the error "
-                           "envelope plot (the first ones)"),
-    },
-    "uncertainty": {k: ((int, float, dict), 0.0, _ANY,
-                        f"{k}: +- uniform fraction, or {{dist = \"normal\", std = ...}} "
-                        "(relative)") for k in UNCERTAIN},
-    "vehicle": {
-        "mass": (float, None, _POS, "nominal mass, kg (AR.Drone 2.0 preset otherwise)"),
-        "arm": (float, None, _POS, "nominal arm, m"),
-        "thrust_coeff": (float, None, _POS, "nominal k_T"),
-        "torque_coeff": (float, None, _POS, "nominal k_Q"),
-        "motor_tau": (float, None, _NONNEG, "nominal motor time constant, s (preset: 0)"),
-        "f_max": (float, None, _POS, "largest rotor thrust, N"),
-    },
-    "sensing": {
-        "position": (float, 0.0, _NONNEG, "position noise std, m (per axis)"),
-        "velocity": (float, 0.0, _NONNEG, "velocity noise std, m/s (per axis)"),
-        "attitude": (float, 0.0, _NONNEG, "attitude noise std, rad (R exp(hat(n)))"),
-        "rates": (float, 0.0, _NONNEG, "body-rate noise std, rad/s"),
-        "latency": (int, 0, _LAT, "control latency, whole control steps"),
-        "latency_max": (int, None, _LAT, "if set: latency uniform in [latency, "
-                        "latency_max] per draw"),
-    },
-    "initial": {
-        "position": (float, 0.0, _NONNEG, "initial position offset, uniform +- m per axis"),
-        "attitude": (float, 0.0, _NONNEG, "initial attitude offset, uniform +- rad per axis"),
-    },
-}
-
-_CHOICES = {("", "integrator"): ("euler", "rk4"), ("", "wind"): scn.WINDS}
-
-
-def _check_value(section: str, key: str, value: Any) -> Any:
-    if section == "uncertainty":
-        return _check_uncertainty(_config.key_name(section, key), value)
-    return _config.check_typed(SCHEMA, _CHOICES, section, key, value)
-
 
 def _check_uncertainty(name: str, value: Any) -> dict[str, Any]:
-    """A number f -> uniform +- f; a table {dist = "uniform", fraction} or {dist = "normal",
-    std}.  Normal factors are clipped to >= 0.05 (a parameter stays positive)."""
+    """An [uncertainty] value normalised: a number f -> {dist = "uniform", fraction = f}; a
+    table {dist = "uniform", fraction} or {dist = "normal", std} as it is.  Normal factors are
+    clipped to >= 0.05 when drawn (a parameter stays positive)."""
     if not isinstance(value, dict):
         f = _config.check_number(name, value)
         if not 0 <= f < 1:
@@ -160,8 +98,66 @@ def _check_uncertainty(name: str, value: Any) -> dict[str, Any]:
     return {"dist": "normal", "std": s}
 
 
+SCHEMA: _config.Schema = {
+    "": {
+        "scenario": Key(str, "circle", ANY, "a preset name (jaxquad scenarios)"),
+        "wind": Key(str, None, ANY, "override the preset's disturbance "
+                    f"({', '.join(scn.WINDS)})", choices=scn.WINDS),
+        "duration": Key(float, 30.0, Rule("in (0, 1e5] s", lambda v: 0 < v <= 1e5),
+                        "seconds per flight (at least one control period)"),
+        "draws": Key(int, 10000, Rule("in [1, 1e7]", lambda v: 1 <= v <= 10 ** 7),
+                     "number of random draws N"),
+        "seed": Key(int, 0, Rule("in [0, 2^32)", lambda v: 0 <= v < 2 ** 32),
+                    "draw i comes from fold_in(key(seed), i)"),
+        "controllers": Key(list, ["st"], ANY, "names ("
+                           + ", ".join(f'"{c}"' for c in ctl.CONTROLLERS)
+                           + ') or tables {name, gains = "gains.json", label}'),
+        "integrator": Key(str, "euler", ANY, f"{' | '.join(dynamics.INTEGRATORS)} (physics "
+                          "integrator)", choices=tuple(dynamics.INTEGRATORS)),
+        "dt": Key(float, 1e-3, Rule("in [1e-5, 0.1] s", lambda v: 1e-5 <= v <= 0.1),
+                  "physics step, s"),
+        "control_dt": Key(float, 5e-3, Rule("in [1e-5, 1] s", lambda v: 1e-5 <= v <= 1.0),
+                          "control period, s (a whole multiple of dt)"),
+        "chunk": Key(int, 2048, Rule("in [1, 65536]", lambda v: 1 <= v <= 65536),
+                     "draws per jitted call (rounded up to a multiple of the device count)"),
+        "envelope_draws": Key(int, 1000, NONNEGATIVE, "draws whose error series make the "
+                              "error envelope plot (the first ones)"),
+    },
+    "uncertainty": {k: Key((int, float, dict), 0.0, ANY,
+                           f"{k}: +- uniform fraction, or {{dist = \"normal\", std = ...}} "
+                           "(relative)", check=_check_uncertainty) for k in UNCERTAIN},
+    "vehicle": {
+        "mass": Key(float, None, POSITIVE, "nominal mass, kg (AR.Drone 2.0 preset otherwise)"),
+        "arm": Key(float, None, POSITIVE, "nominal arm, m"),
+        "thrust_coeff": Key(float, None, POSITIVE, "nominal k_T"),
+        "torque_coeff": Key(float, None, POSITIVE, "nominal k_Q"),
+        "motor_tau": Key(float, None, NONNEGATIVE, "nominal motor time constant, s (preset: "
+                         "0)"),
+        "f_max": Key(float, None, POSITIVE, "largest rotor thrust, N"),
+    },
+    "sensing": {
+        "position": Key(float, 0.0, NONNEGATIVE, "position noise std, m (per axis)"),
+        "velocity": Key(float, 0.0, NONNEGATIVE, "velocity noise std, m/s (per axis)"),
+        "attitude": Key(float, 0.0, NONNEGATIVE, "attitude noise std, rad (R exp(hat(n)))"),
+        "rates": Key(float, 0.0, NONNEGATIVE, "body-rate noise std, rad/s"),
+        "latency": Key(int, 0, _LATENCY, "control latency, whole control steps"),
+        "latency_max": Key(int, None, _LATENCY, "if set: latency uniform in [latency, "
+                           "latency_max] per draw"),
+    },
+    "initial": {
+        "position": Key(float, 0.0, NONNEGATIVE, "initial position offset, uniform +- m per "
+                        "axis"),
+        "attitude": Key(float, 0.0, NONNEGATIVE, "initial attitude offset, uniform +- rad per "
+                        "axis"),
+    },
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class ControllerSpec:
+    """One controller of a study: its `controllers.CONTROLLERS` name, the label its results go
+    by, the gains file as resolved (None: the defaults) and that file's JSON object."""
+
     name: str
     label: str
     gains_path: str | None = None
@@ -180,6 +176,7 @@ class Study:
 
     @property
     def draws(self) -> int:
+        """The number of draws N."""
         return self.sections[""]["draws"]
 
     def as_dict(self) -> dict[str, Any]:
@@ -204,47 +201,51 @@ class Study:
 LABEL_MAX = 100  # characters of a controller's label
 
 
+def _controller(where: str, c: Any, base_dir: Path | None) -> ControllerSpec:
+    """The entry `where` ("controllers[i]") of the controllers key: a name, or a table
+    {name, gains, label}; its gains file is read and checked now."""
+    if isinstance(c, str):
+        c = {"name": c}
+    if not isinstance(c, dict):
+        raise JaxquadError(f"config key {where} must be a name or a table {{name, gains, "
+                           f"label}} (got {c!r})")
+    for k in c:
+        if k not in ("name", "gains", "label"):
+            raise JaxquadError(f"unknown config key {where}.{k} (known: name, gains, label)")
+    name = c.get("name")
+    if not isinstance(name, str):
+        raise JaxquadError(f"config key {where}.name must be a string (got {name!r})")
+    if name not in ctl.CONTROLLERS:
+        raise JaxquadError(f"config key {where}.name: unknown controller {name!r}; choose "
+                           f"one of {', '.join(ctl.CONTROLLERS)}")
+    label = c.get("label", name)
+    if not isinstance(label, str) or not label:
+        raise JaxquadError(f"config key {where}.label must be a non-empty string")
+    # a label names draws.npz's arrays (LABEL/field) and the figures' legends: printable,
+    # without the "/" that separates the names, and short (a zip entry's name is < 64 KiB)
+    if len(label) > LABEL_MAX or not label.isprintable() or "/" in label:
+        raise JaxquadError(f"config key {where}.label must be at most {LABEL_MAX} printable "
+                           f"characters without '/' (got {label[:40]!r}"
+                           f"{'...' if len(label) > 40 else ''})")
+    gpath, gains = c.get("gains"), None
+    if gpath is not None:
+        if not isinstance(gpath, str):
+            raise JaxquadError(f"config key {where}.gains must be a file path (got "
+                               f"{gpath!r})")
+        p = Path(gpath)
+        if not p.is_absolute() and not p.exists() and base_dir is not None:
+            p = base_dir / p  # relative to the config file's folder as a fallback
+        gains = _io.read_json_object(p, "gains")
+        ctl.gains_from_dict(ctl.make(name), gains)  # validate names and values now
+        gpath = str(p)
+    return ControllerSpec(name, label, gpath, gains)
+
+
 def _controllers(value: list, base_dir: Path | None) -> tuple[ControllerSpec, ...]:
+    """The controllers key checked: at least one, each label once."""
     if not value:
         raise JaxquadError("config key controllers must list at least one controller")
-    specs = []
-    for i, c in enumerate(value):
-        where = f"controllers[{i}]"
-        if isinstance(c, str):
-            c = {"name": c}
-        if not isinstance(c, dict):
-            raise JaxquadError(f"config key {where} must be a name or a table {{name, gains, "
-                               f"label}} (got {c!r})")
-        for k in c:
-            if k not in ("name", "gains", "label"):
-                raise JaxquadError(f"unknown config key {where}.{k} (known: name, gains, label)")
-        name = c.get("name")
-        if not isinstance(name, str):
-            raise JaxquadError(f"config key {where}.name must be a string (got {name!r})")
-        if name not in ctl.CONTROLLERS:
-            raise JaxquadError(f"config key {where}.name: unknown controller {name!r}; choose "
-                               f"one of {', '.join(ctl.CONTROLLERS)}")
-        label = c.get("label", name)
-        if not isinstance(label, str) or not label:
-            raise JaxquadError(f"config key {where}.label must be a non-empty string")
-        # a label names draws.npz's arrays (LABEL/field) and the figures' legends: printable,
-        # without the "/" that separates the names, and short (a zip entry's name is < 64 KiB)
-        if len(label) > LABEL_MAX or not label.isprintable() or "/" in label:
-            raise JaxquadError(f"config key {where}.label must be at most {LABEL_MAX} printable "
-                               f"characters without '/' (got {label[:40]!r}"
-                               f"{'...' if len(label) > 40 else ''})")
-        gpath, gains = c.get("gains"), None
-        if gpath is not None:
-            if not isinstance(gpath, str):
-                raise JaxquadError(f"config key {where}.gains must be a file path (got "
-                                   f"{gpath!r})")
-            p = Path(gpath)
-            if not p.is_absolute() and not p.exists() and base_dir is not None:
-                p = base_dir / p  # relative to the config file's folder as a fallback
-            gains = _io.read_json_object(p, "gains")
-            ctl.gains_from_dict(ctl.make(name), gains)  # validate names and values now
-            gpath = str(p)
-        specs.append(ControllerSpec(name, label, gpath, gains))
+    specs = [_controller(f"controllers[{i}]", c, base_dir) for i, c in enumerate(value)]
     labels = [s.label for s in specs]
     dup = sorted({x for x in labels if labels.count(x) > 1})
     if dup:
@@ -254,13 +255,19 @@ def _controllers(value: list, base_dir: Path | None) -> tuple[ControllerSpec, ..
 
 
 def from_dict(data: dict[str, Any], base_dir: str | os.PathLike | None = None) -> Study:
-    """Validate a parsed TOML document (or the same as a Python dict)."""
+    """Validate a parsed TOML document (or the same as a Python dict).
+
+    Args:
+      data: the study's keys (`SCHEMA`), or a `Study` (returned as it is).
+      base_dir: where a controller's relative gains path is looked for when it is not found
+        relative to the working folder (`load`: the config file's folder).
+
+    Raises:
+      JaxquadError: a mistake, in one line naming the key.
+    """
     if isinstance(data, Study):
         return data
-    sections = _config.split_sections(data, SCHEMA, _check_value)
-    for k in SCHEMA["uncertainty"]:  # an error not given is none, in the checked form
-        sections["uncertainty"].setdefault(k, {"dist": "uniform", "fraction": 0.0})
-    _config.fill_defaults(sections, SCHEMA)
+    sections = _config.validate(data, SCHEMA)
     top = sections[""]
     scn.get(top["scenario"])  # unknown scenario -> JaxquadError naming the choices
     sen = sections["sensing"]
@@ -289,6 +296,7 @@ def load(path: str | os.PathLike) -> Study:
 
 
 def _rollout_cfg_args(top: dict) -> dict:
+    """The `RolloutConfig` keywords the study's top-level keys set."""
     return dict(dt=top["dt"], control_dt=top["control_dt"], integrator=top["integrator"])
 
 
@@ -321,7 +329,7 @@ def with_sensing(con: ctl.Controller, noise: tuple[bool, bool, bool, bool] = (Fa
     """`con` fed a noisy measurement, delayed by a per-draw latency, designed for a model.
 
     Gains: `SensingGains`.  `noise` (static) says which of position, velocity, attitude, rates
-    get noise (the std comes with the draw); the attitude is measured as R exp(hat(n)).  The
+    get noise (the std comes with the draw); the attitude measurement is R exp(hat(n)).  The
     output of step k is the one computed at step k - latency (the first output before that),
     from a ring buffer of max_latency + 1 outputs.  With `model` (`VehicleParams`) the inner
     controller sees those parameters instead of the true ones (a vehicle-parameter error is an
@@ -402,9 +410,16 @@ def _factor(key, spec: dict, value, shape, dtype):
     return jnp.maximum(1.0 + value * jax.random.normal(key, shape, dtype), 0.05)
 
 
-def _numbers(study: Study) -> dict:
-    """The study's numbers that do not change the compiled program (traced arguments: a study
-    that differs only in these reuses the compilation)."""
+def traced_numbers(study: Study) -> dict:
+    """The study's numbers that do not change the compiled program: the chunk program takes
+    them as traced arguments, so that a study that differs only in these (the seed, an
+    uncertainty fraction or std, a noise std, the latency range, the initial offsets) reuses
+    the compilation.
+
+    Returns:
+      {"seed": uint32, "unc": {parameter: () fraction or std}, "latency": (2,) int32 [lo,
+      hi + 1), "initial": (2,) position (m) and attitude (rad) offsets, "std": (4,) noise std}.
+    """
     unc, sen, ini = study["uncertainty"], study["sensing"], study["initial"]
     dtype = jnp.zeros(()).dtype
     lo = sen["latency"]
@@ -419,8 +434,10 @@ def _numbers(study: Study) -> dict:
     }
 
 
-def _structure(study: Study) -> str:
-    """A hash of what the compiled chunk program depends on (not the `_numbers`)."""
+def program_key(study: Study) -> str:
+    """A hash of what the compiled chunk program depends on (everything but the
+    `traced_numbers`, the draw count and the chunking): two studies with the same key share
+    one compilation."""
     d = study.as_dict()
     for k in ("seed", "draws", "chunk", "envelope_draws"):
         d.pop(k)
@@ -430,15 +447,23 @@ def _structure(study: Study) -> str:
     d["sensing"] = (noise, lmax)
     d["initial"] = {k: v > 0 for k, v in study["initial"].items()}
     d["controllers"] = [{"name": c.name, "gains": c.gains} for c in study.controllers]
-    # the float width too: after a float32 study, the same study under x64 was handed the
-    # float32 executable (a TypeError)
+    # the float width too: a float32 program cannot run the same study under x64
     d["x64"] = bool(jax.config.jax_enable_x64)
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def sample_study_draw(study: Study, index, numbers: dict | None = None):
-    """(disturbance draw, DrawInfo, sensing key) of draw `index` (pure; vmap over indices)."""
-    nums = _numbers(study) if numbers is None else numbers
+    """The random inputs of draw `index` of a study (pure; vmap over indices).
+
+    Args:
+      study: the study.
+      index: () int32, the draw index i (its key is fold_in(key(seed), i)).
+      numbers: `traced_numbers(study)` (None: computed here, as constants).
+
+    Returns:
+      (the disturbance draw, `DrawInfo`, the PRNG key of the sensing noise).
+    """
+    nums = traced_numbers(study) if numbers is None else numbers
     unc = study["uncertainty"]
     dtype = jnp.zeros(()).dtype
     sc = _scenario(study)
@@ -469,12 +494,11 @@ def _nominal_params(study: Study):
 
 def _perturb(base, factors: dict):
     s = factors["inertia"]
-    J = base.inertia * jnp.sqrt(jnp.outer(s, s))  # per-axis scaling, stays SPD
-    return dataclasses.replace(
-        base, mass=base.mass * factors["mass"], inertia=J, arm=base.arm * factors["arm"],
-        thrust_coeff=base.thrust_coeff * factors["thrust_coeff"],
-        torque_coeff=base.torque_coeff * factors["torque_coeff"],
-        motor_tau=base.motor_tau * factors["motor_tau"])
+    # J_ij sqrt(s_i s_j): per-axis scaling, stays SPD; `scaled` keeps the vehicle's exact
+    # zeros (its `structure`) under jit
+    return base.scaled(mass=factors["mass"], inertia=jnp.sqrt(jnp.outer(s, s)),
+                       arm=factors["arm"], thrust_coeff=factors["thrust_coeff"],
+                       torque_coeff=factors["torque_coeff"], motor_tau=factors["motor_tau"])
 
 
 def _sensing_static(study: Study):
@@ -483,17 +507,6 @@ def _sensing_static(study: Study):
     lmax = sen["latency"] if sen["latency_max"] is None else sen["latency_max"]
     std = (sen["position"], sen["velocity"], sen["attitude"], sen["rates"])
     return noise, int(lmax), std
-
-
-def _batched_rollout(cfg, gains, params, draws, axes, state0):
-    """The rollout's batched path (`rollout.rollout_batch` where it exists: its fastest
-    layout), else `jax.vmap(rollout)`."""
-    batch = getattr(ro, "rollout_batch", None)
-    if batch is not None:
-        return batch(cfg, gains, params, draws, axes, state0)
-    g_ax, p_ax = axes
-    return jax.vmap(ro.rollout, in_axes=(None, g_ax, p_ax, 0, None if state0 is None else 0))(
-        cfg, gains, params, draws, state0)
 
 
 def _has_param_errors(study: Study) -> bool:
@@ -525,8 +538,7 @@ def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding, envelope: bool)
     wrapped = per_draw or mismatch
     base = _nominal_params(study)
     con = with_sensing(inner, noise, lmax, base if mismatch else None) if wrapped else inner
-    cfg = ro.RolloutConfig(sc, con, None, log=envelope, **dynamics.exact_models(base),
-                           **_rollout_cfg_args(top))
+    cfg = ro.RolloutConfig(sc, con, None, log=envelope, **_rollout_cfg_args(top))
     gains = inner.default_gains() if spec.gains is None else ctl.gains_from_dict(inner,
                                                                                  spec.gains)
     stride = _stride(cfg.n_control)
@@ -558,7 +570,7 @@ def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding, envelope: bool)
             g_all, g_ax = g, 0
         else:
             g_all, g_ax = (SensingGains(gains) if wrapped else gains), None
-        res = _batched_rollout(cfg, g_all, params if mismatch else base, draws,
+        res = ro.rollout_batch(cfg, g_all, params if mismatch else base, draws,
                                (g_ax, 0 if mismatch else None), x0)
         m = res.metrics
         out = {"rmse_m": m.rmse_m, "max_abs_error_m": m.max_abs_error_m,
@@ -586,7 +598,7 @@ _FN_CACHE: BoundedCache = BoundedCache(16)
 def _chunk_fn(study: Study, j: int, sharding, envelope: bool):
     """`_make_chunk_fn`, cached per (study structure, controller, sharding): a rerun (a resume,
     a notebook changing a fraction or the seed) reuses the compiled function."""
-    return _FN_CACHE.get_or_make((_structure(study), j, sharding, envelope),
+    return _FN_CACHE.get_or_make((program_key(study), j, sharding, envelope),
                                  lambda: _make_chunk_fn(study, study.controllers[j], sharding,
                                                         envelope))
 
@@ -596,14 +608,14 @@ _EXE_CACHE: BoundedCache = BoundedCache(16)
 
 def _compile(study: Study, sharding, kinds, nums, idx) -> dict:
     """{(controller index, envelope): compiled chunk program} for the programs a run needs,
-    lowered one after the other and compiled in parallel threads (XLA compiles on one core;
-    two programs of two controllers take the time of about one on two cores)."""
+    lowered one after the other and compiled in parallel threads (XLA compiles a program on
+    one core)."""
     from concurrent.futures import ThreadPoolExecutor
 
     out, jobs = {}, {}
     for j in range(len(study.controllers)):
         for env in kinds:
-            key = (_structure(study), j, sharding, env, idx.shape)
+            key = (program_key(study), j, sharding, env, idx.shape)
             if key in _EXE_CACHE:
                 out[(j, env)] = _EXE_CACHE[key]
             else:
@@ -650,42 +662,93 @@ def _flatten(prefix: str, tree: dict, out: dict) -> None:
             out[prefix + k] = v
 
 
-def _write_npz_deterministic(path, arrays: dict) -> None:
-    """An .npz whose bytes depend only on the arrays (fixed zip timestamps), written atomically."""
-
-    def writer(f):
-        with zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
-            for k in sorted(arrays):
-                buf = io.BytesIO()
-                np.lib.format.write_array(buf, np.ascontiguousarray(arrays[k]),
-                                          allow_pickle=False)
-                info = zipfile.ZipInfo(k + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
-                info.compress_type = zipfile.ZIP_DEFLATED
-                info.external_attr = 0o644 << 16
-                z.writestr(info, buf.getvalue())
-
-    _io.atomic_write(path, writer)
+def _write_npz_sorted(path, arrays: dict) -> None:
+    """An .npz of `arrays` (C-ordered, entries sorted by name) whose bytes depend only on them,
+    written atomically (`_io.write_npz`): a resumed study writes an uninterrupted one's bytes."""
+    _io.write_npz(path, **{k: np.ascontiguousarray(arrays[k]) for k in sorted(arrays)})
 
 
 OUTPUTS = ("summary.json", "draws.npz", "ecdf_rmse.png", "error_envelope.png",
            "rmse_vs_params.png")
 
 
-class StopForTest(Exception):
-    """Raised by the test hook after a number of chunks (simulates an interrupted run)."""
+def _chunking(n: int, asked: int, ndev: int) -> tuple[int, int]:
+    """(draws per chunk as run, number of chunks) of n draws in chunks of `asked`: as many
+    chunks as asked for, as little padding as possible, each a multiple of the device count
+    (the draws axis is sharded)."""
+    n_chunks = -(-n // asked)
+    c = -(-n // n_chunks)
+    c = -(-c // ndev) * ndev
+    return c, -(-n // c)
+
+
+def _reusable_chunks(out: Path, meta: dict, n_chunks: int, resume: bool, primary: bool
+                     ) -> dict[int, dict]:
+    """{chunk index: results} of the checkpoints in out/.checkpoint that `meta` says are this
+    run's (with `resume`); prepares the folder for this run's checkpoints (another run's
+    removed, the temporaries of a killed write too, meta.json written)."""
+    ck_dir = out / ".checkpoint"
+    meta_path = ck_dir / "meta.json"
+    done: dict[int, dict] = {}
+    if resume and meta_path.exists():
+        try:
+            old = json.loads(meta_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            old = None
+        if old != meta:
+            print("jaxquad: the checkpoint in --out is of another study (or chunk size, "
+                  "device count, jaxlib or XLA_FLAGS); starting afresh", file=sys.stderr)
+        else:
+            for i in range(n_chunks):
+                p = ck_dir / f"chunk_{i:06d}.npz"
+                if p.exists():
+                    try:
+                        with np.load(p) as z:
+                            done[i] = {k: z[k] for k in z.files}
+                    except Exception:  # a damaged file: recompute that chunk
+                        pass
+    if not done and ck_dir.exists() and primary:
+        shutil.rmtree(ck_dir)
+    if primary and out.is_dir():  # temporary files of a run killed mid-write
+        for f in OUTPUTS:
+            for tmp in out.glob(f".{f}.*.tmp"):
+                tmp.unlink(missing_ok=True)
+    if primary:
+        _io.write_json(meta_path, meta)
+    return done
+
+
+_DRAW_KEYS = ("param", "latency", "p0_offset", "att0_offset")
+
+
+def _chunk_results(outputs: list, i: int, c: int, n: int, env: int) -> dict[str, np.ndarray]:
+    """Chunk i's per-controller outputs on the host, flattened ("draw.param.mass",
+    "c0.rmse_m", ...), the padding draws dropped and the error series kept for the first
+    `env` draws of the study only."""
+    flat: dict[str, np.ndarray] = {}
+    for j, out_j in enumerate(outputs):
+        r = _to_host(out_j)
+        if j == 0:
+            _flatten("draw.", {k: r[k] for k in _DRAW_KEYS}, flat)
+        _flatten(f"c{j}.", {k: v for k, v in r.items() if k not in _DRAW_KEYS}, flat)
+    keep = min(c, n - i * c)
+    flat = {k: v[:keep] for k, v in flat.items()}
+    for k in [k for k in flat if k.endswith(".error_series")]:
+        flat[k] = flat[k][:max(0, min(keep, env - i * c))]
+    return flat
 
 
 def run_study(study: Study | dict, out: str | os.PathLike | None = None, progress: bool = False,
-              resume: bool = False, *, chunk: int | None = None,
-              _stop_after_chunks: int | None = None) -> dict:
+              resume: bool = False, *, chunk: int | None = None) -> dict:
     """Run a study; returns the summary (as `DIR/summary.json`).
 
     Args:
       study: a `Study` or a dict of config keys (validated here).
       out: output folder (None: nothing written; the summary only).
       progress: show a tqdm progress bar over chunks.
-      resume: reuse the checkpointed chunks in `out` of an interrupted run of the same study.
-      chunk: override the study's chunk size.
+      resume: reuse the checkpointed chunks in `out` of an interrupted run (killed, Ctrl-C) of
+        the same study; the outputs are then the bytes of an uninterrupted run's.
+      chunk: override the study's chunk size (the same rule as the config key).
 
     With `out`, writes summary.json, draws.npz, ecdf_rmse.png, error_envelope.png and
     rmse_vs_params.png, all atomically; completed chunks are checkpointed in out/.checkpoint/
@@ -696,106 +759,55 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
     n = top["draws"]
     sharding, ndev = _mesh_sharding()
     if chunk is not None:  # the override meets the config key's rule (0 fell back to it)
-        _check_value("", "chunk", chunk)
-    c = asked = top["chunk"] if chunk is None else chunk
-    n_chunks = -(-n // c)
-    c = -(-n // n_chunks)  # as many chunks as asked for, as little padding as possible
-    c = -(-c // ndev) * ndev  # a multiple of the device count (the draws axis is sharded)
-    n_chunks = -(-n // c)
-    fp = study.fingerprint()
+        _config.check_value(SCHEMA, "", "chunk", chunk)
+    asked = top["chunk"] if chunk is None else chunk
+    c, n_chunks = _chunking(n, asked, ndev)
     primary = jax.process_index() == 0
     ck_dir = Path(out) / ".checkpoint" if out is not None else None
     if out is not None:
         if Path(out).exists() and not Path(out).is_dir():
             raise JaxquadError(f"--out {out} exists and is not a folder")
     done: dict[int, dict] = {}
-    if ck_dir is not None:
+    if out is not None:
         # Same chunk size, device count and compiler (jaxlib, XLA settings: they change the
         # float rounding): the same compiled program, bit-identical results.
-        meta = {"fingerprint": fp, "chunk": c, "draws": n, "devices": ndev,
+        meta = {"fingerprint": study.fingerprint(), "chunk": c, "draws": n, "devices": ndev,
                 "jaxlib": jaxlib.__version__, "xla_flags": os.environ.get("XLA_FLAGS", "")}
-        meta_path = ck_dir / "meta.json"
-        if resume and meta_path.exists():
-            try:
-                old = json.loads(meta_path.read_text())
-            except (OSError, json.JSONDecodeError):
-                old = None
-            if old != meta:
-                print("jaxquad: the checkpoint in --out is of another study (or chunk size, "
-                      "device count, jaxlib or XLA_FLAGS); starting afresh", file=sys.stderr)
-            else:
-                for i in range(n_chunks):
-                    p = ck_dir / f"chunk_{i:06d}.npz"
-                    if p.exists():
-                        try:
-                            with np.load(p) as z:
-                                done[i] = {k: z[k] for k in z.files}
-                        except Exception:  # a damaged file: recompute that chunk
-                            pass
-        if not done and ck_dir.exists() and primary:
-            shutil.rmtree(ck_dir)
-        if primary and Path(out).is_dir():  # temporary files of a run killed mid-write
-            for f in OUTPUTS:
-                for tmp in Path(out).glob(f".{f}.*.tmp"):
-                    tmp.unlink(missing_ok=True)
-        if primary:
-            _io.write_json(meta_path, meta)
+        done = _reusable_chunks(Path(out), meta, n_chunks, resume, primary)
 
     env = top["envelope_draws"]
     env_chunks = -(-min(env, n) // c)  # the first chunks also log the error series
     # When a chunk's logged positions are small (c x steps x 3 floats <= 256 MB), every chunk
     # runs the logging program and the other one is never built: one trace and compilation
-    # fewer (~2 s of a 20 s study) for a per-step store.
+    # fewer for a per-step store.
     steps = int(round(top["duration"] / top["control_dt"]))
     if env_chunks and c * steps * 12 <= 256e6:
         env_chunks = n_chunks
 
-    nums = _numbers(study)
+    nums = traced_numbers(study)
     todo = [i for i in range(n_chunks) if i not in done]
     programs = _compile(study, sharding, sorted({i < env_chunks for i in todo}), nums,
                         _indices(0, c, sharding))
 
-    def fns_for(i):
-        return [programs[(j, i < env_chunks)] for j in range(len(study.controllers))]
+    def dispatch(i):  # asynchronous: returns device arrays still being computed
+        idx = _indices(i * c, c, sharding)
+        return [programs[(j, i < env_chunks)](nums, idx) for j in range(len(study.controllers))]
 
-    t_series = _t_series(study)
     from ._progress import progress_bar as tqdm
 
     bar = tqdm(total=n_chunks, initial=len(done), unit="chunk", disable=not progress,
                desc=f"montecarlo {n} draws")
-    computed = 0
     results: dict[int, dict] = dict(done)
-
-    def dispatch(i):  # asynchronous: returns device arrays still being computed
-        idx = _indices(i * c, c, sharding)
-        return [fn(nums, idx) for fn in fns_for(i)]
-
     # One chunk in flight ahead: chunk i + 1 is dispatched before chunk i is fetched, so its
     # computation overlaps chunk i's transfer, checkpoint write and bookkeeping.
-    if _stop_after_chunks is not None:
-        todo = todo[:_stop_after_chunks + 1]
     pending = dispatch(todo[0]) if todo else None
     try:
         for pos, i in enumerate(todo):
-            if _stop_after_chunks is not None and computed >= _stop_after_chunks:
-                raise StopForTest(f"stopped after {computed} chunks")
             current = pending
             pending = dispatch(todo[pos + 1]) if pos + 1 < len(todo) else None
-            flat: dict[str, np.ndarray] = {}
-            for j, out_j in enumerate(current):
-                r = _to_host(out_j)
-                draw_keys = ("param", "latency", "p0_offset", "att0_offset")
-                if j == 0:
-                    _flatten("draw.", {k: r[k] for k in draw_keys}, flat)
-                _flatten(f"c{j}.", {k: v for k, v in r.items() if k not in draw_keys}, flat)
-            keep = min(c, n - i * c)
-            flat = {k: v[:keep] for k, v in flat.items()}
-            for k in [k for k in flat if k.endswith(".error_series")]:
-                flat[k] = flat[k][:max(0, min(keep, env - i * c))]
-            results[i] = flat
+            results[i] = _chunk_results(current, i, c, n, env)
             if ck_dir is not None and primary:
-                _write_npz_deterministic(ck_dir / f"chunk_{i:06d}.npz", flat)
-            computed += 1
+                _write_npz_sorted(ck_dir / f"chunk_{i:06d}.npz", results[i])
             bar.update(1)
     finally:
         bar.close()
@@ -804,8 +816,7 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
               for k in results[0]}
     summary = _summarize(study, merged, asked, c)
     if out is not None and primary:
-        out = Path(out)
-        _write_outputs(study, merged, summary, t_series, out)
+        _write_outputs(study, merged, summary, _t_series(study), Path(out))
         shutil.rmtree(ck_dir, ignore_errors=True)
     return summary
 
@@ -824,8 +835,8 @@ def _summarize(study: Study, merged: dict, chunk: int, chunk_run: int) -> dict:
     out: dict[str, Any] = {
         "draws": n, "scenario": top["scenario"], "wind": top["wind"],
         "duration_s": top["duration"], "seed": top["seed"], "integrator": top["integrator"],
-        # the RMSE and max error are measured after this (the preset's, capped at half of
-        # a shortened flight)
+        # the RMSE and max error count after this (the preset's, capped at half of a
+        # shortened flight)
         "transient_s": float(_scenario(study).transient),
         "controllers": {},
     }
@@ -846,8 +857,9 @@ def _summarize(study: Study, merged: dict, chunk: int, chunk_run: int) -> dict:
 
 
 def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
+    """draws.npz, the three figures and summary.json in `out`, each atomically."""
     # jaxquad.plots first: headless by default, but never over the backend Jupyter chose
-    # (matplotlib.use("Agg") here hid every later figure of a notebook that ran a study)
+    # (matplotlib.use("Agg") here would hide every later figure of a notebook that ran a study)
     from .plots import style
     import matplotlib.pyplot as plt
 
@@ -862,11 +874,23 @@ def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
             arrays[f"{labels[int(j[1:])]}/{rest}"] = v
     arrays["index"] = np.arange(study.draws)
     arrays["envelope_t_s"] = t_series
-    _write_npz_deterministic(out / "draws.npz", arrays)
+    _write_npz_sorted(out / "draws.npz", arrays)
+    for figure, name, dpi in ((_ecdf_figure, "ecdf_rmse.png", 110),
+                              (_envelope_figure, "error_envelope.png", 110),
+                              (_params_figure, "rmse_vs_params.png", 100)):
+        fig = figure(study, merged, summary, t_series)
+        _io.save_figure(fig, out / name, dpi=dpi)
+        plt.close(fig)
+    _io.write_json(out / "summary.json", summary)
 
-    # ECDF of RMSE
+
+def _ecdf_figure(study, merged, summary, t_series):
+    """ecdf_rmse.png: the empirical CDF of each controller's RMSE over all draws (failed draws
+    count in the denominator, so a curve with failures never reaches 1)."""
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(6, 4))
-    for j, lab in enumerate(labels):
+    for j, lab in enumerate(s.label for s in study.controllers):
         ok = ~merged[f"c{j}.failed"].astype(bool)
         x = np.sort(merged[f"c{j}.rmse_m"][ok]) * 100
         if x.size:
@@ -878,12 +902,16 @@ def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
     ax.grid(True, alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    _io.save_figure(fig, out / "ecdf_rmse.png", dpi=110)
-    plt.close(fig)
+    return fig
 
-    # error envelope
+
+def _envelope_figure(study, merged, summary, t_series):
+    """error_envelope.png: the median and 5-95 % band of |p - p_d| over time of the first
+    envelope_draws draws, per controller (failed draws left out)."""
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(7, 4))
-    for j, lab in enumerate(labels):
+    for j, lab in enumerate(s.label for s in study.controllers):
         e = merged.get(f"c{j}.error_series")
         if e is None or len(e) == 0:
             continue
@@ -902,10 +930,15 @@ def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
     if ax.has_data():
         ax.legend()
     fig.tight_layout()
-    _io.save_figure(fig, out / "error_envelope.png", dpi=110)
-    plt.close(fig)
+    return fig
 
-    # RMSE against each uncertain parameter
+
+def _params_figure(study, merged, summary, t_series):
+    """rmse_vs_params.png: each draw's RMSE against each drawn quantity that varies (the
+    parameter factors, the latency, the initial offset), at most ~5000 draws shown."""
+    import matplotlib.pyplot as plt
+
+    labels = [s.label for s in study.controllers]
     cols = []
     for name in UNCERTAIN:
         a = merged[f"draw.param.{name}"]
@@ -936,7 +969,4 @@ def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
     fig.suptitle(f"RMSE after {summary['transient_s']:g} s against each drawn parameter "
                  "(failed draws left out)")
     fig.tight_layout()
-    _io.save_figure(fig, out / "rmse_vs_params.png", dpi=100)
-    plt.close(fig)
-
-    _io.write_json(out / "summary.json", summary)
+    return fig

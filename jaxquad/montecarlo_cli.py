@@ -1,13 +1,13 @@
-"""`jaxquad montecarlo CONFIG.toml --out DIR [--resume] [--quiet]`."""
+"""`jaxquad montecarlo CONFIG.toml --out DIR [--resume] [--quiet]`: a robustness study
+(`jaxquad.montecarlo`) from the command line."""
 
 from __future__ import annotations
 
-import os
-import signal
 import time
 
 
 def add_montecarlo_parser(sub) -> None:
+    """Register the montecarlo subcommand on `sub` (argparse subparsers)."""
     s = sub.add_parser("montecarlo", help="robustness study over N random draws (disturbance, "
                        "vehicle parameters, sensing, initial state); write summary.json, "
                        "draws.npz and plots")
@@ -21,22 +21,19 @@ def add_montecarlo_parser(sub) -> None:
 
 
 def cmd_montecarlo(args) -> int:
+    """Run the study of args.config into args.out; print one line per controller and the
+    wall time.  Returns the exit status (0)."""
     from ._io import check_out_dir, output_set
-    from .montecarlo import OUTPUTS, StopForTest, load, run_study
+    from .montecarlo import OUTPUTS, load, run_study
 
     study = load(args.config)  # validated before anything is written
     # before the run: a bad --out must not waste it
     out = check_out_dir(args.out, files=OUTPUTS, folders=(".checkpoint",))
-    stop = os.environ.get("JAXQUAD_MC_STOP_AFTER_CHUNKS")  # test hook: simulate a crash
     t0 = time.perf_counter()
-    try:
-        # summary.json, draws.npz and the plots land together or not at all (the chunk
-        # checkpoints are not in the set: --resume needs them on disk as they are written)
-        with output_set(out, OUTPUTS):
-            summary = run_study(study, out, progress=not args.quiet, resume=args.resume,
-                                _stop_after_chunks=int(stop) if stop else None)
-    except StopForTest:  # die as a SIGKILL would, checkpoints on disk
-        os.kill(os.getpid(), signal.SIGKILL)
+    # summary.json, draws.npz and the plots land together or not at all (the chunk
+    # checkpoints are not in the set: --resume needs them on disk as they are written)
+    with output_set(out, OUTPUTS):
+        summary = run_study(study, out, progress=not args.quiet, resume=args.resume)
     wall = time.perf_counter() - t0
     for label, c in summary["controllers"].items():
         r = c["rmse_m"]

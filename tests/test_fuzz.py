@@ -12,12 +12,15 @@ command's own validation: an accepted input is one that would run.  The real com
 end in a few subprocesses at the bottom, and for real in tests/test_reliability.py.
 
 Example counts (hypothesis max_examples; `FUZZ_SCALE` multiplies them with JAXQUAD_FULL=1):
-see `N_*` below; together well over 1000 generated inputs per run.
+see `N_*` below; together well over 1000 generated inputs per run, fresh ones every run (a
+failure prints the seed that reproduces it: `@seed(...)` or `--hypothesis-seed`).  Failures
+found this way stay as `@example` cases.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import importlib.util
 import io
 import json
@@ -33,14 +36,17 @@ from pathlib import Path
 import jax
 import optax
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
+from jaxquad import controllers as ctl
+from jaxquad import dynamics
 from jaxquad import scenarios as scn
 from jaxquad.cli import main
 from jaxquad.errors import JaxquadError
 from tuning import config as tc
-from tuning.loop import PRIMARY_GAINS
+from tuning.loop import GRADIENTS, PRIMARY_GAINS, SCHEDULES
+from tuning.objective import AGGREGATES
 
 FULL = os.environ.get("JAXQUAD_FULL", "") == "1"
 FUZZ_SCALE = 5 if FULL else 1
@@ -50,9 +56,11 @@ N_TUNE_BYTES = 100 * FUZZ_SCALE     # jaxquad tune on truncated / corrupted / ga
 N_ARGV = 250 * FUZZ_SCALE           # jaxquad simulate / compare / scenarios argv
 N_MC = 150 * FUZZ_SCALE             # the Monte Carlo loader and `jaxquad montecarlo`
 
-_FUZZ = settings(deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                                       HealthCheck.function_scoped_fixture])
+# Fresh examples every run (not derandomized): the fuzzing explores; print_blob shows how to
+# reproduce a failure.
+_FUZZ = settings(deadline=None, print_blob=True,
+                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                        HealthCheck.function_scoped_fixture])
 
 
 def fuzz(n: int) -> settings:
@@ -67,7 +75,11 @@ _SESSION_CACHE = jax.config.jax_compilation_cache_dir
 
 # --- generators --------------------------------------------------------------------------------
 
-CONTROLLERS = ("st", "pd", "smc", "lee")
+# The names each choice allows, from their registries.
+CONTROLLERS = tuple(ctl.CONTROLLERS)
+INTEGRATORS = tuple(dynamics.INTEGRATORS)
+# Every gain name of every controller (a gains file naming one is not an unknown gain).
+GAIN_NAMES = {f.name for c in CONTROLLERS for f in dataclasses.fields(ctl.make(c).default_gains())}
 OPTIMIZERS = ("adam", "sgd", "adamw", "lion", "rmsprop", "adagrad", "nadam", "radam",
               "adabelief", "adamax", "amsgrad")
 
@@ -85,32 +97,40 @@ def _num(lo, hi):
     return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
 
 
-# Valid values of every tune key (written independently of tuning/config.py's rules).
+def _positive(hi=None):
+    """Any finite float > 0 (up to `hi`)."""
+    return st.floats(0.0, hi, exclude_min=True, allow_nan=False, allow_infinity=False)
+
+
+INT64_MAX = 2 ** 63 - 1  # the largest TOML integer
+
+# Valid values of every tune key, over each key's whole range (the ranges written
+# independently of tuning/config.py's rules; the names from their registries).
 VALID_TUNE = {
     ("", "scenario"): st.sampled_from(scn.names()),
     ("", "wind"): st.sampled_from(scn.WINDS),
     ("", "duration"): _num(0.005, 1e5),
     ("", "iterations"): st.integers(1, 10 ** 6),
-    ("", "integrator"): st.sampled_from(["euler", "rk4"]),
+    ("", "integrator"): st.sampled_from(INTEGRATORS),
     ("draws", "train"): st.integers(1, 65536),
     ("draws", "validation"): st.integers(1, 65536),
-    ("draws", "seed"): st.integers(0, 2 ** 63 - 1),
+    ("draws", "seed"): st.integers(0, INT64_MAX),
     ("optimizer", "name"): st.sampled_from(OPTIMIZERS),
-    ("optimizer", "learning_rate"): _num(1e-8, 10.0),
-    ("optimizer", "schedule"): st.sampled_from(["constant", "cosine", "exponential"]),
-    ("optimizer", "clip_norm"): _num(1e-6, 1e3),
-    ("tune", "checkpoint_every"): st.integers(1, 1000),
-    ("tune", "validate_every"): st.integers(1, 1000),
-    ("tune", "patience"): st.integers(1, 1000),
-    ("tune", "gradient"): st.sampled_from(["auto", "forward", "reverse"]),
-    ("tune", "remat_chunk"): st.integers(0, 10 ** 4),
+    ("optimizer", "learning_rate"): _positive(),
+    ("optimizer", "schedule"): st.sampled_from(tuple(SCHEDULES)),
+    ("optimizer", "clip_norm"): _positive(),
+    ("tune", "checkpoint_every"): st.integers(1, INT64_MAX),
+    ("tune", "validate_every"): st.integers(1, INT64_MAX),
+    ("tune", "patience"): st.integers(1, INT64_MAX),
+    ("tune", "gradient"): st.sampled_from(GRADIENTS),
+    ("tune", "remat_chunk"): st.integers(0, INT64_MAX),
     ("tune", "remat_steps"): st.booleans(),
     # the default bounds hold the scaled start (a gain with tune.bounds starts at the nearest one)
     ("tune", "start_scale"): _num(0.05, 20.0),
-    **{("cost", k): _num(0.0, 1e6) for k in ("position", "attitude", "effort", "chattering",
-                                            "saturation", "failure")},
-    ("cost", "aggregate"): st.sampled_from(["mean", "cvar", "smoothmax"]),
-    ("cost", "alpha"): _num(1e-9, 1.0).filter(lambda a: a > 0),
+    **{("cost", k): _num(0.0, 1.7e308) for k in ("position", "attitude", "effort",
+                                                 "chattering", "saturation", "failure")},
+    ("cost", "aggregate"): st.sampled_from(AGGREGATES),
+    ("cost", "alpha"): _positive(1.0),
 }
 
 # Invalid numbers of each numeric key: (below, above) the valid range.
@@ -176,7 +196,7 @@ def valid_tune_dict(draw, small_draws=False):
 @st.composite
 def invalid_value(draw, section: str, key: str):
     """(a value the loader must refuse for this key, substrings one of which the message has)."""
-    typ = tc.SCHEMA[section][key][0]
+    typ = tc.SCHEMA[section][key].type
     name = _key_name(section, key)
     if typ is float:
         options = [st.one_of(text, st.booleans(), st.lists(st.integers(), max_size=2)),
@@ -202,10 +222,8 @@ def invalid_value(draw, section: str, key: str):
     if (section, key) in OUT_OF_RANGE:
         options.append(OUT_OF_RANGE[(section, key)])
     if (section, key) in CHOICE_KEYS:
-        options.append(ident.filter(lambda s: s not in ("st", "pd", "smc", "lee", "euler", "rk4",
-                                                        "constant", "cosine", "exponential",
-                                                        "reverse", "forward", "auto", "mean", "cvar",
-                                                        "smoothmax")))
+        allowed = tc.SCHEMA[section][key].choices
+        options.append(ident.filter(lambda s: s not in allowed))
     value = draw(st.one_of(*options))
     return value, [name]
 
@@ -324,6 +342,12 @@ def _assert_kept(given, got, path=""):
 
 @fuzz(N_TUNE_DICT)
 @given(tune_case())
+# the ends of the ranges, every run
+@example(({"draws": {"seed": 2 ** 63 - 1, "train": 65536}, "duration": 0.005,
+           "cost": {"alpha": 1.0}, "optimizer": {"learning_rate": 5e-324}}, None))
+@example(({"draws": {"seed": 2 ** 63}}, ["draws.seed"]))
+@example(({"duration": 0.0049}, ["duration"]))
+@example(({"cost": {"alpha": 0.0}}, ["cost.alpha"]))
 def test_fuzz_tune_from_dict(case):
     doc, expect = case
     event("valid" if expect is None else "invalid")
@@ -386,11 +410,13 @@ def run_cli(argv) -> tuple[int, str, str]:
 
 
 def check_result(rc, err, expect, out_dir: Path | None):
-    """The contract: 0 (valid) or 2 with one line naming the key/value; nothing in --out."""
+    """The contract: 0 for a valid input (`expect` None), 2 with one line for an invalid one,
+    naming one of the strings `expect` lists ([]: any message); nothing in --out."""
     assert rc in (0, 2), (rc, err)
     event(f"exit {rc}")
     if rc == 2:
         assert err.startswith("jaxquad: error: ") and _one_line(err), repr(err)
+        assert expect is not None, f"valid input refused: {err}"
         if expect:
             assert any(x in err for x in expect), (err, expect)
     else:
@@ -460,10 +486,7 @@ def bad_gains_content(draw, controller):
         return json.dumps(draw(st.lists(st.integers(), max_size=3))), ["gains"]
     if kind == "unknown":
         bad = draw(ident.filter(lambda s: s not in ("tuned",) and len(s) > 1
-                                and s not in {"k_n", "H_n", "k_a", "H_a", "sharp_n", "sharp_a",
-                                              "c_n", "b_n", "c_a", "b_a", "kp_n", "kd_n", "kp_a",
-                                              "kd_a", "K_n", "K_a", "k_x", "k_v", "k_R",
-                                              "k_Omega"}))
+                                and s not in GAIN_NAMES))
         return json.dumps({bad: 1.0}), [bad]
     if kind == "negative":
         return json.dumps({g: draw(_num(-1e6, 0.0))}), [g]
@@ -510,7 +533,7 @@ def argv_case(draw, base: Path):
     if draw(st.booleans()):
         opts["--duration"] = repr(draw(_num(0.005, 3.6e4)))
     if draw(st.booleans()):
-        opts["--integrator"] = draw(st.sampled_from(["rk4", "euler"]))
+        opts["--integrator"] = draw(st.sampled_from(INTEGRATORS))
 
     kinds = ["valid", "option", "unknown-option", "extra"]
     if cmd == "simulate":
@@ -521,7 +544,7 @@ def argv_case(draw, base: Path):
         choices = {"--duration": st.one_of(text, nonfinite.map(repr),
                                            _num(-1e9, 0.0049).map(repr),
                                            _num(3.61e4, 1e300).map(repr)),
-                   "--integrator": ident.filter(lambda s: s not in ("rk4", "euler"))}
+                   "--integrator": ident.filter(lambda s: s not in INTEGRATORS)}
         if cmd == "simulate":
             choices.update({
                 "--controller": ident.filter(lambda s: s not in CONTROLLERS),
@@ -603,7 +626,7 @@ def _mc_invalid_value(section, key):
     the others (a negative number, a table) may be valid for some keys."""
     import jaxquad.montecarlo as mc
 
-    typ = mc.SCHEMA[section][key][0]
+    typ = mc.SCHEMA[section][key].type
     typs = typ if isinstance(typ, tuple) else (typ,)
     strict, loose = [], []
     if float in typs or int in typs:
@@ -620,22 +643,59 @@ def _mc_invalid_value(section, key):
                        + [s.map(lambda v: (v, False)) for s in loose]))
 
 
+_nonneg = _num(0.0, 1.7e308)
+
+
+@st.composite
+def valid_mc_dict(draw):
+    """A valid study (a random subset of keys, each over its whole range; written
+    independently of jaxquad/montecarlo.py's rules, the names from their registries)."""
+    doc: dict = {}
+
+    def some(key, strat, section=""):
+        if draw(st.booleans()):
+            _set(doc, section, key, draw(strat))
+
+    some("scenario", st.sampled_from(scn.names()))
+    some("wind", st.sampled_from(scn.WINDS))
+    some("controllers", st.lists(st.sampled_from(CONTROLLERS), min_size=1, max_size=4,
+                                 unique=True))
+    some("integrator", st.sampled_from(INTEGRATORS))
+    some("draws", st.integers(1, 10 ** 7))
+    some("seed", st.integers(0, 2 ** 32 - 1))
+    some("chunk", st.integers(1, 65536))
+    some("envelope_draws", st.integers(0, INT64_MAX))
+    dt, control_dt = 1e-3, 5e-3
+    if draw(st.booleans()):  # the control period a whole multiple of the physics step
+        dt = doc["dt"] = draw(_num(1e-5, 0.1))
+        control_dt = doc["control_dt"] = dt * draw(st.integers(1, max(1, int(1.0 / dt))))
+    doc["duration"] = draw(_num(control_dt, 1e5))  # at least one control period
+    for k in ("mass", "inertia", "arm", "thrust_coeff", "torque_coeff", "motor_tau"):
+        some(k, st.one_of(_num(0.0, 0.999999),
+                          st.builds(lambda f: {"dist": "uniform", "fraction": f},
+                                    _num(0.0, 0.999999)),
+                          st.builds(lambda v: {"dist": "normal", "std": v}, _nonneg)),
+             "uncertainty")
+    for k in ("position", "velocity", "attitude", "rates"):
+        some(k, _nonneg, "sensing")
+    if draw(st.booleans()):
+        lo = draw(st.integers(0, 1000))
+        _set(doc, "sensing", "latency", lo)
+        some("latency_max", st.integers(lo, 1000), "sensing")
+    for k in ("position", "attitude"):
+        some(k, _nonneg, "initial")
+    return doc
+
+
 @st.composite
 def mc_case(draw):
     import jaxquad.montecarlo as mc
 
-    doc: dict = {"duration": draw(st.sampled_from([0.05, 0.5, 2.0])),
-                 "draws": draw(st.integers(1, 8))}
     kind = draw(st.sampled_from(["valid", "value", "unknown", "section"]))
     if kind == "valid":
-        if draw(st.booleans()):
-            doc["scenario"] = draw(st.sampled_from(scn.names()))
-        if draw(st.booleans()):
-            doc["controllers"] = draw(st.lists(st.sampled_from(CONTROLLERS), min_size=1,
-                                               max_size=4, unique=True))
-        if draw(st.booleans()):
-            doc["seed"] = draw(st.integers(0, 2 ** 31))
-        return doc, None
+        return draw(valid_mc_dict()), None
+    doc: dict = {"duration": draw(st.sampled_from([0.05, 0.5, 2.0])),
+                 "draws": draw(st.integers(1, 8))}
     if kind == "value":
         section, key = draw(st.sampled_from([(s, k) for s in mc.SCHEMA for k in mc.SCHEMA[s]]))
         value, strict = draw(_mc_invalid_value(section, key))
@@ -655,6 +715,11 @@ def mc_case(draw):
 @pytest.mark.skipif(not HAS_MC, reason="jaxquad/montecarlo.py not there yet")
 @fuzz(N_MC)
 @given(mc_case(), st.booleans())
+# the ends of the ranges, every run
+@example(({"seed": 2 ** 32 - 1, "draws": 10 ** 7, "duration": 5e-3, "chunk": 65536,
+           "sensing": {"latency": 1000}}, None), False)
+@example(({"seed": 2 ** 32, "duration": 0.5}, ["seed"]), False)
+@example(({"draws": 10 ** 7 + 1, "duration": 0.5}, ["draws"]), True)
 def test_fuzz_montecarlo_loader_and_cli(stubs, case, through_cli):
     import jaxquad.montecarlo as mc
 
@@ -809,7 +874,7 @@ def _figures_bench_expected(argv, base: Path):
         for opt, v in pairs:  # argparse converts and checks choices at every occurrence
             if (opt == "--duration" and _parses(float, v) is None
                     or opt == "--dpi" and _parses(int, v) is None
-                    or opt == "--integrator" and v not in ("rk4", "euler")):
+                    or opt == "--integrator" and v not in INTEGRATORS):
                 return False
             if opt == "--only":
                 for part in (x.strip() for x in v.split(",")):
@@ -826,7 +891,7 @@ def _figures_bench_expected(argv, base: Path):
     for opt, v in pairs:
         if opt in _BENCH_NUMBERS and _parses(_BENCH_NUMBERS[opt][0], v) is None:
             return False
-        if (opt == "--integrator" and v not in ("rk4", "euler")
+        if (opt == "--integrator" and v not in INTEGRATORS
                 or opt == "--skip" and v == "everything"):
             return False
     for opt, (typ, lo, hi) in _BENCH_NUMBERS.items():

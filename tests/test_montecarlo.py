@@ -1,11 +1,17 @@
 """Monte Carlo studies: statistics, failures, reproducibility, sharding, resume, bad configs.
 
-Small studies (2-3 s flights, ~10 draws) so the file runs in about a minute."""
+Small studies (2-3 s flights, ~10 draws).  An interrupted study is a real one: `jaxquad
+montecarlo` in a subprocess, killed (SIGKILL) or interrupted (SIGINT) once its first chunk
+checkpoint is on disk, then resumed."""
 
 import json
 import os
+import shutil
+import signal
 import subprocess
 import sys
+import time
+import tomllib
 from pathlib import Path
 
 import jax
@@ -14,6 +20,7 @@ import numpy as np
 import pytest
 from subprocess_util import xla_flags_with_devices
 
+import jaxquad._io as _io
 from jaxquad import controllers as C
 from jaxquad import montecarlo as mc
 from jaxquad import rollout as ro
@@ -33,6 +40,23 @@ NOISY = dict(GOOD, sensing={"position": 0.003, "rates": 0.02, "latency_max": 2},
              envelope_draws=12)
 FILES = ("summary.json", "draws.npz", "ecdf_rmse.png", "error_envelope.png",
          "rmse_vs_params.png")
+# BASE as a config file, for the command line
+BASE_TOML = """scenario = "circle"
+wind = "persistent"
+duration = 3.0
+draws = 12
+seed = 0
+chunk = 8
+controllers = ["st"]
+envelope_draws = 5
+
+[uncertainty]
+mass = 0.9
+inertia = 0.05
+"""
+# The suite's persistent compilation cache (tests/conftest.py), read before any in-process
+# `main()` points JAX's config elsewhere: the subprocesses load the programs compiled here.
+_SESSION_CACHE = jax.config.jax_compilation_cache_dir
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +64,76 @@ def base_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("mc") / "base"
     summary = mc.run_study(BASE, out)
     return out, summary
+
+
+def _interrupt(cfg: Path, out: Path, sig: int) -> subprocess.CompletedProcess:
+    """Run `jaxquad montecarlo CFG --out OUT` in a subprocess and send it `sig` as soon as its
+    first chunk checkpoint is on disk.  A run that finished before the signal came is started
+    again in a fresh OUT (at most 3 times).  Returns the interrupted process (returncode,
+    stderr)."""
+    env = dict(os.environ, MPLBACKEND="Agg")
+    if _SESSION_CACHE:
+        env["JAXQUAD_CACHE"] = _SESSION_CACHE
+    first = out / ".checkpoint" / "chunk_000000.npz"
+    for _ in range(3):
+        shutil.rmtree(out, ignore_errors=True)
+        p = subprocess.Popen([sys.executable, "-m", "jaxquad", "montecarlo", str(cfg), "--out",
+                              str(out), "--quiet"], env=env, cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 300
+            while p.poll() is None and not first.exists() and time.monotonic() < deadline:
+                time.sleep(0.005)
+            if p.poll() is None:
+                p.send_signal(sig)
+            _, err = p.communicate(timeout=120)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        if (out / "summary.json").exists():
+            continue  # it finished before the signal came
+        assert first.exists(), err[-2000:]
+        return subprocess.CompletedProcess(p.args, p.returncode, "", err)
+    pytest.fail("the study finished three times before it could be interrupted")
+
+
+def _resume_writes_only_missing_chunks(out: Path, monkeypatch) -> None:
+    """Resume BASE in `out` (in-process) and check that it computes and checkpoints exactly
+    the chunks the interrupted run had not written: a restart from 0 would write the same
+    bytes (the study is deterministic), so the outputs alone cannot tell."""
+    ck = out / ".checkpoint"
+    chunks = [f"chunk_{i:06d}.npz" for i in range(2)]  # BASE runs in 2 chunks
+    missing = [c for c in chunks if not (ck / c).exists()]
+    written, write = [], _io.write_npz
+
+    def recorded(path, **arrays):
+        written.append(Path(path).name)
+        write(path, **arrays)
+
+    with monkeypatch.context() as mp:
+        mp.setattr(_io, "write_npz", recorded)
+        mc.run_study(BASE, out, resume=True)
+    assert [w for w in written if w.startswith("chunk_")] == missing, written
+    assert not ck.exists()
+
+
+@pytest.fixture(scope="module")
+def base_toml(tmp_path_factory):
+    cfg = tmp_path_factory.mktemp("cfg") / "base.toml"
+    cfg.write_text(BASE_TOML)
+    assert tomllib.loads(BASE_TOML) == BASE
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def killed_run(tmp_path_factory, base_toml, base_run):
+    """What `jaxquad montecarlo` of BASE leaves in its --out when SIGKILLed after its first
+    checkpoint (copy it before resuming)."""
+    out = tmp_path_factory.mktemp("mc") / "killed"
+    r = _interrupt(base_toml, out, signal.SIGKILL)
+    assert r.returncode == -signal.SIGKILL, r.stderr[-2000:]
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -108,45 +202,51 @@ def test_reproducible_from_seed_and_index_independent_of_chunk(good_run, tmp_pat
         i for i in s["controllers"]["st"]["failures"]["indices"] if i < 7]
 
 
-def test_resume_after_interruption_is_bit_identical(base_run, tmp_path, monkeypatch):
-    out, _ = base_run
-    with pytest.raises(mc.StopForTest):
-        mc.run_study(BASE, tmp_path, _stop_after_chunks=1)
-    ck = tmp_path / ".checkpoint"
-    assert (ck / "chunk_000000.npz").is_file() and not (ck / "chunk_000001.npz").exists()
-    assert not (tmp_path / "summary.json").exists()
-    # the resumed run computes (and checkpoints) the remaining chunk only: a restart from 0
-    # would write the same bytes (the study is deterministic)
-    written, write = [], mc._write_npz_deterministic
-
-    def recorded(path, arrays):
-        written.append(Path(path).name)
-        write(path, arrays)
-
-    monkeypatch.setattr(mc, "_write_npz_deterministic", recorded)
-    mc.run_study(BASE, tmp_path, resume=True)
-    assert [w for w in written if w.startswith("chunk_")] == ["chunk_000001.npz"], written
+def test_resume_after_sigkill_is_bit_identical(base_run, killed_run, tmp_path, monkeypatch):
+    """`jaxquad montecarlo` SIGKILLed after its first chunk checkpoint, then resumed: the
+    remaining chunks only are computed, and the outputs are the uninterrupted run's bytes."""
+    ref, _ = base_run
+    out = tmp_path / "out"
+    shutil.copytree(killed_run, out)
+    assert not (out / "summary.json").exists()
+    assert not [p.name for p in out.iterdir() if p.name in FILES]
+    _resume_writes_only_missing_chunks(out, monkeypatch)
     for f in FILES:
-        assert (tmp_path / f).read_bytes() == (out / f).read_bytes(), f
-    assert not ck.exists()
+        assert (out / f).read_bytes() == (ref / f).read_bytes(), f
 
 
-def test_a_checkpoint_from_other_compiler_settings_is_not_reused(tmp_path, capsys, monkeypatch):
+def test_resume_after_sigint_is_bit_identical(base_run, base_toml, tmp_path, monkeypatch):
+    """Ctrl-C (SIGINT) after the first chunk checkpoint: exit 130 with one line, no output
+    file (not even a temporary) but the checkpoints; resumed, the uninterrupted run's bytes."""
+    ref, _ = base_run
+    out = tmp_path / "out"
+    r = _interrupt(base_toml, out, signal.SIGINT)
+    assert r.returncode == 130 and r.stderr.strip() == "jaxquad: interrupted", r.stderr[-2000:]
+    assert sorted(p.name for p in out.iterdir()) == [".checkpoint"]
+    _resume_writes_only_missing_chunks(out, monkeypatch)
+    for f in FILES:
+        assert (out / f).read_bytes() == (ref / f).read_bytes(), f
+
+
+def test_a_checkpoint_from_other_compiler_settings_is_not_reused(base_run, killed_run, tmp_path,
+                                                                 capsys, monkeypatch):
     """XLA's settings change the float rounding: a checkpoint made under other XLA_FLAGS (or
-    another jaxlib) was resumed silently, and the outputs were no longer an uninterrupted
-    run's. It is now another study's checkpoint: the run starts afresh."""
-    study = dict(BASE, draws=4, chunk=2, envelope_draws=0)
-    with pytest.raises(mc.StopForTest):
-        mc.run_study(study, tmp_path, _stop_after_chunks=1)
+    another jaxlib) is another study's checkpoint, and the resumed run starts afresh (reusing
+    it silently would give outputs that are no uninterrupted run's)."""
+    ref, _ = base_run
+    out = tmp_path / "out"
+    shutil.copytree(killed_run, out)
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_dump_to=/nowhere")
     capsys.readouterr()
-    mc.run_study(study, tmp_path, resume=True, progress=False)
+    mc.run_study(BASE, out, resume=True, progress=False)
     assert "another study" in capsys.readouterr().err
+    assert (out / "draws.npz").read_bytes() == (ref / "draws.npz").read_bytes()
     # the study's compiled program depends on the float width (float32 vs x64), its cache key
-    # too: a float32 study's program was handed to the same study under x64 (a TypeError)
+    # too: a float32 program cannot run the same study under x64
+    study = dict(BASE, draws=4, chunk=2, envelope_draws=0)
     with jax.enable_x64(True):
-        wide = mc._structure(mc.from_dict(study))
-    assert wide != mc._structure(mc.from_dict(study))
+        wide = mc.program_key(mc.from_dict(study))
+    assert wide != mc.program_key(mc.from_dict(study))
     with pytest.raises(JaxquadError, match="chunk"):
         mc.run_study(study, chunk=0)
 
@@ -165,7 +265,7 @@ def test_sensing_noise_and_latency_change_results(good_run, tmp_path):
 def test_numbers_reuse_the_compiled_program():
     """Studies that differ only in fractions / std / seed share one compiled chunk program."""
     a, b = mc.from_dict(BASE), mc.from_dict(dict(GOOD, seed=9))
-    assert mc._structure(a) == mc._structure(b) and a.fingerprint() != b.fingerprint()
+    assert mc.program_key(a) == mc.program_key(b) and a.fingerprint() != b.fingerprint()
 
 
 def test_zero_noise_zero_latency_is_the_plain_rollout():
@@ -215,7 +315,7 @@ def test_study_without_errors_matches_plain_rollout(tmp_path):
         return jax.vmap(lambda d: ro.rollout(cfg, con.default_gains(), params, d).metrics)(
             draws)
 
-    m = plain(mc._numbers(st), jnp.arange(3, dtype=jnp.int32))
+    m = plain(mc.traced_numbers(st), jnp.arange(3, dtype=jnp.int32))
     d = _npz(tmp_path / "draws.npz")
     # the same graph of operations; XLA may fuse the larger program differently: 1 ulp
     np.testing.assert_allclose(d["pd/rmse_m"], np.asarray(m.rmse_m), rtol=1e-6, atol=0)

@@ -469,12 +469,13 @@ def test_tune_crash_between_checkpoint_files_resumes_exactly(tune_setup, tmp_pat
 
     import matplotlib.pyplot as plt
 
+    import jaxquad._io as _io
     import tuning.loop as loop
     from tuning import config as tc
 
-    monkeypatch.setattr(loop, "_report_figure", lambda *a: plt.figure(figsize=(1, 1)))
+    monkeypatch.setattr(loop, "report_figure", lambda *a: plt.figure(figsize=(1, 1)))
     cfg = tc.from_dict(tomllib.loads(tune_setup["cfg"].read_text()))
-    real = loop._io.write_json
+    real = _io.write_json
     calls = {"n": 0}
 
     class Killed(BaseException):
@@ -487,10 +488,10 @@ def test_tune_crash_between_checkpoint_files_resumes_exactly(tune_setup, tmp_pat
                 raise Killed
         return real(path, obj)
 
-    monkeypatch.setattr(loop._io, "write_json", dying_write_json)
+    monkeypatch.setattr(_io, "write_json", dying_write_json)
     with pytest.raises(Killed):
         loop.run(cfg, tmp_path / "b", progress=False)
-    monkeypatch.setattr(loop._io, "write_json", real)
+    monkeypatch.setattr(_io, "write_json", real)
     assert json.loads((tmp_path / "b" / "checkpoint.json").read_text())["iteration"] == 3
     resumed = loop.run(cfg, tmp_path / "b", resume=True, progress=False)
     ref = json.loads((tune_setup["ref"] / "gains.json").read_text())

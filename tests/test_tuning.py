@@ -2,6 +2,7 @@ import csv
 import dataclasses
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +15,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxquad import controllers as C
-from jaxquad import dynamics, soa
 from jaxquad import rollout as ro
 from jaxquad import scenarios as scn
 from jaxquad.cli import main
@@ -22,7 +22,7 @@ from jaxquad.errors import JaxquadError
 from tuning import config as tc
 from tuning.loop import Tuner, run
 from tuning.objective import (FORWARD_CHUNK, CostWeights, GainSpace, aggregate,
-                              gradient_config, make_objective, value_and_grad_forward)
+                              make_objective, value_and_grad_forward)
 
 from jaxpr_util import primitive_counts
 from subprocess_util import xla_flags_with_devices
@@ -48,9 +48,8 @@ def test_gradient_mode_auto_and_checkpointing(tune, mode, remat):
     checkpointing keys act in reverse mode only."""
     tuner = Tuner(tc.from_dict({"scenario": "sim-wind", "duration": 1.0, "tune": tune}))
     assert tuner.gradient == mode
-    assert (tuner.rollout_cfg.remat_chunk, tuner.rollout_cfg.remat_steps) == remat
-    # reverse mode differentiates the physics with its hand-written adjoint
-    assert tuner.rollout_cfg.adjoint == ("hand" if mode == "reverse" else "jax")
+    adjoint = tuner.rollout_cfg.adjoint
+    assert (adjoint.chunk, adjoint.steps) == remat
     # forward mode's rollouts in narrower blocks (its values carry their tangents)
     assert tuner.grad_chunk == (FORWARD_CHUNK if mode == "forward" else None)
 
@@ -154,16 +153,13 @@ def test_reverse_mode_gradient_has_no_index_slice_transposes():
 
 
 @pytest.mark.parametrize("scenario, remat, measure", [
-    ("circle", {"remat_chunk": 50}, "all"),
-    ("sim-gust", {"remat_steps": True, "adjoint": "hand"}, "cost"),  # the tuner's reverse mode
-    ("sim-gust", {"remat_chunk": 12, "adjoint": "hand"}, "cost"),  # bench's reverse_chunked
+    # the tuner's reverse mode, the rollouts measuring the objective's terms only
+    ("sim-gust", {"adjoint": ro.CheckpointAdjoint(chunk=12)}, "cost"),
     ("circle", {"rates": "jvp"}, "all")])  # exact desired rates: a_est's tangent carried
 def test_gradient_matches_central_differences_float64(x64, scenario, remat, measure):
-    """jax.grad of the objective vs central differences, all four ST gains, 2 s horizon, through
-    checkpointed chunks, and as the tuner's reverse mode runs it: checkpointed control steps
-    (or chunks of them, `tune.remat_chunk`), the soa physics with its hand-written adjoint
-    (`gradient_config`), the rollouts measuring the objective's terms only; and with exact
-    desired rates (rates="jvp")."""
+    """jax.grad of the objective vs central differences, all four ST gains, 2 s horizon, as the
+    tuner's reverse mode runs it (checkpointed steps in chunks, the rollouts measuring the
+    objective's terms only) and with exact desired rates (rates="jvp")."""
     sc = scn.get(scenario, wind="persistent" if scenario == "circle" else None, duration=2.0)
     if scenario == "sim-gust":  # the gust in mid-horizon, the transient included
         sc = sc.replace(disturbance=dataclasses.replace(sc.disturbance, t_window=(0.6, 1.4)))
@@ -171,12 +167,6 @@ def test_gradient_matches_central_differences_float64(x64, scenario, remat, meas
     remat = dict(remat)
     con = C.super_twisting(rates=remat.pop("rates", "fd"))
     cfg = ro.RolloutConfig(sc, con, log=False, integrator="euler", **remat)
-    if cfg.adjoint == "hand":
-        # the tuner's models (`Tuner`: exact_models, gradient_config); with the default
-        # aerodynamics="full" the rollout would fall back to JAX's adjoint
-        cfg = gradient_config(dataclasses.replace(cfg, **dynamics.exact_models(params)))
-        assert cfg.physics == "soa" and soa.hand_adjoint_applies(cfg.integrator,
-                                                                 cfg.aerodynamics)
     space = GainSpace.build(C.STGains(), ("k_n", "H_n", "k_a", "H_a"))
     draws = ro.sample_draws(sc.disturbance, jax.random.key(0), 2)
     obj = make_objective(cfg, space, params, CostWeights(saturation=0.0, failure=0.0),
@@ -287,6 +277,68 @@ def test_gain_space_stays_inside_bounds(theta):
     np.testing.assert_allclose(float(back.k_a), C.STGains().k_a, rtol=1e-4)
 
 
+# --- interrupted runs: `jaxquad tune` in a subprocess, signalled after its first checkpoint ----
+
+# The suite's persistent compilation cache (tests/conftest.py), read before any in-process
+# `main()` points JAX's config elsewhere: the subprocesses load the programs compiled here.
+_SESSION_CACHE = jax.config.jax_compilation_cache_dir
+
+
+def _toml(doc: dict) -> str:
+    """A config dict (scalars, lists of strings, one level of tables) as TOML text."""
+    def value(v):
+        return json.dumps(v)  # the JSON of a number, a string or a list of strings is TOML
+
+    top = [f"{k} = {value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
+    tables = [f"[{k}]\n" + "".join(f"{kk} = {value(vv)}\n" for kk, vv in v.items())
+              for k, v in doc.items() if isinstance(v, dict)]
+    return "\n".join(top) + "\n\n" + "\n".join(tables)
+
+
+def _interrupted(doc: dict, out: Path, sig: int) -> int:
+    """Run `jaxquad tune` of the config `doc` into `out` in a subprocess and send it `sig` as
+    soon as its first checkpoint is on disk.  A run whose checkpoint reached the last iteration
+    before the signal came is started again in a fresh `out` (at most 3 times).  Returns the
+    iteration of the checkpoint the interrupted run left (fewer than the config's)."""
+    import shutil
+    import signal
+    import time
+    import tomllib
+
+    text = _toml(doc)
+    assert tomllib.loads(text) == doc
+    cfg = out.parent / f"{out.name}.toml"
+    cfg.write_text(text)
+    env = dict(os.environ, MPLBACKEND="Agg")
+    if _SESSION_CACHE:
+        env["JAXQUAD_CACHE"] = _SESSION_CACHE
+    ck = out / "checkpoint.npz"
+    for _ in range(3):
+        shutil.rmtree(out, ignore_errors=True)
+        p = subprocess.Popen([sys.executable, "-m", "jaxquad", "tune", str(cfg), "--out",
+                              str(out), "--quiet"], env=env, cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 300
+            while p.poll() is None and not ck.exists() and time.monotonic() < deadline:
+                time.sleep(0.002)
+            if p.poll() is None:
+                p.send_signal(sig)
+            _, err = p.communicate(timeout=120)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        assert ck.exists(), err[-2000:]
+        assert p.returncode == (130 if sig == signal.SIGINT else -sig), err[-2000:]
+        with np.load(ck) as z:
+            it = json.loads(str(z["state_json"]))["iteration"]
+        if it < doc["iterations"]:
+            assert not (out / "gains.json").exists()
+            return it
+    pytest.fail("the run checkpointed its last iteration three times before the signal came")
+
+
 def test_tune_improves_and_resume_matches_uninterrupted(tmp_path, monkeypatch):
     from tuning import loop
 
@@ -295,15 +347,18 @@ def test_tune_improves_and_resume_matches_uninterrupted(tmp_path, monkeypatch):
     v = full["validation"]
     assert v["tuned_rmse_m"] < v["initial_rmse_m"]
     assert set(full["tuned"]) == {"k_n", "H_n", "k_a", "H_a"}
-    assert run(cfg, tmp_path / "b", progress=False, stop_after=2) is None  # "killed"
-    assert not (tmp_path / "b" / "gains.json").exists()
+    done = _interrupted(QUICK, tmp_path / "b", signal.SIGKILL)
     # the resumed run does the remaining iterations only (a restart from 0 would give the
     # same gains: the run is deterministic)
-    tuner, calls = loop._tuner(cfg), []
-    grad = tuner._grad
-    monkeypatch.setattr(tuner, "_grad", lambda *a: calls.append(1) or grad(*a))
+    tuner, calls = loop.cached_tuner(cfg), []
+    grad = tuner.cost_and_grad
+    monkeypatch.setattr(tuner, "cost_and_grad", lambda *a: calls.append(1) or grad(*a))
     resumed = run(cfg, tmp_path / "b", resume=True, progress=False)
-    assert len(calls) == QUICK["iterations"] - 2
+    assert len(calls) == QUICK["iterations"] - done
+    assert (tmp_path / "b" / "gains.json").read_bytes() == (tmp_path / "a" / "gains.json"
+                                                            ).read_bytes()
+    assert (tmp_path / "b" / "history.csv").read_bytes() == (tmp_path / "a" / "history.csv"
+                                                             ).read_bytes()
     # a non-finite gradient (the second) is skipped and counted: the gains stand still
     calls.clear()
 
@@ -312,7 +367,7 @@ def test_tune_improves_and_resume_matches_uninterrupted(tmp_path, monkeypatch):
         c, g = grad(*a)
         return (c, g * jnp.nan) if len(calls) == 2 else (c, g)
 
-    monkeypatch.setattr(tuner, "_grad", nan_second)
+    monkeypatch.setattr(tuner, "cost_and_grad", nan_second)
     run(cfg, tmp_path / "d", progress=False)
     monkeypatch.undo()
     hist = list(csv.DictReader((tmp_path / "d" / "history.csv").open()))
@@ -389,7 +444,7 @@ def test_damaged_checkpoints_refused_in_one_line(tmp_path, capsys):
     cfg_path = tmp_path / "c.toml"
     cfg_path.write_text(text)
     good = tmp_path / "good"
-    assert run(tc.from_dict(tomllib.loads(text)), good, progress=False, stop_after=1) is None
+    run(tc.from_dict(tomllib.loads(text)), good, progress=False)  # checkpoint.npz stays
     base = dict(np.load(good / "checkpoint.npz"))
     state = json.loads(str(base["state_json"]))
 
@@ -418,27 +473,30 @@ def test_damaged_checkpoints_refused_in_one_line(tmp_path, capsys):
 
 
 def test_an_optimizer_with_a_prng_key_in_its_state_checkpoints_and_resumes(tmp_path):
-    """noisy_sgd keeps a typed PRNG key in its state: its checkpoint failed to save (a
-    traceback at the first checkpoint, the run lost). It now resumes to the same gains. The
-    outputs get the mode open() gives (0666 less the umask), not mkstemp's 0600."""
+    """noisy_sgd keeps a typed PRNG key in its state: its checkpoint saves, and a run
+    interrupted (Ctrl-C) after it resumes to the uninterrupted run's bytes. The outputs get the
+    mode open() gives (0666 less the umask), not mkstemp's 0600."""
     import os
     import stat
 
     from jaxquad.errors import JaxquadError
     from tuning.loop import Tuner
 
-    cfg = tc.from_dict({"scenario": "sim-wind", "duration": 0.2, "iterations": 4,
-                        "draws": {"train": 2, "validation": 2},
-                        "optimizer": {"name": "noisy_sgd"},
-                        "tune": {"gains": ["k_n"], "checkpoint_every": 2, "validate_every": 2}})
+    # iterations of a few ms: enough of them that Ctrl-C comes before the last checkpoint
+    doc = {"scenario": "sim-wind", "duration": 0.2, "iterations": 12,
+           "draws": {"train": 2, "validation": 2}, "optimizer": {"name": "noisy_sgd"},
+           "tune": {"gains": ["k_n"], "checkpoint_every": 2, "validate_every": 2}}
+    cfg = tc.from_dict(doc)
     try:
         Tuner(cfg)
     except JaxquadError as e:  # an optax whose noisy_sgd requires a key argument refuses it
         pytest.skip(str(e))
     full = run(cfg, tmp_path / "a", progress=False)
-    assert run(cfg, tmp_path / "b", progress=False, stop_after=2) is None
+    assert _interrupted(doc, tmp_path / "b", signal.SIGINT) >= 2  # Ctrl-C: exit 130
     resumed = run(cfg, tmp_path / "b", resume=True, progress=False)
     assert resumed["tuned"] == full["tuned"] and resumed["tuned"] != full["initial"]
+    for name in ("gains.json", "history.csv"):
+        assert (tmp_path / "b" / name).read_bytes() == (tmp_path / "a" / name).read_bytes()
     mask = os.umask(0o022)
     os.umask(mask)
     for name in ("gains.json", "history.csv", "report.png", "checkpoint.npz"):

@@ -1,9 +1,11 @@
-"""`jaxquad tune CONFIG.toml --out DIR [--resume]`."""
+"""`jaxquad tune CONFIG.toml --out DIR [--resume] [--quiet]`: gain tuning (`tuning.loop`) from
+the command line."""
 
 from __future__ import annotations
 
 
 def add_tune_parser(sub) -> None:
+    """Register the tune subcommand on `sub` (argparse subparsers)."""
     s = sub.add_parser("tune", help="tune controller gains by gradient over disturbance draws; "
                        "write gains.json, history.csv, report.png")
     s.add_argument("config", help="TOML file (see README; examples in tuning/configs/)")
@@ -14,6 +16,8 @@ def add_tune_parser(sub) -> None:
 
 
 def cmd_tune(args) -> int:
+    """Tune with the config args.config into args.out; print the validation RMSE before and
+    after.  Returns the exit status (0)."""
     from jaxquad._io import check_out_dir, output_set
 
     from .config import load

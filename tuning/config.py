@@ -10,72 +10,82 @@ import dataclasses
 from typing import Any
 
 from jaxquad import _config
+from jaxquad import controllers as ctl
+from jaxquad import dynamics
+from jaxquad import scenarios as scn
+from jaxquad._config import ANY, NONNEGATIVE, POSITIVE, Key, Rule
 from jaxquad.errors import JaxquadError
+
+from .loop import AUTO_FORWARD_MAX, AUTO_REVERSE_MAX_BYTES, GRADIENTS, SCHEDULES
+from .objective import AGGREGATES
 
 __all__ = ["TuneConfig", "load", "from_dict", "SCHEMA"]
 
-# section -> key -> (type, default, check, help)
-_POS = ("> 0", lambda v: v > 0)
-_NONNEG = (">= 0", lambda v: v >= 0)
-_ANY = ("", lambda v: True)
 # Upper bounds keep a typo from becoming an overflow or an out-of-memory crash: a draw count
 # of 2**40 or a seed beyond 64 bits would otherwise fail deep inside JAX with a traceback.
-_DRAWS = ("in [1, 65536]", lambda v: 1 <= v <= 65536)
-_SEED = ("in [0, 2**63 - 1]", lambda v: 0 <= v <= 2 ** 63 - 1)
-_ITERATIONS = ("in [1, 1000000]", lambda v: 1 <= v <= 1_000_000)
-_DURATION = ("in [0.005, 1e5] s (at least one 5 ms control step)", lambda v: 5e-3 <= v <= 1e5)
+_DRAWS = Rule("in [1, 65536]", lambda v: 1 <= v <= 65536)
+_SEED = Rule("in [0, 2**63 - 1]", lambda v: 0 <= v <= 2 ** 63 - 1)
+_ITERATIONS = Rule("in [1, 1000000]", lambda v: 1 <= v <= 1_000_000)
+_DURATION = Rule("in [0.005, 1e5] s (at least one 5 ms control step)",
+                 lambda v: 5e-3 <= v <= 1e5)
 
-SCHEMA: dict[str, dict[str, tuple]] = {
+SCHEMA: _config.Schema = {
     "": {
-        "scenario": (str, "circle", _ANY, "a preset name (jaxquad scenarios)"),
-        "wind": (str, None, _ANY, "override the preset's disturbance"),
-        "controller": (str, "st", _ANY, "st | pd | smc | lee"),
-        "duration": (float, 30.0, _DURATION, "seconds per rollout"),
-        "iterations": (int, 50, _ITERATIONS, "optimizer steps"),
-        "integrator": (str, "euler", _ANY, "euler | rk4 (physics integrator while tuning)"),
+        "scenario": Key(str, "circle", ANY, "a preset name (jaxquad scenarios)"),
+        "wind": Key(str, None, ANY, "override the preset's disturbance "
+                    f"({', '.join(scn.WINDS)})"),
+        "controller": Key(str, "st", ANY, " | ".join(ctl.CONTROLLERS),
+                          choices=tuple(ctl.CONTROLLERS)),
+        "duration": Key(float, 30.0, _DURATION, "seconds per rollout"),
+        "iterations": Key(int, 50, _ITERATIONS, "optimizer steps"),
+        "integrator": Key(str, "euler", ANY, f"{' | '.join(dynamics.INTEGRATORS)} (physics "
+                          "integrator while tuning)", choices=tuple(dynamics.INTEGRATORS)),
     },
     "draws": {
-        "train": (int, 32, _DRAWS, "training disturbance draws"),
-        "validation": (int, 64, _DRAWS, "held-out draws (another key)"),
-        "seed": (int, 0, _SEED, "PRNG seed of both draw sets"),
+        "train": Key(int, 32, _DRAWS, "training disturbance draws"),
+        "validation": Key(int, 64, _DRAWS, "held-out draws (another key)"),
+        "seed": Key(int, 0, _SEED, "PRNG seed of both draw sets"),
     },
     "optimizer": {
-        "name": (str, "adam", _ANY, "any optax optimizer by name"),
-        "learning_rate": (float, 0.05, _POS, "peak learning rate"),
-        "schedule": (str, "constant", _ANY, "constant | cosine | exponential"),
-        "clip_norm": (float, 1.0, _POS, "global gradient-norm clip"),
+        "name": Key(str, "adam", ANY, "any optax optimizer by name"),
+        "learning_rate": Key(float, 0.05, POSITIVE, "peak learning rate"),
+        "schedule": Key(str, "constant", ANY, " | ".join(SCHEDULES), choices=tuple(SCHEDULES)),
+        "clip_norm": Key(float, 1.0, POSITIVE, "global gradient-norm clip"),
     },
     "tune": {
-        "gains": (list, None, _ANY, "names of the gains to tune, or of one axis of a "
-                  "gain (k_n.x, k_n.y, k_n.z: it becomes per-axis) (default: all of the "
-                  "controller's primary gains)"),
-        "checkpoint_every": (int, 10, _POS, "iterations between checkpoints"),
-        "validate_every": (int, 5, _POS, "iterations between validation evaluations"),
-        "patience": (int, 4, _POS, "validations without improvement before stopping"),
-        "gradient": (str, "auto", _ANY, "auto (default: forward for up to 2 tuned gains or where reverse mode would store > 2 GB, else reverse) | forward (one tangent per gain) | reverse (one backward pass for all gains)"),
-        "remat_chunk": (int, 0, _NONNEG, "control steps per checkpointed chunk in reverse mode (0: none; memory ~ sqrt(horizon); 12 with remat_steps = false: the fastest for hundreds of draws, compiles slower)"),
-        "remat_steps": (bool, True, _ANY, "checkpoint every control step in reverse mode (one carry stored per step; compiles fastest)"),
-        "start_scale": (float, 1.0, _POS, "multiply the initial gains (0.2: a poor start)"),
-        "bounds": (dict, None, _ANY, "{gain = [lo, hi]}, a gain's bounds also its axes' (default: initial / 20 .. * 20)"),
+        "gains": Key(list, None, ANY, "names of the gains to tune, or of one axis of a gain "
+                     "(k_n.x, k_n.y, k_n.z: it becomes per-axis) (default: all of the "
+                     "controller's primary gains)"),
+        "checkpoint_every": Key(int, 10, POSITIVE, "iterations between checkpoints"),
+        "validate_every": Key(int, 5, POSITIVE, "iterations between validation evaluations"),
+        "patience": Key(int, 4, POSITIVE, "validations without improvement before stopping"),
+        "gradient": Key(str, "auto", ANY, f"auto (default: forward for up to "
+                        f"{AUTO_FORWARD_MAX} tuned gains or where reverse mode would store > "
+                        f"{AUTO_REVERSE_MAX_BYTES / 1e9:g} GB, else reverse) | forward (one "
+                        "tangent per gain) | reverse (one backward pass for all gains)",
+                        choices=GRADIENTS),
+        "remat_chunk": Key(int, 0, NONNEGATIVE, "control steps per checkpointed chunk in "
+                           "reverse mode (0: none; memory ~ sqrt(horizon); 12 with remat_steps "
+                           "= false: the fastest for hundreds of draws, compiles slower)"),
+        "remat_steps": Key(bool, True, ANY, "checkpoint every control step in reverse mode "
+                           "(one carry stored per step; compiles fastest)"),
+        "start_scale": Key(float, 1.0, POSITIVE, "multiply the initial gains (0.2: a poor "
+                           "start)"),
+        "bounds": Key(dict, None, ANY, "{gain = [lo, hi]}, a gain's bounds also its axes' "
+                      "(default: initial / 20 .. * 20)"),
     },
     "cost": {
-        "position": (float, 1.0, _NONNEG, "weight of the position MSE (m^2)"),
-        "attitude": (float, 0.0, _NONNEG, "weight of the mean attitude error"),
-        "effort": (float, 0.0, _NONNEG, "weight of the mean sum of f_i^2 (N^2)"),
-        "chattering": (float, 0.0, _NONNEG, "weight of the chattering index (N/s)"),
-        "saturation": (float, 1e-2, _NONNEG, "weight of the rotor saturation excess (N^2)"),
-        "failure": (float, 10.0, _NONNEG, "cost of a failed run"),
-        "aggregate": (str, "mean", _ANY, "mean | cvar | smoothmax over draws"),
-        "alpha": (float, 0.25, (" in (0, 1]", lambda v: 0 < v <= 1), "CVaR level"),
+        "position": Key(float, 1.0, NONNEGATIVE, "weight of the position MSE (m^2)"),
+        "attitude": Key(float, 0.0, NONNEGATIVE, "weight of the mean attitude error"),
+        "effort": Key(float, 0.0, NONNEGATIVE, "weight of the mean sum of f_i^2 (N^2)"),
+        "chattering": Key(float, 0.0, NONNEGATIVE, "weight of the chattering index (N/s)"),
+        "saturation": Key(float, 1e-2, NONNEGATIVE, "weight of the rotor saturation excess "
+                          "(N^2)"),
+        "failure": Key(float, 10.0, NONNEGATIVE, "cost of a failed run"),
+        "aggregate": Key(str, "mean", ANY, f"{' | '.join(AGGREGATES)} over draws",
+                         choices=AGGREGATES),
+        "alpha": Key(float, 0.25, Rule("in (0, 1]", lambda v: 0 < v <= 1), "CVaR level"),
     },
-}
-
-_CHOICES = {
-    ("", "controller"): ("st", "pd", "smc", "lee"),
-    ("", "integrator"): ("euler", "rk4"),
-    ("optimizer", "schedule"): ("constant", "cosine", "exponential"),
-    ("tune", "gradient"): ("auto", "reverse", "forward"),
-    ("cost", "aggregate"): ("mean", "cvar", "smoothmax"),
 }
 
 
@@ -89,18 +99,19 @@ class TuneConfig:
         return self.sections[section]
 
     def as_dict(self) -> dict[str, Any]:
+        """The configuration as one dict: the top-level keys, and each section as a dict."""
         out = dict(self.sections[""])
         out.update({k: dict(v) for k, v in self.sections.items() if k})
         return out
 
 
-def _check_value(section: str, key: str, value: Any) -> Any:
-    return _config.check_typed(SCHEMA, _CHOICES, section, key, value)
-
-
 def from_dict(data: dict[str, Any]) -> TuneConfig:
-    """Validate a parsed TOML document."""
-    sections = _config.fill_defaults(_config.split_sections(data, SCHEMA, _check_value), SCHEMA)
+    """Validate a parsed TOML document (or the same as a Python dict).
+
+    Raises:
+      JaxquadError: a mistake, in one line naming the key.
+    """
+    sections = _config.validate(data, SCHEMA)
     gains = sections["tune"]["gains"]
     if gains is not None:
         if not gains or not all(isinstance(g, str) for g in gains):

@@ -1,22 +1,24 @@
 """The optax tuning loop: gradients through the closed loop, validation, early stopping,
 atomic checkpoints and exact resume.
 
+    result = run(tuning.config.load("tune.toml"), out="DIR")   # DIR/gains.json, ...
+
 Determinism: the training and validation draws come from `fold_in(key(seed), 0)` and
 `fold_in(key(seed), 1)`; the loop is a fixed sequence of jitted calls, so the same config and seed
-give the same gains, and a resumed run continues bit-for-bit from its checkpoint.
+give the same gains (for a device count), and a run interrupted at any moment (killed, Ctrl-C)
+and resumed from its last checkpoint ends with the bytes of an uninterrupted run.
 """
 
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 import json
 import math
 import sys
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -26,16 +28,18 @@ import optax
 from jaxquad import _io
 from jaxquad._cache import BoundedCache
 from jaxquad import controllers as ctl
-from jaxquad import dynamics
 from jaxquad import rollout as ro
 from jaxquad import scenarios as scn
 from jaxquad.errors import JaxquadError
 
-from .config import TuneConfig
-from .objective import (FORWARD_CHUNK, CostWeights, GainSpace, gradient_config, split_entry,
+from .objective import (FORWARD_CHUNK, CostWeights, GainSpace, split_entry,
                         make_objective, value_and_grad_forward)
 
-__all__ = ["OUTPUTS", "PRIMARY_GAINS", "Tuner", "run"]
+if TYPE_CHECKING:  # tuning.config reads this module's registries
+    from .config import TuneConfig
+
+__all__ = ["OUTPUTS", "PRIMARY_GAINS", "SCHEDULES", "GRADIENTS", "Tuner", "cached_tuner", "run",
+           "report_figure", "reverse_mode_bytes"]
 
 PRIMARY_GAINS = {
     "st": ("k_n", "H_n", "k_a", "H_a"),
@@ -45,7 +49,20 @@ PRIMARY_GAINS = {
 }
 
 
+# optimizer.schedule: name -> (peak learning rate, steps) -> optax schedule
+SCHEDULES = {
+    "constant": lambda lr, steps: optax.constant_schedule(lr),
+    "cosine": lambda lr, steps: optax.cosine_decay_schedule(lr, max(steps, 1), alpha=0.05),
+    "exponential": lambda lr, steps: optax.exponential_decay(
+        lr, transition_steps=max(steps, 1), decay_rate=0.1),
+}
+# tune.gradient: how the tuner differentiates the objective (`Tuner.gradient` resolves "auto")
+GRADIENTS = ("auto", "reverse", "forward")
+
+
 def _optimizer(name: str, schedule) -> optax.GradientTransformation:
+    """optax.`name` at the learning-rate `schedule`, refused (one line) unless it runs in the
+    loop (an update from the gradient and the parameters)."""
     factory = getattr(optax, name, None)
     if name.startswith("_") or not callable(factory):
         raise JaxquadError(f"unknown optimizer {name!r} (any optax optimizer, e.g. adam, sgd, "
@@ -72,21 +89,13 @@ def _optimizer(name: str, schedule) -> optax.GradientTransformation:
     return tx
 
 
-def _schedule(kind: str, lr: float, steps: int):
-    if kind == "constant":
-        return optax.constant_schedule(lr)
-    if kind == "cosine":
-        return optax.cosine_decay_schedule(lr, max(steps, 1), alpha=0.05)
-    return optax.exponential_decay(lr, transition_steps=max(steps, 1), decay_rate=0.1)
-
-
 AUTO_FORWARD_MAX = 2  # tune.gradient = "auto": forward mode up to this many tuned gains
 # tune.gradient = "auto" also keeps forward mode (whose memory does not grow with the horizon)
-# when reverse mode's stored carries would pass this many bytes.  Its rate, per training draw
-# and simulated second, from the peak memory of one reverse-mode gradient over 64 draws x 60
-# s (BENCHMARKS.md, sessions 15-19): 121 MB with every control step checkpointed, 1,127 MB
-# with no checkpointing; chunks (remat_chunk > 0) store ~10 MB whatever the horizon.
+# when reverse mode's stored carries would pass this many bytes.
 AUTO_REVERSE_MAX_BYTES = 2e9
+# Bytes a reverse-mode gradient stores per training draw and simulated second: 121 MB per 64
+# draws x 60 s with every control step checkpointed, 1,127 MB with none; chunks
+# (remat_chunk > 0) store ~10 MB whatever the horizon.
 REVERSE_BYTES_PER_DRAW_S = {"steps": 121e6 / (64 * 60), "none": 1127e6 / (64 * 60)}
 
 
@@ -95,8 +104,12 @@ def reverse_mode_bytes(train: int, duration: float, remat_chunk: int, remat_step
     """About how many bytes a reverse-mode gradient stores for its backward pass.
 
     Args:
-      train: training draws.  duration: simulated s.
+      train: training draws.
+      duration: simulated s.
       remat_chunk, remat_steps: the tune.* checkpointing keys.
+
+    Returns:
+      Bytes (0 with remat_chunk > 0: the store then grows as the square root of the horizon).
     """
     if remat_chunk > 0:
         return 0.0  # grows as the square root of the horizon: ~10 MB at 64 draws x 60 s
@@ -104,70 +117,102 @@ def reverse_mode_bytes(train: int, duration: float, remat_chunk: int, remat_step
     return train * duration * rate
 
 
+def _gain_space(cfg: TuneConfig, controller: ctl.Controller) -> tuple[GainSpace, Any]:
+    """The tuned gain entries and their start.
+
+    Args:
+      cfg: the config (tune.gains, tune.bounds, tune.start_scale).
+      controller: the controller whose default gains are the base.
+
+    Returns:
+      (the `GainSpace` of the entries, "k_n" or "k_n.x" for one axis; the start theta (n,)).
+
+    Raises:
+      JaxquadError: an unknown gain or bound, or a start outside its default bounds; one line
+        naming the key.
+    """
+    top, t = cfg[""], cfg["tune"]
+    names = tuple(t["gains"] or PRIMARY_GAINS[top["controller"]])
+    defaults = controller.default_gains()
+    bounds = {k: tuple(v) for k, v in (t["bounds"] or {}).items()}
+    try:
+        fields = {split_entry(n)[0] for n in names}
+        space = GainSpace.build(defaults, names, bounds)
+    except JaxquadError as e:
+        raise JaxquadError(f"config key tune.gains: {top['controller']}: {e}") from None
+    for k in bounds:
+        if k not in names and k not in fields:
+            raise JaxquadError(f"config key tune.bounds.{k}: {k} is not a tuned gain")
+    start = space.entry_values(defaults) * t["start_scale"]
+    lo = np.exp(np.asarray(space.log_lo, np.float64))
+    hi = np.exp(np.asarray(space.log_hi, np.float64))
+    for n, v, a, b in zip(space.names, start, lo, hi):
+        # the default bounds (g0 / 20 .. g0 * 20) hold any start_scale in [1/20, 20]; past them
+        # the start would be clipped silently.  A gain with tune.bounds starts at the nearest
+        # bound (README), so that bounds away from the default can be tuned
+        user = n in bounds or split_entry(n)[0] in bounds
+        if not user and not a * (1 - 1e-6) <= v <= b * (1 + 1e-6):
+            raise JaxquadError(f"config key tune.start_scale: the start {n} = {v:.6g} is "
+                               f"outside its default bounds [{a:.6g}, {b:.6g}] (a "
+                               f"start_scale in [0.05, 20], or set "
+                               f"tune.bounds.{split_entry(n)[0]})")
+    return space, space.theta_of(start)
+
+
+def gradient_mode(cfg: TuneConfig, n_gains: int, duration: float) -> str:
+    """tune.gradient resolved to "forward" or "reverse".
+
+    "auto" is forward mode for up to `AUTO_FORWARD_MAX` tuned gains (one tangent per gain: the
+    faster mode there, and the faster to compile), and where reverse mode would store more than
+    `AUTO_REVERSE_MAX_BYTES` (with the default checkpointing: past ~4,096 training draws x 15 s,
+    1,024 x 60 s); reverse mode (one backward pass for any number of gains) otherwise.
+
+    Args:
+      cfg: the config (tune.gradient, draws.train, tune.remat_*).
+      n_gains: the number of tuned entries.
+      duration: simulated s per rollout.
+    """
+    t = cfg["tune"]
+    if t["gradient"] != "auto":
+        return t["gradient"]
+    big = reverse_mode_bytes(cfg["draws"]["train"], duration, t["remat_chunk"],
+                             t["remat_steps"]) > AUTO_REVERSE_MAX_BYTES
+    return "forward" if n_gains <= AUTO_FORWARD_MAX or big else "reverse"
+
+
 class Tuner:
-    """Everything a tuning run needs, built from a validated `TuneConfig`."""
+    """Everything a tuning run needs, built from a validated `TuneConfig`: the scenario, the
+    controller, the gain space and start, the draws, and the jitted programs.
+
+    Attributes used by `run`:
+      space, theta0: the tuned entries (`GainSpace`) and the start theta (n,).
+      gradient: "forward" or "reverse" (tune.gradient resolved, `gradient_mode`).
+      train_draws, val_draws: the disturbance draws (leading axis: draws).
+      tx: the optax transformation (clipping, the optimizer, non-finite updates skipped).
+      cost_and_grad: jitted (theta, draws) -> (training cost, d cost / d theta).
+      apply_update: jitted (theta, optimizer state, gradient) -> (theta, optimizer state).
+      evaluate_objective: jitted (theta, draws) -> (cost, per-draw metrics).
+
+    Raises:
+      JaxquadError: a config the loop cannot run (unknown scenario, wind, gain or optimizer);
+        one line naming the key.
+    """
 
     def __init__(self, cfg: TuneConfig):
         top, d, o, t, c = cfg[""], cfg["draws"], cfg["optimizer"], cfg["tune"], cfg["cost"]
         self.cfg = cfg
         self.scenario = scn.get(top["scenario"], wind=top["wind"], duration=top["duration"])
         self.controller = ctl.make(top["controller"])
-        names = tuple(t["gains"] or PRIMARY_GAINS[top["controller"]])
-        defaults = self.controller.default_gains()
-        bounds = {k: tuple(v) for k, v in (t["bounds"] or {}).items()}
-        try:  # the entries ("k_n", or "k_n.x" for one axis) and their bounds
-            fields = {split_entry(n)[0] for n in names}
-            self.space = GainSpace.build(defaults, names, bounds)
-        except JaxquadError as e:
-            raise JaxquadError(f"config key tune.gains: {top['controller']}: {e}") from None
-        for k in bounds:
-            if k not in names and k not in fields:
-                raise JaxquadError(f"config key tune.bounds.{k}: {k} is not a tuned gain")
-        start = self.space.entry_values(defaults) * t["start_scale"]
-        lo = np.exp(np.asarray(self.space.log_lo, np.float64))
-        hi = np.exp(np.asarray(self.space.log_hi, np.float64))
-        for n, v, a, b in zip(self.space.names, start, lo, hi):
-            # the default bounds (g0 / 20 .. g0 * 20) hold any start_scale in [1/20, 20]: past
-            # them the start was clipped silently.  A gain with tune.bounds starts at the
-            # nearest bound (README), so that bounds away from the default can be tuned
-            user = n in bounds or split_entry(n)[0] in bounds
-            if not user and not a * (1 - 1e-6) <= v <= b * (1 + 1e-6):
-                raise JaxquadError(f"config key tune.start_scale: the start {n} = {v:.6g} is "
-                                   f"outside its default bounds [{a:.6g}, {b:.6g}] (a "
-                                   f"start_scale in [0.05, 20], or set "
-                                   f"tune.bounds.{split_entry(n)[0]})")
-        self.theta0 = self.space.theta_of(start)
-        # auto: forward mode costs one tangent per tuned gain, reverse mode the same for any
-        # number.  At the tuner's 32 draws x 30 s (session 23, 2 devices, medians of 9
-        # alternating rounds): reverse mode 61 / 64 ms with 2 / 3 gains, forward mode 49 / 69
-        # ms (session 22, before the batch-last blocks: 3.4-3.5x and 2.8x / 3.8x the
-        # objective's rollout, compiled in 7.4-7.6 and 5.8-6.0 s).  So forward mode up to 2
-        # gains, where it is faster and compiles faster, reverse mode from 3 (BENCHMARKS.md;
-        # session 20 had reverse mode at 3.7-3.9x with 2-3 gains and took forward up to 3).
-        # And forward mode when reverse mode would store more than AUTO_REVERSE_MAX_BYTES
-        # (with the default checkpointing: past ~4,096 training draws x 15 s, 1,024 x 60 s).
-        self.gradient = t["gradient"]
-        if self.gradient == "auto":
-            big = reverse_mode_bytes(d["train"], self.scenario.duration, t["remat_chunk"],
-                                     t["remat_steps"]) > AUTO_REVERSE_MAX_BYTES
-            self.gradient = ("forward" if self.theta0.shape[0] <= AUTO_FORWARD_MAX or big
-                             else "reverse")
+        self.space, self.theta0 = _gain_space(cfg, self.controller)
+        self.gradient = gradient_mode(cfg, self.theta0.shape[0], self.scenario.duration)
         self.initial_gains = self.space.to_gains(self.theta0)
         self.params = ro.default_params()
-        self.rollout_cfg = ro.RolloutConfig(self.scenario, self.controller, log=False,
-                                            integrator=top["integrator"],
-                                            **dynamics.exact_models(self.params),
-                                            # checkpointing only pays in reverse mode
-                                            # (forward mode stores nothing; measured 13 %
-                                            # slower with it)
-                                            remat_chunk=(t["remat_chunk"]
-                                                         if self.gradient == "reverse" else 0),
-                                            remat_steps=(t["remat_steps"]
-                                                         and self.gradient == "reverse"),
-                                            # the physics' hand-written adjoint (reverse
-                                            # mode only; `RolloutConfig.adjoint`)
-                                            adjoint=("hand" if self.gradient == "reverse"
-                                                     else "jax"))
+        # checkpointing only pays in reverse mode (forward mode stores nothing)
+        reverse = self.gradient == "reverse"
+        self.rollout_cfg = ro.RolloutConfig(
+            self.scenario, self.controller, log=False, integrator=top["integrator"],
+            adjoint=ro.CheckpointAdjoint(steps=t["remat_steps"] and reverse,
+                                         chunk=t["remat_chunk"] if reverse else 0))
         key = jax.random.key(d["seed"])
         fam = self.scenario.disturbance
         self.train_draws = ro.sample_draws(fam, jax.random.fold_in(key, 0), d["train"])
@@ -178,33 +223,34 @@ class Tuner:
                                         c["aggregate"], c["alpha"])
         # the gradient's rollouts compute the objective's terms only (the same value; every
         # other metric carried through the loop would cost its tangents too), and in forward
-        # mode run in narrower blocks (every value carries its tangents: `FORWARD_CHUNK`),
-        # on the soa physics whatever the block width (`gradient_config`)
+        # mode run in narrower blocks (every value carries its tangents: `FORWARD_CHUNK`)
         self.grad_chunk = FORWARD_CHUNK if self.gradient == "forward" else None
-        cost = make_objective(gradient_config(self.rollout_cfg), self.space, self.params,
+        cost = make_objective(self.rollout_cfg, self.space, self.params,
                               weights, c["aggregate"], c["alpha"], measure="cost",
                               chunk=self.grad_chunk)
         steps = top["iterations"]
         self.tx = optax.apply_if_finite(optax.chain(
             optax.clip_by_global_norm(o["clip_norm"]),
-            _optimizer(o["name"], _schedule(o["schedule"], o["learning_rate"], steps))),
+            _optimizer(o["name"], SCHEDULES[o["schedule"]](o["learning_rate"], steps))),
             max_consecutive_errors=10 ** 9)
         if self.gradient == "reverse":
-            self._grad = jax.jit(jax.value_and_grad(lambda th, dr: cost(th, dr)[0]))
+            self.cost_and_grad = jax.jit(jax.value_and_grad(lambda th, dr: cost(th, dr)[0]))
         else:  # forward mode: one tangent per tuned gain (cheaper memory, fine for few gains)
-            self._grad = jax.jit(value_and_grad_forward(lambda th, dr: cost(th, dr)[0]))
-        self._eval = jax.jit(self.objective)
+            self.cost_and_grad = jax.jit(value_and_grad_forward(lambda th, dr: cost(th, dr)[0]))
+        self.evaluate_objective = jax.jit(self.objective)
 
         @jax.jit
         def apply(theta, opt_state, grad):
             updates, opt_state = self.tx.update(grad, opt_state, theta)
             return optax.apply_updates(theta, updates), opt_state
 
-        self._apply = apply
+        self.apply_update = apply
+        # the names tests/test_tuning.py reads
+        self._grad, self._eval = self.cost_and_grad, self.evaluate_objective
 
     def evaluate(self, theta, draws) -> tuple[float, dict[str, Any]]:
         """Objective and RMSE summary (failed draws excluded from the mean, counted)."""
-        cost, m = self._eval(theta, draws)
+        cost, m = self.evaluate_objective(theta, draws)
         rmse = np.asarray(m.rmse_m)
         failed = np.asarray(m.failed)
         ok = ~failed
@@ -217,6 +263,7 @@ OUTPUTS = ("gains.json", "history.csv", "report.png", "checkpoint.npz", "checkpo
 
 
 def _checkpoint_paths(out: Path) -> tuple[Path, Path]:
+    """(checkpoint.npz, checkpoint.json) in `out`."""
     return out / "checkpoint.npz", out / "checkpoint.json"
 
 
@@ -238,20 +285,25 @@ def _leaf_like(a: np.ndarray, template):
 
 
 def _save_checkpoint(out: Path, it: int, theta, opt_state, state: dict) -> None:
+    """Checkpoint iteration `it`: theta, the optimizer state's leaves and the JSON `state`
+    (config, history, best) in checkpoint.npz, atomically; a copy of `state` in
+    checkpoint.json."""
     leaves = jax.tree_util.tree_leaves(opt_state)
     npz, js = _checkpoint_paths(out)
     state = dict(state, iteration=it, n_opt_leaves=len(leaves))
     text = json.dumps(_io.to_jsonable(state), allow_nan=False)
     # One atomic file holds the whole checkpoint (arrays and the JSON state together): with two
-    # files, a kill between the two renames left the npz one iteration ahead of the JSON, and a
-    # resume then repeated an optimizer step (issue 8; tests/test_reliability.py injects that crash).
-    # checkpoint.json is a readable copy, written after; resume reads the npz only.
+    # files, a kill between the two renames would leave the npz one iteration ahead of the JSON,
+    # and a resume would repeat an optimizer step.  checkpoint.json is a readable copy, written
+    # after; resume reads the npz only.
     _io.write_npz(npz, theta=np.asarray(theta), state_json=np.asarray(text),
                   **{f"opt_{i}": _leaf_array(x) for i, x in enumerate(leaves)})
     _io.write_json(js, state)
 
 
 def _load_checkpoint(out: Path, tuner: Tuner):
+    """(state, theta, optimizer state) of out/checkpoint.npz, None if there is none; a damaged
+    one is a one-line `JaxquadError`."""
     npz, js = _checkpoint_paths(out)
     if not npz.exists():
         return None
@@ -304,13 +356,18 @@ def _check_checkpoint(state: Any, theta, leaves, template, tuner: Tuner) -> None
 _TUNERS: BoundedCache[Tuner] = BoundedCache(4)  # each holds compiled programs and its draws
 
 
-def _tuner(cfg: TuneConfig) -> Tuner:
-    """The `Tuner` of an equal config built earlier in this process, else a new one: a second
-    run (a resume, a notebook cell run again) then reuses its jitted programs instead of
-    tracing and compiling them again.  A Tuner holds no state of a run."""
+def cached_tuner(cfg: TuneConfig) -> Tuner:
+    """The `Tuner` of an equal config built earlier in this process, else a new one.
+
+    A second run (a resume, a notebook cell run again) then reuses its jitted programs instead
+    of tracing and compiling them again; a Tuner holds no state of a run.
+    """
     key = json.dumps([cfg.as_dict(), bool(jax.config.jax_enable_x64), len(jax.devices())],
                      sort_keys=True, default=str)
     return _TUNERS.get_or_make(key, lambda: Tuner(cfg))
+
+
+_tuner = cached_tuner  # the name tests/test_tuning.py reads
 
 
 def _on_host(tree):
@@ -325,91 +382,69 @@ def _on_host(tree):
     return jax.tree_util.tree_map(copy, tree)
 
 
-def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
-        progress: bool = True, stop_after: int | None = None) -> dict[str, Any] | None:
-    """Tune, validate and (if `out`) write gains.json, history.csv, report.png and checkpoints.
+def _resumed(cfg: TuneConfig, out: Path, tuner: Tuner):
+    """(iteration, history, best, theta, optimizer state) of the checkpoint in `out`, or None
+    without one; a checkpoint of another config is refused in one line."""
+    ck = _load_checkpoint(out, tuner)
+    if ck is None:
+        return None
+    state, theta, opt_state = ck
+    if state.get("config") != cfg.as_dict():
+        raise JaxquadError("cannot resume: the config differs from the checkpoint's")
+    if state.get("devices", len(jax.devices())) != len(jax.devices()):
+        # the batch is split over the devices: another count rounds differently
+        print(f"jaxquad: resuming on {len(jax.devices())} devices from a checkpoint "
+              f"written on {state['devices']}: the continuation is not bit-identical "
+              "to an uninterrupted run", file=sys.stderr)
+    history, best = state["history"], state["best"]
+    # JSON stores non-finite floats as null
+    best["val_cost"] = math.inf if best["val_cost"] is None else best["val_cost"]
+    for row in history:
+        for k, v in row.items():
+            if v is None:
+                row[k] = float("nan")
+    return state["iteration"], history, best, theta, opt_state
 
-    Returns the gains.json content.  `stop_after` (testing an interrupted run) stops after that
-    many iterations of this call, right after a checkpoint, and returns None.
+
+def _iterate(tuner: Tuner, it: int, theta, opt_state, best: dict):
+    """Optimizer step `it` (from 1) from `theta`, and the validation it is due.
+
+    Returns (history row, theta, optimizer state, best, stopped early); `best` is the best
+    validated iterate so far {val_cost, theta, stale}, with "stopped" once patience runs out.
     """
-    tuner = _tuner(cfg)
-    top, t = cfg[""], cfg["tune"]
-    out = Path(out) if out is not None else None
-    theta, opt_state = tuner.theta0, tuner.tx.init(tuner.theta0)
-    history: list[dict[str, Any]] = []
-    init_cost, init_val = tuner.evaluate(tuner.theta0, tuner.val_draws)
-    # The starting gains compete too: if no iterate beats them on the validation draws, they
-    # are what the run returns (early stopping keeps the best gains seen, the first included).
-    best = {"val_cost": init_cost if math.isfinite(init_cost) else math.inf,
-            "theta": [float(x) for x in tuner.theta0], "stale": 0}
-    start = 0
-    if out is not None:  # temporaries of a killed run's unfinished writes
-        _io.remove_stale_temporaries(out)
-    if resume and out is not None:
-        ck = _load_checkpoint(out, tuner)
-        if ck is not None:
-            state, theta, opt_state = ck
-            if state.get("config") != cfg.as_dict():
-                raise JaxquadError("cannot resume: the config differs from the checkpoint's")
-            if state.get("devices", len(jax.devices())) != len(jax.devices()):
-                # the batch is split over the devices: another count rounds differently
-                print(f"jaxquad: resuming on {len(jax.devices())} devices from a checkpoint "
-                      f"written on {state['devices']}: the continuation is not bit-identical "
-                      "to an uninterrupted run", file=sys.stderr)
-            start, history, best = state["iteration"], state["history"], state["best"]
-            # JSON stores non-finite floats as null
-            best["val_cost"] = math.inf if best["val_cost"] is None else best["val_cost"]
-            for row in history:
-                for k, v in row.items():
-                    if v is None:
-                        row[k] = float("nan")
-    n_iter = top["iterations"]
-    bar = None
-    if progress:
-        from jaxquad._progress import progress_bar as tqdm
+    t, n_iter = tuner.cfg["tune"], tuner.cfg[""]["iterations"]
+    cost, grad = tuner.cost_and_grad(theta, tuner.train_draws)
+    gnorm = float(jnp.linalg.norm(grad))
+    # Back to host-placed arrays: apply's outputs carry the gradient's placement (replicated
+    # over the devices' mesh), and a jitted program is compiled again for an argument placed
+    # otherwise (on 2 devices the gradient and the objective would each compile twice).
+    theta, opt_state = _on_host(tuner.apply_update(theta, opt_state, grad))
+    row = {"iteration": it, "train_cost": float(cost), "validation_cost": float("nan"),
+           "grad_norm": gnorm,
+           "skipped": int(opt_state.total_notfinite)}
+    stopped_early = False
+    if it % t["validate_every"] == 0 or it == n_iter:
+        vcost, _ = tuner.evaluate(theta, tuner.val_draws)
+        row["validation_cost"] = vcost
+        if vcost < best["val_cost"]:
+            best = {"val_cost": vcost, "theta": [float(x) for x in theta], "stale": 0}
+        else:
+            best["stale"] += 1
+            if best["stale"] >= t["patience"]:
+                stopped_early = True
+                best["stopped"] = True
+    row.update(tuner.space.values(tuner.space.to_gains(theta)))
+    return row, theta, opt_state, best, stopped_early
 
-        bar = tqdm(total=n_iter, initial=start, desc="tune", unit="it", dynamic_ncols=True)
-    stopped_early = bool(best.get("stopped", False))
-    it = start
-    while it < n_iter and not stopped_early:
-        cost, grad = tuner._grad(theta, tuner.train_draws)
-        gnorm = float(jnp.linalg.norm(grad))
-        # Back to host-placed arrays: apply's outputs carry the gradient's placement (replicated
-        # over the devices' mesh), and a jitted program is compiled again for an argument placed
-        # otherwise -- on 2 devices the gradient and the objective each compiled twice, ~12 s
-        # of a ~55 s tuning run (measured).  Four numbers and the optimizer's state: no cost.
-        theta, opt_state = _on_host(tuner._apply(theta, opt_state, grad))
-        it += 1
-        row = {"iteration": it, "train_cost": float(cost), "validation_cost": float("nan"),
-               "grad_norm": gnorm,
-               "skipped": int(opt_state.total_notfinite)}
-        if it % t["validate_every"] == 0 or it == n_iter:
-            vcost, _ = tuner.evaluate(theta, tuner.val_draws)
-            row["validation_cost"] = vcost
-            if vcost < best["val_cost"]:
-                best = {"val_cost": vcost, "theta": [float(x) for x in theta], "stale": 0}
-            else:
-                best["stale"] += 1
-                if best["stale"] >= t["patience"]:
-                    stopped_early = True
-                    best["stopped"] = True
-        row.update(tuner.space.values(tuner.space.to_gains(theta)))
-        history.append(row)
-        if bar is not None:
-            bar.set_postfix(train=f"{row['train_cost']:.3g}",
-                            val=f"{best['val_cost']:.3g}")
-            bar.update(1)
-        if out is not None and (it % t["checkpoint_every"] == 0 or it == n_iter
-                                or stopped_early):
-            _save_checkpoint(out, it, theta, opt_state,
-                             {"config": cfg.as_dict(), "history": history, "best": best,
-                              "devices": len(jax.devices())})
-            if stop_after is not None and it - start >= stop_after:
-                if bar is not None:
-                    bar.close()
-                return None
-    if bar is not None:
-        bar.close()
+
+def _result(tuner: Tuner, initial: tuple[float, dict], best: dict, history: list[dict],
+            it: int, stopped_early: bool) -> tuple[dict[str, Any], Any]:
+    """(the gains.json content, the tuned gains) of a run that ended at iteration `it`: the
+    best validated iterate `best`, evaluated again, against the initial gains' validation
+    (cost, summary) `initial`."""
+    cfg = tuner.cfg
+    top = cfg[""]
+    init_cost, init_val = initial
     best_theta = jnp.asarray(best["theta"], dtype=tuner.theta0.dtype)
     tuned_gains = tuner.space.to_gains(best_theta)
     tuned_cost, tuned_val = tuner.evaluate(best_theta, tuner.val_draws)
@@ -433,12 +468,76 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
         # over the devices; another count rounds differently in float32)
         "devices": len(jax.devices()),
     }
+    return result, tuned_gains
+
+
+def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
+        progress: bool = True) -> dict[str, Any]:
+    """Tune the gains, validate them, and (with `out`) write the run's files.
+
+    Args:
+      cfg: a validated config (`tuning.config.load` / `from_dict`).
+      out: folder for gains.json, history.csv, report.png and the checkpoint (checkpoint.npz,
+        checkpoint.json, written every tune.checkpoint_every iterations); None: nothing
+        written.
+      resume: continue from the checkpoint in `out` (if any); the result is then the bytes of
+        an uninterrupted run's.
+      progress: show a progress bar.
+
+    Returns:
+      The gains.json content: the initial and tuned gains, their validation RMSE and cost, the
+      iterations run, the seeds and the config.
+    """
+    tuner = cached_tuner(cfg)
+    top, t = cfg[""], cfg["tune"]
+    out = Path(out) if out is not None else None
+    theta, opt_state = tuner.theta0, tuner.tx.init(tuner.theta0)
+    history: list[dict[str, Any]] = []
+    init_cost, init_val = tuner.evaluate(tuner.theta0, tuner.val_draws)
+    # The starting gains compete too: if no iterate beats them on the validation draws, they
+    # are what the run returns (early stopping keeps the best gains seen, the first included).
+    best = {"val_cost": init_cost if math.isfinite(init_cost) else math.inf,
+            "theta": [float(x) for x in tuner.theta0], "stale": 0}
+    start = 0
+    if out is not None:  # temporaries of a killed run's unfinished writes
+        _io.remove_stale_temporaries(out)
+    if resume and out is not None:
+        ck = _resumed(cfg, out, tuner)
+        if ck is not None:
+            start, history, best, theta, opt_state = ck
+    n_iter = top["iterations"]
+    bar = None
+    if progress:
+        from jaxquad._progress import progress_bar as tqdm
+
+        bar = tqdm(total=n_iter, initial=start, desc="tune", unit="it", dynamic_ncols=True)
+    stopped_early = bool(best.get("stopped", False))
+    it = start
+    while it < n_iter and not stopped_early:
+        it += 1
+        row, theta, opt_state, best, stopped_early = _iterate(tuner, it, theta, opt_state,
+                                                              best)
+        history.append(row)
+        if bar is not None:
+            bar.set_postfix(train=f"{row['train_cost']:.3g}",
+                            val=f"{best['val_cost']:.3g}")
+            bar.update(1)
+        if out is not None and (it % t["checkpoint_every"] == 0 or it == n_iter
+                                or stopped_early):
+            _save_checkpoint(out, it, theta, opt_state,
+                             {"config": cfg.as_dict(), "history": history, "best": best,
+                              "devices": len(jax.devices())})
+    if bar is not None:
+        bar.close()
+    result, tuned_gains = _result(tuner, (init_cost, init_val), best, history, it,
+                                  stopped_early)
     if out is not None:
         _write_outputs(out, tuner, result, history, tuned_gains)
     return result
 
 
 def _write_outputs(out: Path, tuner: Tuner, result: dict, history: list[dict], tuned) -> None:
+    """history.csv, report.png and gains.json (`result`) in `out`, each atomically."""
     cols = ["iteration", "train_cost", "validation_cost", "grad_norm", "skipped",
             *tuner.space.names]
     buf = io.StringIO()
@@ -450,13 +549,26 @@ def _write_outputs(out: Path, tuner: Tuner, result: dict, history: list[dict], t
     _io.write_text(out / "history.csv", buf.getvalue())
     import matplotlib.pyplot as plt
 
-    fig = _report_figure(tuner, history, tuned, result["validation"]["initial_cost"])
+    fig = report_figure(tuner, history, tuned, result["validation"]["initial_cost"])
     _io.save_figure(fig, out / "report.png")
     plt.close(fig)  # written, not shown: a notebook would display it again
     _io.write_json(out / "gains.json", result)
 
 
-def _report_figure(tuner: Tuner, history: list[dict], tuned, initial_cost: float):
+def report_figure(tuner: Tuner, history: list[dict], tuned, initial_cost: float):
+    """The report.png figure of a run: training and validation cost per iterate, and the
+    first validation draw flown with the initial and the tuned gains (position error over
+    time, the path seen from above).
+
+    Args:
+      tuner: the run's `Tuner`.
+      history: the rows of history.csv (dicts).
+      tuned: the tuned gains (the controller's gains type).
+      initial_cost: the validation cost of the initial gains.
+
+    Returns:
+      The matplotlib figure (the caller saves and closes it).
+    """
     import matplotlib.pyplot as plt
 
     from jaxquad.plots import style
@@ -475,9 +587,9 @@ def _report_figure(tuner: Tuner, history: list[dict], tuned, initial_cost: float
     axes[0].set_ylabel("cost (m^2)")
     axes[0].legend()
     draw = jax.tree_util.tree_map(lambda x: x[0], tuner.val_draws)
-    cfg = dataclasses.replace(tuner.rollout_cfg, log=True, remat_chunk=0, remat_steps=False)
+    cfg = tuner.rollout_cfg.replace(log=True)
     for gains, label, c in [(tuner.initial_gains, "initial", "C1"), (tuned, "tuned", "C0")]:
-        log = ro._run(cfg, gains, tuner.params, draw).log
+        log = ro.run(cfg, gains, tuner.params, draw).log
         err = np.linalg.norm(np.asarray(log.p) - np.asarray(log.ref.p), axis=1)
         axes[1].plot(np.asarray(log.t), err * 100, c, lw=1, label=label)
         axes[2].plot(np.asarray(log.p)[:, 1], np.asarray(log.p)[:, 0], c, lw=1, label=label)
