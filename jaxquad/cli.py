@@ -80,7 +80,6 @@ def check_duration(value: float | None, most: float = MAX_SIM_DURATION_S) -> Non
                            f"and {most:g} s (got {value})")
 
 
-_duration = check_duration  # the name jaxquad/figures.py reads
 
 
 def _seed(value: int | None) -> None:

@@ -27,7 +27,8 @@ from jax import Array
 from . import so3
 from ._pytree import concrete_array, pytree_dataclass
 from .errors import JaxquadError
-from .guidance import guidance_frame, heading_vector, limits, no_fence, saturate_un
+from .fence import no_fence
+from .guidance import guidance_frame, heading_vector, limits, saturate_un
 from .params import VehicleParams
 from .trajectories import Reference
 
@@ -76,16 +77,10 @@ class Controller(NamedTuple):
     arithmetic only); `rollout_batch` then calls it so (`rollout._rollout_block`).  Otherwise
     (the default, for a user's controller) it runs there under a `vmap` over that axis.
 
-    With `takes_fence=True`, `update` takes a keyword `fence` (tree -> the same tree), which the
-    rollout sets to a division by a run-time 1 (`soa._fence`) and which the controller applies to
-    the values that many others are computed from: XLA:CPU then computes each once, in the
-    rollout's loop and in a gradient's transpose of it, instead of copying its arithmetic into
-    every loop that reads it (the tuner's reverse-mode gradient ~20 % faster; BENCHMARKS.md,
-    session 23).  Called elsewhere, `fence` is `no_fence`.
-
-    `hand_update`, where set, is `update` with a hand-written adjoint (a `jax.custom_vjp`,
-    reverse mode only): the rollout calls it instead with `RolloutConfig.adjoint="hand"`
-    (`st_adjoint` for the super-twisting law).
+    With `takes_fence=True`, `update` takes a keyword `fence` (tree -> the same tree values,
+    `jaxquad.fence`), which the controller applies to the values that many others are computed
+    from, so that XLA:CPU computes each once instead of copying its arithmetic into every loop
+    that reads it.  The rollout passes its fence; called elsewhere, `fence` is `no_fence`.
     """
 
     init: Callable[..., Any]
@@ -95,7 +90,6 @@ class Controller(NamedTuple):
     heading: str = "tangent"
     batch_last: bool = False
     takes_fence: bool = False
-    hand_update: Callable[..., tuple[Any, ControlOutput]] | None = None
 
 
 # --- gains -------------------------------------------------------------------------------------
@@ -528,13 +522,8 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
                             s_n=s_n, s_a=s_a, R_d=R_d, Omega_d=Omega_d, un_saturated=sat)
         return _STState(w_n=w_n, w_a=w_a, R_d=R_d, Omega_d=Omega_d), out
 
-    hand = None
-    if surface == "corrected" and rates == "fd":
-        from . import st_adjoint  # which imports this module
-
-        hand = functools.partial(st_adjoint.update, anti_windup=anti_windup, heading=heading)
     return Controller(init, update, STGains, f"st-{surface}", heading, batch_last=True,
-                      takes_fence=True, hand_update=hand)
+                      takes_fence=True)
 
 
 # --- baselines ----------------------------------------------------------------------------------

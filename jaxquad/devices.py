@@ -214,9 +214,3 @@ def backends_started() -> bool:
         return bool(xla_bridge.backends_are_initialized())
     except Exception:
         return False
-
-
-# Transitional: tests/conftest.py imports these two private names at collection time (every
-# pytest run loads it); remove them once it imports REGION_FLAG and jaxlib_at_least.
-_REGION_FLAG = REGION_FLAG
-_jaxlib_at_least = jaxlib_at_least

@@ -616,11 +616,11 @@ def _cmd_figures(args) -> int:
             print(n)
         return 0
     from . import _io
-    from .cli import _duration  # the bounds `simulate` and `compare` apply
+    from .cli import check_duration  # the bounds `simulate` and `compare` apply
 
     if args.out is None:
         raise JaxquadError("--out is required (the folder for the figures)")
-    _duration(args.duration)
+    check_duration(args.duration)
     if args.dpi is not None and not (10 <= args.dpi <= 600):
         raise JaxquadError(f"--dpi must be in 10..600 (got {args.dpi})")
     selected = resolve(args.only)  # validate before any simulation

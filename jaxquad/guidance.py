@@ -14,15 +14,16 @@ is > 0 wherever h is (see `heading_vector` for where the tangent heading's h can
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
 from jax import Array
 
 from . import so3
+from .fence import no_fence
 from .params import VehicleParams
 
-__all__ = ["Limits", "limits", "saturate_un", "heading_vector", "guidance_frame", "no_fence"]
+__all__ = ["Limits", "limits", "saturate_un", "heading_vector", "guidance_frame"]
 
 
 class Limits(NamedTuple):
@@ -121,11 +122,6 @@ def heading_vector(v_d: Array, yaw: Array, mode: str = "tangent", blend_speed: f
     return vxy + sigma * e_yaw
 
 
-def no_fence(tree: Any) -> Any:
-    """The identity: the `fence` of a controller called outside a rollout (`controllers`)."""
-    return tree
-
-
 def guidance_frame(u_n: Array, g: Array, h: Array, fence: Callable = no_fence) -> Array:
     """Desired attitude R_d = [f_g b_g n_g] (3, 3) from the virtual control and a heading.
 
@@ -133,7 +129,7 @@ def guidance_frame(u_n: Array, g: Array, h: Array, fence: Callable = no_fence) -
       u_n: (3,) (saturated) virtual position control, NED, m/s^2.
       g: gravity, m/s^2.
       h: (3,) heading vector (need not be unit).
-      fence: applied to n_g and b_g (`controllers.Controller`'s `fence`; `no_fence` here).
+      fence: applied to n_g and b_g (`jaxquad.fence`; the identity by default).
 
     Returns:
       R_d (3, 3), body -> inertial, det +1.

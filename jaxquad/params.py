@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -13,9 +13,26 @@ from jax import Array
 from ._pytree import concrete_array, is_concrete, pytree_dataclass
 from .errors import JaxquadError
 
-__all__ = ["VehicleParams", "ardrone2", "GRAVITY"]
+__all__ = ["VehicleParams", "Structure", "ardrone2", "stack_params", "GRAVITY"]
 
 GRAVITY = 9.80665  # m/s^2, standard gravity
+
+
+class Structure(NamedTuple):
+    """Which of a vehicle's terms are exactly zero: static, fixed when the parameters are built.
+
+    The simulation leaves these terms out (`dynamics`): the result is the same, the work less.
+    A field that is traced when the parameters are built counts as nonzero.
+
+    Attributes:
+      drag_only: side_area, lift_area and aero_moment are zero (the isotropic drag alone).
+      diagonal_inertia: the products of inertia are zero.
+      ideal_motors: motor_tau is zero (the rotors give the command at once).
+    """
+
+    drag_only: bool = False
+    diagonal_inertia: bool = False
+    ideal_motors: bool = False
 
 
 @pytree_dataclass
@@ -63,9 +80,12 @@ class VehicleParams:
     air_density: Any = 1.225
     gravity: Any = GRAVITY
     tilt_max: Any = 0.5
+    structure: Structure = dataclasses.field(default=Structure(), init=False,
+                                             metadata={"static": True})
 
     def __post_init__(self) -> None:
         _validate(self)
+        object.__setattr__(self, "structure", _structure(self))
 
     # Derived quantities (not leaves: computed from the leaves so gradients flow through them).
     @property
@@ -84,8 +104,21 @@ class VehicleParams:
         return self.mass * self.gravity
 
     def replace(self, **changes: Any) -> "VehicleParams":
-        """A copy with some fields changed (validated)."""
+        """A copy with some fields changed (validated; its `structure` found anew)."""
         return dataclasses.replace(self, **changes)
+
+    def scaled(self, **factors: Any) -> "VehicleParams":
+        """A copy with fields multiplied by factors (scalars, or arrays of the field's shape),
+        keeping `structure`: a scaled zero is zero, so the parameters may be traced (a
+        Monte Carlo draw's errors inside `jit`)."""
+        unknown = set(factors) - {f.name for f in dataclasses.fields(self) if f.init}
+        if unknown:
+            raise JaxquadError(f"unknown vehicle parameter(s): {', '.join(sorted(unknown))}")
+        out = object.__new__(type(self))
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            object.__setattr__(out, f.name, v * factors[f.name] if f.name in factors else v)
+        return out
 
     def astype(self, dtype: Any) -> "VehicleParams":
         """All leaves as JAX arrays of `dtype` (float32 / float64)."""
@@ -109,6 +142,40 @@ def ardrone2(**overrides: Any) -> VehicleParams:
     return VehicleParams(**overrides)
 
 
+def stack_params(items: list[VehicleParams]) -> VehicleParams:
+    """One `VehicleParams` whose leaves have a leading axis n, from n of them (one vehicle per
+    run); its `structure` holds only what holds for every one."""
+    items = list(items)
+    if not items:
+        raise JaxquadError("stack_params needs at least one VehicleParams")
+    common = Structure(*(all(getattr(p.structure, f) for p in items)
+                         for f in Structure._fields))
+    out = object.__new__(VehicleParams)
+    for f in dataclasses.fields(VehicleParams):
+        if f.init:
+            vals = [jnp.asarray(getattr(p, f.name)) for p in items]
+            shape = jnp.broadcast_shapes(*(v.shape for v in vals))
+            value = jnp.stack([jnp.broadcast_to(v, shape) for v in vals])
+        else:
+            value = common
+        object.__setattr__(out, f.name, value)
+    return out
+
+
+def _is_zero(x: Any) -> bool:
+    v = concrete_array(x)
+    return v is not None and bool(np.all(v == 0))
+
+
+def _structure(p: VehicleParams) -> Structure:
+    """The `Structure` of concrete parameters (a traced field counts as nonzero)."""
+    J = concrete_array(p.inertia)
+    diagonal = J is not None and bool(np.all(J[..., ~np.eye(3, dtype=bool)] == 0))
+    return Structure(drag_only=all(_is_zero(getattr(p, n)) for n in
+                                   ("side_area", "lift_area", "aero_moment")),
+                     diagonal_inertia=diagonal, ideal_motors=_is_zero(p.motor_tau))
+
+
 def _validate(p: VehicleParams) -> None:
     """Check the concrete fields of `p` (traced ones are skipped), turning list / tuple fields
     into float64 arrays in place; a bad value raises `JaxquadError`."""
@@ -118,6 +185,8 @@ def _validate(p: VehicleParams) -> None:
 
     vals = {}
     for f in dataclasses.fields(p):
+        if not f.init:  # `structure`, derived
+            continue
         x = getattr(p, f.name)
         if not is_concrete(x):
             vals[f.name] = None  # traced: validation is skipped

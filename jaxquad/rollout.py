@@ -2,12 +2,16 @@
 
 One data path for everything (CLI, notebooks, Monte Carlo, tuner):
 
-    cfg = RolloutConfig(scenario, controller, ...)        # static structure, hashable
+    cfg = RolloutConfig(scenario, controller, ...)        # what is simulated: static, hashable
     log, metrics = rollout(cfg, gains, params, draw)      # pure; jit / vmap / grad it
+    log, metrics = rollout_batch(cfg, gains, params, draws)  # a batch, laid out for speed
 
 The control law runs every `control_dt` (default 5 ms, 200 Hz) and its rotor command is held
 over `control_dt / dt` physics steps (default dt = 1 ms, 1 kHz) under one `lax.scan` over control
-steps.  `simulate` and `simulate_batch` are the jitted conveniences.
+steps.  How it is computed is chosen here, not by the caller: the physics in component form
+(`dynamics`), the terms the vehicle makes zero left out (`VehicleParams.structure`), batches
+in batch-last blocks spread over the devices (`rollout_batch`), and reverse-mode memory as the
+config's `CheckpointAdjoint` says.  `simulate` and `simulate_batch` are the jitted conveniences.
 """
 
 from __future__ import annotations
@@ -23,37 +27,76 @@ import numpy as np
 from jax import Array
 
 from . import controllers as ctl
-from . import dynamics, guidance, metrics, so3, soa
+from . import dynamics, guidance, metrics, so3
 from . import scenarios as scn
 from .errors import JaxquadError
-from .params import VehicleParams, ardrone2
+from .fence import make_fence
+from .params import VehicleParams, ardrone2, stack_params
 from ._pytree import tie_to
 from .trajectories import Reference
+from .vec import EXP_SMALL_MAX
 
-__all__ = ["RolloutConfig", "Log", "Result", "rollout", "initial_state", "simulate",
-           "simulate_batch", "rollout_batch", "sample_draws", "default_params"]
-
-
-# The physics substeps: `soa.substeps`, `dynamics.step`, or "auto": "soa" where a block of
-# `rollout_batch` has at least SOA_MIN_BATCH vehicles, else "reference".  `rollout_batch` runs
-# an soa block batch-last (`_rollout_block`), which beats the reference physics from 4 vehicles
-# up (padded to `BLOCK_MIN`).  Measured on one device, 4 s, metrics only, M steps/s, reference
-# against soa: Euler, 1 vehicle 3.62 / 2.91, 4: 6.07 / 8.01, 8: 13.3 / 21.7, 16: 14.5 / 32.4,
-# 64: 17.0 / 39.0; RK4, 1: 2.14 / 1.68, 8: 5.55 / 8.58, 64: 7.03 / 18.7 (BENCHMARKS.md,
-# session 23).
-PHYSICS = ("auto", "soa", "reference")
-SOA_MIN_BATCH = 4
-
-
-def auto_physics(width: int, unroll_substeps: bool = False) -> str:
-    """The physics path `physics="auto"` takes for a block of `width` vehicles (always
-    "reference" when the substeps are written out: see `RolloutConfig.unroll_substeps`)."""
-    return "soa" if width >= SOA_MIN_BATCH and not unroll_substeps else "reference"
+__all__ = ["RolloutConfig", "CheckpointAdjoint", "Log", "Result", "rollout", "rollout_batch",
+           "run", "initial_state", "simulate", "simulate_batch", "sample_draws",
+           "default_params", "control_step", "initial_carry", "START_TANGENT_SPEED",
+           "BATCH_CHUNK"]
 
 
 @dataclasses.dataclass(frozen=True)
+class CheckpointAdjoint:
+    """How a reverse-mode gradient through a rollout trades memory for recomputation.
+
+    A gradient stores what the backward pass needs of each control step.  Under
+    `jax.checkpoint` it stores only the step's carry (~40 floats per vehicle) and recomputes
+    the rest in the backward pass; over chunks of steps it stores one carry per chunk, so that
+    memory grows as the square root of the horizon.  The values and gradients are the same
+    for every choice; forward mode and plain rollouts are unaffected.
+
+    Attributes:
+      steps: checkpoint every control step (memory linear in the horizon, ~1 MB per
+        simulated second per 32 vehicles).
+      chunk: if > 0, checkpoint chunks of about this many control steps as well (the largest
+        divisor of the step count not above it); with `steps=False` the fastest choice for
+        hundreds of vehicles.
+    """
+
+    steps: bool = True
+    chunk: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.steps, (bool, np.bool_)):
+            raise JaxquadError(f"CheckpointAdjoint.steps must be True or False (got "
+                               f"{self.steps!r})")
+        if isinstance(self.chunk, bool) or not isinstance(self.chunk, (int, np.integer)) \
+                or self.chunk < 0:
+            raise JaxquadError(f"CheckpointAdjoint.chunk must be an integer >= 0 (got "
+                               f"{self.chunk!r})")
+        object.__setattr__(self, "chunk", int(self.chunk))
+        object.__setattr__(self, "steps", bool(self.steps))
+
+    def chunk_for(self, n_control: int) -> int:
+        """Control steps per checkpointed chunk of an n_control-step flight (0: no chunks)."""
+        if self.chunk <= 0:
+            return 0
+        return max(d for d in range(1, min(self.chunk, n_control) + 1) if n_control % d == 0)
+
+
+# What replaced each RolloutConfig option that no longer exists.
+_REMOVED = {
+    "physics": "the physics layout is chosen from the batch (rollout_batch)",
+    "aerodynamics": "the exact model is chosen from the vehicle (VehicleParams.structure)",
+    "inertia": "the exact model is chosen from the vehicle (VehicleParams.structure)",
+    "motors": "the exact model is chosen from the vehicle (VehicleParams.structure)",
+    "unroll_substeps": "the substeps always run as a loop",
+    "remat_chunk": "adjoint=CheckpointAdjoint(chunk=...)",
+    "remat_steps": "adjoint=CheckpointAdjoint(steps=...)",
+    "measure": "rollout(..., metrics=...)",
+}
+
+
+@dataclasses.dataclass(frozen=True, init=False)
 class RolloutConfig:
-    """Static structure of a rollout (hashable: a new value means a new compilation).
+    """What a rollout simulates (static, hashable: a new value means a new compilation).
 
     Attributes:
       scenario: a `scenarios.Scenario`.
@@ -64,85 +107,37 @@ class RolloutConfig:
       control_dt: control period, s (200 Hz); a whole multiple of dt.
       integrator: "rk4" (RKMK-4) or "euler" (semi-implicit Euler with exp).
       log: return the per-control-step `Log` (False: metrics only, for batched studies).
-      unroll_substeps: write the physics substeps out in the graph instead of an inner loop
-        (measured no faster at run time; the loop's graph, 1/substeps the size, compiles much
-        faster, above all for gradients; `bench` unrolls one control step to count its FLOPs).
-        Reference physics only: written out, the soa substeps are fused across steps and
-        XLA:CPU duplicates each step's work into the next ones' loops (5 substeps at batch 256:
-        25x slower, 0.03 M steps/s measured), so "auto" then takes the reference and "soa"
-        refuses it.
-      aerodynamics: "full" (drag, side force, lift, moments) or "drag" (the drag alone: exact
-        and cheaper when the vehicle's side_area, lift_area and aero_moment are zero, as for the
-        default vehicle; `dynamics.aero_model(params)` says which applies).
-      inertia: "full" or "diagonal" (exact and cheaper when the inertia matrix is diagonal, as
-        for the default vehicle; `dynamics.inertia_model(params)`).
-      motors: "lag" (the first-order motor lag) or "ideal" (exact when motor_tau is zero, as
-        for the default vehicle; `dynamics.motor_model(params)`): the soa physics then computes
-        the rotors' thrust, torques and momentum once per control period instead of in every
-        substep, and its hand adjoint sums their cotangents over the substeps.  The
-        conveniences (`simulate`, the tuner, Monte Carlo, bench, ZN) choose all three from
-        their parameters with `dynamics.exact_models(params)`.
-      physics: "soa" (`soa.substeps`: the equations of `dynamics.step` written with every
-        3-vector as three scalars, which XLA fuses into far fewer loops over a batch; measured
-        at batch 4096: Euler 35 -> 41 M, RK4 14 -> 20 M steps/s; `rollout_batch` runs its soa
-        blocks batch-last, `_rollout_block`), "reference" (`dynamics.step` itself: faster for
-        one vehicle), or "auto" (default: `rollout_batch` takes "soa" for blocks of at least
-        `SOA_MIN_BATCH` vehicles, else "reference"; `rollout` alone, or under a user's own
-        `jax.vmap`, cannot see the batch and runs "auto" as "reference").  All give the same
-        trajectories to float rounding (tests compare them).
-      remat_chunk: if > 0, scan over chunks of about this many control steps, each under
-        `jax.checkpoint`, so a reverse-mode gradient stores one carry per chunk and recomputes
-        inside it: memory ~ sqrt of the horizon instead of linear (the chunk is the largest
-        divisor of the step count not above the value).  Ignored when `log` is True (the log
-        stacks every step anyway).  Small chunks without `remat_steps` (10-30 control steps)
-        are the fastest reverse mode for large batches: each control step is still recomputed
-        once, but the stored carries are a chunk's worth fewer, small enough (under 32 MiB per
-        device) that glibc keeps the block between calls instead of mapping it afresh and
-        faulting in every page.  Measured at 256 draws x 30 s, chunks of 12: the gradient
-        3.4-3.6x a rollout against 4.4-5.1x with `remat_steps`, but compiled in 9.5-17 s
-        against 6.4-12 s (BENCHMARKS.md, session 29; `jaxquad bench`'s "reverse_chunked").
-      remat_steps: run each control step under `jax.checkpoint`, so a reverse-mode gradient
-        stores only the step's carry (~40 floats per vehicle) and recomputes the step's
-        intermediates in its backward pass instead of stacking them (~700 floats per vehicle
-        per step, which then stream through memory).  Measured at 256 vehicles x 30 s: 0.85 s,
-        compiled in 12.5 s, against 1.07 s and 14.3 s with chunks of 100 control steps alone.
-        Memory stays linear in the horizon, ~1 MB per simulated second per 32 vehicles; with
-        `remat_chunk` as well the two nest (memory ~ sqrt of the horizon, slower: 0.86 s,
-        compiled in 18 s).  No effect on forward mode or a plain rollout.
-      adjoint: how a reverse-mode gradient differentiates the physics substeps and the control
-        law: "jax" (default: JAX's derivative, which forward mode needs too) or "hand" (the
-        soa Euler substeps with the drag model use their hand-written adjoint, `soa.substeps`,
-        and the super-twisting law with the corrected surface and rates="fd" its own,
-        `st_adjoint`; other physics paths and controllers keep JAX's).  "hand" is for reverse
-        mode only (forward mode through it raises) and not for derivatives with respect to the
-        vehicle parameters.  The tuner's reverse mode and `bench` take it: measured at 256
-        vehicles x 30 s, the physics' 0.91-1.01 -> 0.87 s, compiled in 15.3-15.7 -> 14.0-14.5 s
-        (BENCHMARKS.md, session 15); the control law's, with chunks of 12 control steps,
-        0.90x the time (session 27).
-      measure: the metrics a run computes (`Metrics` field names); the others come out NaN.
-        None (default): all.  The tuner's gradient measures only its objective's terms:
-        XLA keeps every sum in the rollout's loop whether used or not, and a derivative
-        carries each one's tangents through every step (`metrics.accumulate`).
+      adjoint: a `CheckpointAdjoint`: how a reverse-mode gradient stores and recomputes.
     """
 
     scenario: Any
     controller: Any
-    duration: float | None = None
-    dt: float = 1e-3
-    control_dt: float = 5e-3
-    integrator: str = "rk4"
-    log: bool = True
-    unroll_substeps: bool = False
-    remat_chunk: int = 0
-    remat_steps: bool = False
-    aerodynamics: str = "full"
-    inertia: str = "full"
-    motors: str = "lag"
-    physics: str = "auto"
-    adjoint: str = "jax"
-    measure: tuple[str, ...] | None = None
+    duration: float | None
+    dt: float
+    control_dt: float
+    integrator: str
+    log: bool
+    adjoint: CheckpointAdjoint
 
-    def __post_init__(self) -> None:
+    def __init__(self, scenario, controller, duration=None, dt=1e-3, control_dt=5e-3,
+                 integrator="rk4", log=True, adjoint=None, **removed):
+        if removed:
+            name = sorted(removed)[0]
+            if name in _REMOVED:
+                raise JaxquadError(f"RolloutConfig has no option {name!r}: "
+                                   f"{_REMOVED[name]}")
+            raise JaxquadError(f"RolloutConfig has no option {name!r}")
+        adjoint = CheckpointAdjoint() if adjoint is None else adjoint
+        if not isinstance(adjoint, CheckpointAdjoint):
+            raise JaxquadError(f"adjoint must be a CheckpointAdjoint (got "
+                               f"{type(adjoint).__name__})")
+        for k, v in dict(scenario=scenario, controller=controller, duration=duration, dt=dt,
+                         control_dt=control_dt, integrator=integrator, log=log,
+                         adjoint=adjoint).items():
+            object.__setattr__(self, k, v)
+        self._check()
+
+    def _check(self) -> None:
         if not (0 < self.dt < math.inf and 0 < self.control_dt < math.inf):  # NaN fails too
             raise JaxquadError(f"dt and control_dt must be finite and > 0 (got {self.dt}, "
                                f"{self.control_dt})")
@@ -153,54 +148,35 @@ class RolloutConfig:
         if self.integrator not in dynamics.INTEGRATORS:
             raise JaxquadError(f"unknown integrator {self.integrator!r}; choose one of "
                                f"{', '.join(dynamics.INTEGRATORS)}")
-        if self.aerodynamics not in dynamics.AERO_MODELS:
-            raise JaxquadError(f"unknown aerodynamic model {self.aerodynamics!r}; choose one of "
-                               f"{', '.join(dynamics.AERO_MODELS)}")
-        if self.inertia not in dynamics.INERTIA_MODELS:
-            raise JaxquadError(f"unknown inertia model {self.inertia!r}; choose one of "
-                               f"{', '.join(dynamics.INERTIA_MODELS)}")
-        if self.motors not in dynamics.MOTOR_MODELS:
-            raise JaxquadError(f"unknown motor model {self.motors!r}; choose one of "
-                               f"{', '.join(dynamics.MOTOR_MODELS)}")
-        if self.physics not in PHYSICS:
-            raise JaxquadError(f"unknown physics implementation {self.physics!r}; choose one "
-                               f"of {', '.join(PHYSICS)}")
-        if self.adjoint not in soa.ADJOINTS:
-            raise JaxquadError(f"unknown adjoint {self.adjoint!r}; choose one of "
-                               f"{', '.join(soa.ADJOINTS)}")
-        if self.physics == "soa" and self.unroll_substeps:
-            raise JaxquadError("unroll_substeps=True needs physics='reference' or 'auto': the "
-                               "soa substeps run in a loop (written out they are ~25x slower)")
         if not 0 < self.total_time < math.inf:
             raise JaxquadError(f"duration must be finite and > 0 (got {self.total_time})")
         if self.duration is not None and self.duration != self.scenario.duration:
-            # as simulate(duration=...): the metrics' transient capped at half the flight (a
-            # flight shorter than it measured nothing and reported RMSE 0), gusts moved in
+            # the metrics' transient capped at half the flight, gusts moved in
             object.__setattr__(self, "scenario", scn.with_duration(self.scenario,
                                                                    self.duration))
         if self.n_control < 1:
             raise JaxquadError(f"duration {self.total_time} s is shorter than one control step "
                                f"({self.control_dt} s)")
-        if self.measure is not None:
-            m = (self.measure,) if isinstance(self.measure, str) else tuple(self.measure)
-            metrics.sums_for(m)  # names checked here
-            object.__setattr__(self, "measure", m)
 
-    @property
-    def sums(self) -> frozenset[str] | None:
-        """The metric sums a run accumulates (`metrics.sums_for(measure)`)."""
-        return metrics.sums_for(self.measure)
+    def replace(self, **changes) -> "RolloutConfig":
+        """A copy with some fields changed (validated)."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        fields.update(changes)
+        return RolloutConfig(**fields)
 
     @property
     def total_time(self) -> float:
+        """The flight's length, s."""
         return float(self.scenario.duration if self.duration is None else self.duration)
 
     @property
     def substeps(self) -> int:
+        """Physics steps per control step."""
         return int(round(self.control_dt / self.dt))
 
     @property
     def n_control(self) -> int:
+        """Control steps in the flight."""
         return int(round(self.total_time / self.control_dt))
 
 
@@ -298,9 +274,10 @@ def _finite(state: dynamics.State, batch_last: bool = False) -> Array:
     return jnp.all(jnp.stack([per_run(x) for x in state]), axis=0)
 
 
-def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
-                   state0: dynamics.State | None = None) -> tuple:
-    """(state, controller state, metrics accumulator) before the first control step."""
+def initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
+                  state0: dynamics.State | None = None) -> tuple:
+    """(state, controller state, metrics accumulator) before the first control step of one
+    vehicle (the carry `control_step` advances)."""
     dtype = jnp.zeros(()).dtype
     x0 = (initial_state(cfg.scenario, params, dtype, cfg.controller.heading)
           if state0 is None else state0)
@@ -311,8 +288,7 @@ def _initial_carry(cfg: RolloutConfig, gains: Any, params: VehicleParams,
 def _disturbance(fam: Any, draw: Any, batch_last: bool) -> tuple[Callable, Callable]:
     """(wind(t, p), exogenous(t, p)) of one draw, or of a batch-last block of draws: called
     directly for a family that evaluates blocks (`Disturbance.batch_last`, the built-in ones),
-    else under a vmap over the last axis (its transposes are of the (3, B) inputs and outputs
-    only)."""
+    else under a vmap over the last axis."""
     def exo(d, t, p):
         return dynamics.Exogenous(fam.wind(d, t, p), fam.force(d, t, p), fam.torque(d, t, p))
 
@@ -324,95 +300,73 @@ def _disturbance(fam: Any, draw: Any, batch_last: bool) -> tuple[Callable, Calla
             (lambda t, p: over(exo)(draw, t, p)))
 
 
-def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array,
-                  batch_last: bool = False):
-    """One control period: reference, control law, mixer, then `substeps` physics steps.
+def _control_law(cfg: RolloutConfig, gains, params, cs, x, ref, batch_last: bool, fence):
+    """The controller's update for one vehicle or a batch-last block; returns (controller
+    state, output, the reference with the block's last axis where batch-last)."""
+    con, dtc = cfg.controller, cfg.control_dt
+    upd = functools.partial(con.update, fence=fence) if con.takes_fence else con.update
+    if not batch_last:
+        cs, out = upd(gains, params, cs, x, ref, dtc)
+    elif con.batch_last:  # one reference: a last axis of 1 broadcasts
+        ref = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[..., None], ref)
+        cs, out = upd(gains, params, cs, x, ref, dtc)
+    else:  # a one-vehicle-only controller: vmapped over the block's last axis
+        n = x.p.shape[-1]
+        p_n = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, a.shape[:-1] + (n,)), params)
+        cs, out = jax.vmap(upd, in_axes=(-1, -1, -1, -1, None, None), out_axes=-1)(
+            gains, p_n, cs, x, ref, dtc)
+        ref = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[..., None], ref)
+    return cs, out, ref
+
+
+def control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array,
+                 sums: frozenset[str] | None = None, batch_last: bool = False):
+    """One control period: reference, control law, mixer, then `cfg.substeps` physics steps.
 
     Args:
       cfg: static `RolloutConfig`.
       inputs: (gains, params, draw), constant over the flight.
-      carry: (State, controller state, metrics Accumulator).
+      carry: (State, controller state, metrics Accumulator) (`initial_carry`).
       k: the control-step index (int scalar).
-      batch_last: the inputs and carry are a block of vehicles, batch-last (`_rollout_block`):
-        the physics is `soa.substeps` on (B,) components and everything else the one-vehicle
-        code on component-first arrays, (3, B) vectors and (3, 3, B) matrices.
+      sums: the metric sums to accumulate (`metrics.sums_for`; None: all).
+      batch_last: the inputs and carry are a block of vehicles, batch-last (`rollout_batch`):
+        (3, B) vectors and (3, 3, B) matrices.
 
     Returns:
       (next carry, `Log` entry or None).
     """
     gains, params, draw = inputs
-    sc, con = cfg.scenario, cfg.controller
-    fam, trj = sc.disturbance, sc.trajectory
+    sc = cfg.scenario
     dtype = jnp.zeros(()).dtype
-    dtc, dt, nsub = cfg.control_dt, cfg.dt, cfg.substeps
+    dt = cfg.dt
     x, cs, acc = carry
-    t = k.astype(dtype) * dtc
-    ref = trj(t)
-    wind, exogenous = _disturbance(fam, draw, batch_last)
-    # The state and the control output feed much of the step, and the controller's own shared
-    # values much of it: each divided by a run-time 1 (`soa._fence`, `Controller.takes_fence`)
-    # is computed once instead of in every loop that reads it.  Measured at the tuner's 32
-    # draws x 30 s: its reverse-mode gradient 79-85 -> 59-61 ms (BENCHMARKS.md, session 23).
-    # Only where JAX differentiates (`soa.grad_fence`): a plain rollout ran 0.91x the time
-    # without them at 256 draws x 30 s, 0.96x (Euler) at 4096 (session 27).
-    one = (k < cfg.n_control).astype(dtype)
-    fence = functools.partial(soa.grad_fence, one=one)
+    t = k.astype(dtype) * cfg.control_dt
+    ref = sc.trajectory(t)
+    wind, exogenous = _disturbance(sc.disturbance, draw, batch_last)
+    # the step's shared values computed once (`jaxquad.fence`)
+    fence = make_fence((k < cfg.n_control).astype(dtype))
     x = fence(x)
-    update = con.update
-    if cfg.adjoint == "hand" and con.hand_update is not None:
-        update = con.hand_update  # the control law's hand-written adjoint (`st_adjoint`)
-    update = functools.partial(update, fence=fence) if con.takes_fence else update
-    if not batch_last:
-        cs, out = update(gains, params, cs, x, ref, dtc)
-    elif con.batch_last:  # one reference: a last axis of 1 broadcasts
-        ref = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[..., None], ref)
-        cs, out = update(gains, params, cs, x, ref, dtc)
-    else:  # a one-vehicle-only controller: vmapped over the block's last axis
-        n = x.p.shape[-1]
-        p_n = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, a.shape[:-1] + (n,)), params)
-        cs, out = jax.vmap(update, in_axes=(-1, -1, -1, -1, None, None), out_axes=-1)(
-            gains, p_n, cs, x, ref, dtc)
-        ref = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[..., None], ref)
+    cs, out, ref = _control_law(cfg, gains, params, cs, x, ref, batch_last, fence)
     out = fence(out)
     f_cmd = dynamics.allocate(params, out.thrust, out.torque)
     f_sat, sat_rotor = dynamics.saturate(params, f_cmd)
     f_cmd, f_sat = fence((f_cmd, f_sat))
-    motor = dynamics.motor_coefficients(params, dt)  # once per control step, not per substep
-
-    def physics(xs, i, renormalize):  # one physics step with the command held
-        ti = t + i * dt
-        return dynamics.step(params, xs, f_sat, exogenous(ti, xs.p), dt, cfg.integrator,
-                             renormalize=renormalize, aero=cfg.aerodynamics, motor=motor)
-
-    if cfg.physics == "soa" or batch_last:
-        x_new = soa.substeps(params, x, f_sat, exogenous,
-            t, dt, nsub, cfg.integrator, cfg.aerodynamics, cfg.inertia, motor,
-            adjoint=(cfg.adjoint if soa.hand_adjoint_applies(cfg.integrator, cfg.aerodynamics)
-                     else "jax"), motors=cfg.motors)
-        x_new = x_new._replace(R=so3.reorthonormalize_rotation(x_new.R))
-    elif cfg.unroll_substeps:
-        x_new = x
-        for i in range(nsub):
-            x_new = physics(x_new, i, i == nsub - 1)
-    else:
-        x_new = jax.lax.fori_loop(0, nsub, lambda i, xs: physics(xs, i, False), x)
-        x_new = x_new._replace(R=so3.reorthonormalize_rotation(x_new.R))
-    # A run beyond the integrators' attitude range (|Omega| dt > 1 rad, `so3.exp_small`) is a
-    # tumbling vehicle: counted as failed like a non-finite one.
+    x_new = dynamics.substeps(params, x, f_sat, exogenous, t, dt, cfg.substeps, cfg.integrator)
+    x_new = x_new._replace(R=so3.reorthonormalize_rotation(x_new.R))
+    # A run beyond the integrators' attitude range (|Omega| dt > 1 rad) is a tumbling vehicle:
+    # counted as failed like a non-finite one.
     finite = _finite(x_new, batch_last) & (so3.dot(x_new.Omega, x_new.Omega) * dt * dt
-                               <= so3.EXP_SMALL_MAX ** 2)
+                                           <= EXP_SMALL_MAX ** 2)
     acc = metrics.accumulate(acc, t=t, counting=t >= sc.transient, p=x.p, p_d=ref.p,
                              v_d=ref.v, R=x.R, R_d=out.R_d, f_cmd=f_cmd, f_sat=f_sat,
-                             saturated=sat_rotor | out.un_saturated, finite=finite,
-                             sums=cfg.sums)
+                             saturated=sat_rotor | out.un_saturated, finite=finite, sums=sums)
     # A failed run is frozen at its last finite state (no NaN/Inf reaches the gradient).
     x_next = jax.tree_util.tree_map(lambda a, b: jnp.where(acc.failed, a, b), x, x_new)
     ys = None
     if cfg.log:
         ys = Log(t=t, p=x.p, v=x.v, R=x.R, R_d=out.R_d, Omega=x.Omega, Omega_d=out.Omega_d,
                  ref=ref, s_n=out.s_n, s_a=out.s_a, u_n=out.u_n, u_a=out.u_a,
-                 thrust=out.thrust, rotor=f_sat,
-                 yaw=jnp.arctan2(x.R[1, 0], x.R[0, 0]),
+                 thrust=out.thrust, rotor=f_sat, yaw=jnp.arctan2(x.R[1, 0], x.R[0, 0]),
                  wind=wind(t, x.p), sat_rotor=sat_rotor, sat_un=out.un_saturated)
         if batch_last:  # every entry per vehicle, the shared time and reference too
             n = x.p.shape[-1]
@@ -421,16 +375,42 @@ def _control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array,
     return (x_next, cs, acc), ys
 
 
-def _chunk(cfg: RolloutConfig) -> int:
-    """Control steps per checkpointed chunk (0: no checkpointing)."""
-    n = cfg.n_control
-    if cfg.remat_chunk <= 0 or cfg.log:
-        return 0
-    return max(d for d in range(1, min(cfg.remat_chunk, n) + 1) if n % d == 0)
+def _flight(cfg: RolloutConfig, inputs: tuple, carry0: tuple, sums, batch_last: bool = False
+            ) -> Result:
+    """The scan over control steps from `carry0`, for one vehicle or a batch-last block; its
+    log has the control steps on the leading axis."""
+    # Tied to every input: under jax.jvp / grad the carry's tangents, and under a vmap its
+    # batch axis, are there from the first step, so the scan body is differentiated and
+    # batched once, not twice (`tie_to`).
+    x0, c0, acc0 = tie_to(inputs, carry0)
+    # settled after the tie: sums without a derivative start without a tangent (and batched)
+    carry0 = (x0, c0, metrics.settle(acc0, sums))
+    step = functools.partial(control_step, cfg, inputs, sums=sums, batch_last=batch_last)
+    if cfg.adjoint.steps:
+        # prevent_cse=False: under lax.scan, CSE cannot merge the recomputation away
+        step = jax.checkpoint(step, prevent_cse=False)
+    n, c = cfg.n_control, cfg.adjoint.chunk_for(cfg.n_control)
+    if c:
+        @functools.partial(jax.checkpoint, prevent_cse=False)
+        def chunk(carry, ks):
+            return jax.lax.scan(step, carry, ks)
+
+        (_, _, acc), log = jax.lax.scan(chunk, carry0, jnp.arange(n).reshape(n // c, c))
+        if log is not None:
+            log = jax.tree_util.tree_map(lambda a: a.reshape((n,) + a.shape[2:]), log)
+    else:
+        (_, _, acc), log = jax.lax.scan(step, carry0, jnp.arange(n))
+    return Result(log, metrics.summarize(acc, cfg.control_dt, sums))
+
+
+def _sums(names) -> frozenset[str] | None:
+    if names is None:
+        return None
+    return metrics.sums_for((names,) if isinstance(names, str) else tuple(names))
 
 
 def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
-            state0: dynamics.State | None = None) -> Result:
+            state0: dynamics.State | None = None, *, metrics=None) -> Result:
     """Simulate one closed-loop flight.
 
     Args:
@@ -439,83 +419,39 @@ def rollout(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any,
       params: `VehicleParams`.
       draw: a disturbance draw of `cfg.scenario.disturbance` (`sample(key)` or `nominal()`).
       state0: initial `State` (default: `initial_state`).
+      metrics: the `metrics.Metrics` fields to compute (the others come out NaN); None: all.
+        A gradient then carries no tangents for the others.
 
     Returns:
       `Result(log, metrics)`; `log` is None when cfg.log is False.
     """
-    _check_models(cfg, params)
-    return _flight(cfg, (gains, params, draw), _initial_carry(cfg, gains, params, state0))
-
-
-def _check_models(cfg: RolloutConfig, params: VehicleParams) -> None:
-    if cfg.aerodynamics == "drag" and dynamics._beyond_drag(params):
-        raise JaxquadError("aerodynamics='drag' ignores this vehicle's side_area, lift_area or "
-                           "aero_moment; use aerodynamics='full'")
-    if cfg.inertia == "diagonal" and dynamics._off_diagonal(params):
-        raise JaxquadError("inertia='diagonal' ignores this vehicle's products of inertia; use "
-                           "inertia='full'")
-    if cfg.motors == "ideal" and dynamics._lagging(params):
-        raise JaxquadError("motors='ideal' ignores this vehicle's motor_tau; use motors='lag'")
-
-
-def _flight(cfg: RolloutConfig, inputs: tuple, carry0: tuple, batch_last: bool = False
-            ) -> Result:
-    """The scan over control steps from `carry0`, for one vehicle or a batch-last block
-    (`_control_step`); its log has the control steps on the leading axis."""
-    # Tied to every input (`tie_to`): under jax.jvp / grad the carry's tangents, and under a
-    # vmap over draws its batch axis, are there from the first step, so the scan body is
-    # differentiated and batched once, not twice (batch-4096 RK4 rollout traced in 0.7 s, was
-    # 1.0 s; the tuner's gradient 2.0 s, was 3.5 s; measured on a 2-core AMD EPYC).
-    x0, c0, acc0 = tie_to(inputs, carry0)
-    # settled after the tie: sums without a derivative start without a tangent (and batched)
-    carry0 = (x0, c0, metrics.settle(acc0, cfg.sums))
-    step = functools.partial(_control_step, cfg, inputs, batch_last=batch_last)
-    if cfg.remat_steps:
-        # prevent_cse=False: under lax.scan, CSE cannot merge the recomputation away
-        step = jax.checkpoint(step, prevent_cse=False)
-    n, c = cfg.n_control, _chunk(cfg)
-    if c:
-        # prevent_cse=False as for the steps: under the scan nothing can merge the recompute
-        # away, and the barriers only cost (chunks of 12 at 256 draws x 30 s: the gradient's
-        # XLA compile 10.3-12.6 s against 12.0-15.2 s with them; BENCHMARKS.md, session 25)
-        @functools.partial(jax.checkpoint, prevent_cse=False)
-        def chunk(carry, ks):
-            return jax.lax.scan(step, carry, ks)[0], None
-
-        (_, _, acc), log = jax.lax.scan(chunk, carry0, jnp.arange(n).reshape(n // c, c))
-    else:
-        (_, _, acc), log = jax.lax.scan(step, carry0, jnp.arange(n))
-    return Result(log, metrics.summarize(acc, cfg.control_dt, cfg.sums))
+    return _flight(cfg, (gains, params, draw), initial_carry(cfg, gains, params, state0),
+                   _sums(metrics))
 
 
 # A batch-last block has at least this many vehicles (padded): one AVX2 vector of float32, and
 # never 3 or 4, so that a one-vehicle (3,) or (4,) constant cannot broadcast silently against
 # the vehicle axis (with any other width that mistake raises).
 BLOCK_MIN = 8
+# Narrower batches run as a vmap of the one-vehicle rollout: padding them to a block costs more
+# than the block's layout gains.
+_BLOCK_FROM = 4
 
 
 def _rollout_block(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: Any,
-                   axes: tuple, state0: dynamics.State | None) -> Result:
-    """`jax.vmap(rollout)` of one block on the soa physics, computed batch-last: every leaf of
-    the inputs and the carry gets the vehicles on its last axis, so the one-vehicle control law
-    runs on (3, B) vectors and (3, 3, B) matrices (its 3-vector algebra, `so3`, reads
-    components along the first axes) and the soa physics on (B,) components.  Under `vmap` the
-    same values are (B, 3) and (B, 3, 3), whose entries XLA:CPU reads with strides and
-    shuffles; batch-last, each is a contiguous row.  Measured (2-core AMD EPYC, 30 s, the
-    tuner's objective): the rollout 2.5x faster at 32 draws and 1.7x at 256, its reverse-mode
-    gradient 1.2x and 1.1x; batch 4096 in blocks of 256 per device: 1.4x (BENCHMARKS.md,
-    session 23).  The same values to float rounding (tests compare it with `jax.vmap(rollout)`).
-    The disturbance families evaluate the block batch-last too (`_disturbance`): under a `vmap`
-    their draws' (3, 4, B) leaves were computed on vehicle-major, a layout XLA kept in gradients
-    (the chunked gradient 7 % slower, BENCHMARKS.md session 26).
+                   axes: tuple, state0: dynamics.State | None, sums) -> Result:
+    """`jax.vmap(rollout)` of one block computed batch-last: every leaf of the inputs and the
+    carry gets the vehicles on its last axis, so the one-vehicle control law runs on (3, B)
+    vectors and (3, 3, B) matrices (`so3` reads components along the first axes) and the
+    physics on (B,) components.  Under `vmap` the same values are (B, 3) and (B, 3, 3), whose
+    entries XLA:CPU reads with strides; batch-last, each is a contiguous row.  The same values
+    to float rounding.
 
     Unbatched gains are broadcast over the block, so that a reverse-mode gradient accumulates
-    one cotangent per vehicle in its loop and sums them once, after it (a sum over the vehicles
-    in every step's transpose otherwise: measured 13 % slower at 256 draws x 30 s).
+    one cotangent per vehicle in its loop and sums them once, after it.
     """
     g_ax, p_ax = axes
     s_ax = None if state0 is None else 0
-    _check_models(cfg, params)
     n = jax.tree_util.tree_leaves(draws)[0].shape[0]
     width = max(n, BLOCK_MIN)
 
@@ -525,7 +461,7 @@ def _rollout_block(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws:
 
     gains, params, state0 = pad(gains, g_ax == 0), pad(params, p_ax == 0), pad(state0, True)
     draws = pad(draws, True)
-    carry0 = jax.vmap(lambda g, p, d, s0: _initial_carry(cfg, g, p, s0),
+    carry0 = jax.vmap(lambda g, p, d, s0: initial_carry(cfg, g, p, s0),
                       in_axes=(g_ax, p_ax, 0, s_ax))(gains, params, draws, state0)
 
     def last(tree):  # leading batch axis -> last
@@ -538,18 +474,18 @@ def _rollout_block(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws:
     g = last(gains) if g_ax == 0 else tmap(
         lambda a: jnp.broadcast_to(jnp.asarray(a)[..., None], jnp.shape(a) + (width,)), gains)
     p = last(params) if p_ax == 0 else tmap(lambda a: jnp.asarray(a)[..., None], params)
-    log, m = _flight(cfg, (g, p, last(draws)), last(carry0), batch_last=True)
+    log, m = _flight(cfg, (g, p, last(draws)), last(carry0), sums, batch_last=True)
     return Result(None if log is None else first(log), first(m))
 
 
-BATCH_CHUNK = 256  # vehicles per block in rollout_batch (batch-last too: BENCHMARKS.md, s. 23)
+BATCH_CHUNK = 256  # vehicles per block in rollout_batch: a block's working set stays in cache
 
 
 def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: Any,
                   axes: tuple = (None, None), state0: dynamics.State | None = None,
-                  chunk: int | None = None, devices: Any = "all") -> Result:
+                  chunk: int | None = None, devices: Any = "all", *, metrics=None) -> Result:
     """Simulate a batch of flights: `jax.vmap(rollout)` over draws (and gains / params), to
-    float rounding; its soa blocks are computed batch-last (`_rollout_block`).
+    float rounding, computed in batch-last blocks spread over the devices.
 
     Args:
       cfg: static `RolloutConfig`.
@@ -557,36 +493,39 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
       draws: disturbance draws with a leading batch axis B.
       axes: (gains axis, params axis), each None or 0.
       state0: initial states with a leading axis B (default: `initial_state` of each).
-      chunk: vehicles per block (default `BATCH_CHUNK`); a larger batch runs as a
-        `lax.map` over blocks (padded), which keeps each block's working set in cache: measured
-        6.2 M steps/s at batch 4096 in blocks of 256 against 3.9 M as one block.
+      chunk: vehicles per block (default `BATCH_CHUNK`); a larger batch runs as a `lax.map`
+        over blocks (padded).
       devices: "all" (default) splits the batch evenly over every device of the default
         backend with `shard_map` (padded to a multiple of their count), None runs it on one;
         a list of devices uses those.  On a CPU the `jaxquad` command line makes one device
-        per core (`XLA_FLAGS=--xla_force_host_platform_device_count`); XLA:CPU runs one
-        device's program on one core, so this is what puts a second core to work (measured
-        7.7 -> 18.1 M steps/s at batch 4096 on 2 cores).
+        per core: XLA:CPU runs one device's program on one core.
+      metrics: as in `rollout`.
 
     Returns:
       `Result` whose leaves have a leading axis B (log: (B, steps, ...)).
     """
-    g_ax, p_ax = axes
-    s_ax = None if state0 is None else 0
+    sums = _sums(metrics)
     n = jax.tree_util.tree_leaves(draws)[0].shape[0]
     devs = _devices(devices)
     if len(devs) > 1 and n >= len(devs):
-        return _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n)
+        return _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n, sums)
+    return _local_batch(cfg, gains, params, draws, axes, state0, chunk, n, sums)
+
+
+def _local_batch(cfg, gains, params, draws, axes, state0, chunk, n, sums) -> Result:
+    """`rollout_batch` on one device."""
+    g_ax, p_ax = axes
+    s_ax = None if state0 is None else 0
     c = BATCH_CHUNK if chunk is None else int(chunk)
-    if cfg.physics == "auto":  # the width of one block decides
-        cfg = dataclasses.replace(cfg, physics=auto_physics(n if c <= 0 else min(n, c),
-                                                            cfg.unroll_substeps))
-    if cfg.physics == "soa":
-        def run(cfg, gains, params, draws, state0):
-            return _rollout_block(cfg, gains, params, draws, axes, state0)
+    if (n if c <= 0 else min(n, c)) >= _BLOCK_FROM:
+        def run_block(gains, params, draws, state0):
+            return _rollout_block(cfg, gains, params, draws, axes, state0, sums)
     else:
-        run = jax.vmap(rollout, in_axes=(None, g_ax, p_ax, 0, s_ax))
+        run_block = jax.vmap(lambda g, p, d, s: _flight(cfg, (g, p, d),
+                                                        initial_carry(cfg, g, p, s), sums),
+                             in_axes=(g_ax, p_ax, 0, s_ax))
     if c <= 0 or n <= c:
-        return run(cfg, gains, params, draws, state0)
+        return run_block(gains, params, draws, state0)
     blocks = -(-n // c)
 
     def blocked(tree, batched: bool):
@@ -597,12 +536,10 @@ def rollout_batch(cfg: RolloutConfig, gains: Any, params: VehicleParams, draws: 
 
     xs = (blocked(gains, g_ax == 0), blocked(params, p_ax == 0), blocked(draws, True),
           blocked(state0, s_ax == 0))
-    g_fixed = None if g_ax == 0 else gains
-    p_fixed = None if p_ax == 0 else params
 
     def block(x):
         g, p, d, s0 = x
-        return run(cfg, g if g_ax == 0 else g_fixed, p if p_ax == 0 else p_fixed, d, s0)
+        return run_block(g if g_ax == 0 else gains, p if p_ax == 0 else params, d, s0)
 
     out = jax.lax.map(block, xs)
     return jax.tree_util.tree_map(lambda a: a.reshape((blocks * c,) + a.shape[2:])[:n], out)
@@ -626,7 +563,7 @@ def _devices(devices: Any) -> list:
     return list(devices)
 
 
-def _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n) -> Result:
+def _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n, sums) -> Result:
     """`rollout_batch` with the batch axis split over `devs` by `shard_map`: each device runs
     the one-device path on its share; nothing is communicated but the inputs and results."""
     from jax.sharding import Mesh, PartitionSpec as P
@@ -646,8 +583,11 @@ def _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n) -> R
     batched = (g_ax == 0, p_ax == 0, True, state0 is not None)
     args = tuple(pad(a, b) for a, b in zip(args, batched))
 
+    def d_n(d):
+        return jax.tree_util.tree_leaves(d)[0].shape[0]
+
     def local(g, p, d, s0):
-        return rollout_batch(cfg, g, p, d, axes, s0, chunk, devices=None)
+        return _local_batch(cfg, g, p, d, axes, s0, chunk, d_n(d), sums)
 
     # check_vma=False: the single-vehicle code does not know the mesh axis, and its scans'
     # carries start from replicated values (initial states built from shared params).  The
@@ -657,6 +597,17 @@ def _sharded_batch(cfg, gains, params, draws, axes, state0, chunk, devs, n) -> R
                        out_specs=P("vehicles"), check_vma=False)
     out = fn(*args)
     return jax.tree_util.tree_map(lambda a: a[:n], out)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def run(cfg: RolloutConfig, gains: Any, params: VehicleParams, draw: Any) -> Result:
+    """`rollout(cfg, gains, params, draw)` jitted (compiled once per configuration)."""
+    return rollout(cfg, gains, params, draw)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _run_batch(cfg, gains, params, draws, axes):
+    return rollout_batch(cfg, gains, params, draws, axes)
 
 
 def sample_draws(family, key: Array, n: int | None = None):
@@ -672,17 +623,9 @@ def sample_draws(family, key: Array, n: int | None = None):
     """
     if n is None:
         return family.sample(key)
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise JaxquadError(f"n must be a positive integer (got {n!r})")
     return jax.vmap(family.sample)(jax.random.split(key, n))
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _run(cfg, gains, params, draw):
-    return rollout(cfg, gains, params, draw)
-
-
-@functools.partial(jax.jit, static_argnums=(0, 4))
-def _run_batch(cfg, gains, params, draws, axes):
-    return rollout_batch(cfg, gains, params, draws, axes)
 
 
 def _resolve(scenario, controller, gains, params, wind, duration):
@@ -731,7 +674,7 @@ def _stack_params(items):
     for i, p in enumerate(items):
         if not isinstance(p, VehicleParams):
             raise JaxquadError(f"params[{i}] must be a VehicleParams (got {type(p).__name__})")
-    return _stack(items, "params")
+    return stack_params(items)
 
 
 def _per_run(value, n: int, what: str, stack):
@@ -794,10 +737,9 @@ def simulate(scenario="circle", controller="st", gains=None, params=None, key=No
       >>> float(res.metrics.rmse_m)  # doctest: +SKIP
     """
     sc, con, gains, params = _resolve(scenario, controller, gains, params, wind, duration)
-    cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log,
-                        **dynamics.exact_models(params))
+    cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log)
     draw = sc.disturbance.nominal() if key is None else sc.disturbance.sample(key)
-    return _run(cfg, gains, params, draw)
+    return run(cfg, gains, params, draw)
 
 
 def simulate_batch(scenario="circle", controller="st", gains=None, params=None, key=None,
@@ -835,8 +777,7 @@ def simulate_batch(scenario="circle", controller="st", gains=None, params=None, 
     if batch_params:
         params = _per_run(params, n, "params", _stack_params)
     sc, con, gains, params = _resolve(scenario, con0, gains, params, wind, duration)
-    cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log,
-                        **dynamics.exact_models(params))  # any() over every run
+    cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log)
     key = jax.random.key(0) if key is None else key
     draws = sample_draws(sc.disturbance, key, n)
     return _run_batch(cfg, gains, params, draws, (0 if batch_gains else None,

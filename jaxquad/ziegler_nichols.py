@@ -376,8 +376,7 @@ def flight_sims(kp_a: float, kd_a: float, params: VehicleParams | None = None,
 
     sc = scenarios.get(scenario, duration=duration)
     params = rollout.default_params() if params is None else params
-    cfg = rollout.RolloutConfig(sc, controllers.pd(), None, dt, control_dt, integrator, True,
-                                **dynamics.exact_models(params))
+    cfg = rollout.RolloutConfig(sc, controllers.pd(), None, dt, control_dt, integrator, True)
     draw = sc.disturbance.nominal()
 
     def run(kp_n, kd_n):

@@ -6,7 +6,7 @@ import tempfile
 import jax
 import pytest
 
-from jaxquad.devices import _REGION_FLAG, _jaxlib_at_least, use_cpu_cores
+from jaxquad.devices import REGION_FLAG, jaxlib_at_least, use_cpu_cores
 
 # One JAX CPU device for the suite, in-process and in the CLI subprocesses tests start (they
 # inherit JAXQUAD_CPU_DEVICES), so that both see the same devices (results are bit-reproducible
@@ -35,8 +35,8 @@ def _default_xla_flag(flag: str, value: str) -> None:
 # Likewise XLA's own copy insertion: the region analysis that `use_cpu_cores` turns on makes
 # those gradients compile ~1.8x slower again (session 6: 25.7 -> 46.6 s for the float64 one
 # of test_tuning; the suite took 14.6 min with it).  Tested shipped in the same subprocess.
-if _jaxlib_at_least(0, 5):
-    _default_xla_flag(_REGION_FLAG, "false")
+if jaxlib_at_least(0, 5):
+    _default_xla_flag(REGION_FLAG, "false")
 # And LLVM's optimization level: the suite checks values, not speed (`jaxquad bench` measures
 # that), and spends more than half its time compiling.  At level 0 the kernels run slower but
 # compile faster: 5 of the heaviest test files took 244 s against 310 s (session 11), all

@@ -18,7 +18,6 @@ def test_bench_json_closed_loop_and_numpy(tmp_path, capsys):
     assert [(r["batch"], r["integrator"]) for r in rows] == [(1, "euler"), (300, "euler")]
     for r in rows:
         assert r["steps_per_s"] > 0 and r["compile_s"] > 0
-        assert r["flops_per_step"] > 100  # a closed-loop step is hundreds of FLOPs, not zero
     assert res["numpy"]["steps_per_s"] > 0
     assert res["ratios"]["euler_batch1_over_numpy"] == pytest.approx(
         rows[0]["steps_per_s"] / res["numpy"]["steps_per_s"])

@@ -266,9 +266,9 @@ def test_bad_controller_options_are_refused_where_the_controller_is_built(factor
 @pytest.mark.parametrize("options", [{}, {"rates": "jvp"}, {"surface": "paper"}])
 def test_st_update_fences_its_shared_values_without_changing_them(options):
     """`Controller.takes_fence`: the ST update applies the rollout's `fence` to its shared
-    values (a division by a run-time 1 there, `soa._fence`), and that changes no value."""
+    values (`jaxquad.fence`), and that changes no value."""
     from jaxquad import rollout as ro
-    from jaxquad import soa
+    from jaxquad.fence import make_fence
 
     con = C.make("st", **options)
     assert con.takes_fence and not C.make("pd").takes_fence
@@ -284,7 +284,7 @@ def test_st_update_fences_its_shared_values_without_changing_them(options):
 
     def fence(tree):
         calls.append(1)
-        return soa._fence(tree, jnp.float32(1.0))
+        return make_fence(jnp.float32(1.0))(tree)
 
     plain = con.update(gains, params, cs, state, ref, 5e-3)
     fenced = con.update(gains, params, cs, state, ref, 5e-3, fence=fence)

@@ -15,14 +15,12 @@ from jaxquad.params import ardrone2
 
 
 def _load():
-    try:
-        return importlib.import_module("jaxquad.bench.numpy_loop")
-    except ImportError:  # jaxquad/bench/ without its __init__.py: load the file directly
-        path = pathlib.Path(__file__).parents[1] / "jaxquad" / "bench" / "numpy_loop.py"
-        spec = importlib.util.spec_from_file_location("_numpy_loop", path)
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        return mod
+    """The NumPy closed loop of benchmarks/ (not part of the package: an independent oracle)."""
+    path = pathlib.Path(__file__).parents[1] / "benchmarks" / "numpy_loop.py"
+    spec = importlib.util.spec_from_file_location("_numpy_loop", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 nl = _load()
@@ -47,10 +45,11 @@ def _jax_positions(duration, params=None):
 def test_constants_match_jaxquad():
     """The values hard-coded in the NumPy loop are jaxquad's (vehicle, gains, scenario, wind)."""
     vp = ardrone2()
-    for f in dataclasses.fields(vp):
+    fields = [f for f in dataclasses.fields(vp) if f.init]  # not the derived `structure`
+    for f in fields:
         np.testing.assert_array_equal(np.asarray(nl.DEFAULT_PARAMS[f.name]),
                                       np.asarray(getattr(vp, f.name)), err_msg=f.name)
-    assert set(nl.DEFAULT_PARAMS) == {f.name for f in dataclasses.fields(vp)}
+    assert set(nl.DEFAULT_PARAMS) == {f.name for f in fields}
     g = controllers.make("st").default_gains()
     for name, value in nl.GAINS.items():
         assert getattr(g, name) == value, name
@@ -66,8 +65,8 @@ def test_constants_match_jaxquad():
     w = sc.disturbance
     assert isinstance(w, disturbances.PersistentWind)
     assert tuple(w.axes) == tuple(nl.WIND_AXES) and w.scale == nl.WIND_SCALE
-    np.testing.assert_array_equal(np.asarray(disturbances._PERSISTENT_OMEGA), nl.WIND_OMEGA)
-    np.testing.assert_array_equal(np.asarray(disturbances._PERSISTENT_OFFSET), nl.WIND_OFFSET)
+    np.testing.assert_array_equal(np.asarray(disturbances.PERSISTENT_OMEGA), nl.WIND_OMEGA)
+    np.testing.assert_array_equal(np.asarray(disturbances.PERSISTENT_OFFSET), nl.WIND_OFFSET)
     cfg = rollout.RolloutConfig(sc, controllers.make("st"))
     assert (cfg.dt, cfg.control_dt, cfg.substeps) == (nl.DT, nl.CONTROL_DT, nl.SUBSTEPS)
     # "st" is super_twisting() with its defaults: the options the NumPy loop implements

@@ -101,9 +101,9 @@ def test_simulate_batch_bad_per_run_inputs_are_one_line_errors(call, match):
 def test_same_key_same_result_and_no_retrace():
     k = jax.random.key(3)
     a = ro.simulate("sim-gust", key=k, duration=2.0).metrics
-    size = ro._run._cache_size()
+    size = ro.run._cache_size()
     b = ro.simulate("sim-gust", key=k, duration=2.0).metrics
-    assert ro._run._cache_size() == size  # the second call did not compile again
+    assert ro.run._cache_size() == size  # the second call did not compile again
     np.testing.assert_array_equal(np.asarray(a.rmse_m), np.asarray(b.rmse_m))
 
 
@@ -171,10 +171,12 @@ def test_config_validation():
                       (dict(duration=float("inf")), "duration must be finite"),
                       (dict(duration=0.002), "shorter than one control step"),
                       (dict(control_dt=0.0015), r"control_dt \(0.0015\) must be a whole multiple"),
-                      (dict(integrator="verlet"), "unknown integrator 'verlet'"),
-                      (dict(measure=("rmse_m", "rms")), r"unknown metric\(s\) rms;")]:
+                      (dict(integrator="verlet"), "unknown integrator 'verlet'")]:
         with pytest.raises(JaxquadError, match=match):
             ro.RolloutConfig(sc, C.super_twisting(), **kw)
+    with pytest.raises(JaxquadError, match=r"unknown metric\(s\) rms;"):
+        ro.rollout(ro.RolloutConfig(sc, C.super_twisting()), C.STGains(), ro.default_params(),
+                   sc.disturbance.nominal(), metrics=("rmse_m", "rms"))
     # a flight shorter than the transient measured nothing and reported RMSE 0 (a perfect run):
     # the duration override caps the transient as simulate(duration=) does
     cfg = ro.RolloutConfig(scn.get("sim-nominal"), C.super_twisting(), duration=1.0,
@@ -208,7 +210,7 @@ def test_the_start_faces_the_guidance_frame_on_a_slow_path():
     assert np.degrees(np.arccos(min(cos, 1.0))) < 0.5
 
 def test_a_run_measuring_some_metrics_gives_their_values_and_nan_for_the_rest():
-    """RolloutConfig.measure: the measured metrics (and the failure flag and time, always)
+    """rollout(..., metrics=): the measured metrics (and the failure flag and time, always)
     equal a full run's, on a run that fails mid-flight; the others are NaN."""
     sc = scn.get("hover-fan", wind="none", duration=3.0).replace(
         initial_attitude_error=(1.0, 0.0, 0.0), transient=0.0)
@@ -216,8 +218,9 @@ def test_a_run_measuring_some_metrics_gives_their_values_and_nan_for_the_rest():
     measured = ("mse_m2", "chattering_index")
 
     def run(measure):
-        cfg = ro.RolloutConfig(sc, con, log=False, integrator="euler", measure=measure)
-        return jax.jit(lambda g: ro.rollout(cfg, g, p, draw).metrics)(C.STGains())
+        cfg = ro.RolloutConfig(sc, con, log=False, integrator="euler")
+        return jax.jit(lambda g: ro.rollout(cfg, g, p, draw, metrics=measure).metrics)(
+            C.STGains())
 
     full, part = run(None), run(measured)
     assert bool(full.failed) and 0.0 < float(full.fail_time) < 3.0
@@ -234,19 +237,6 @@ def test_attitude_error_metric():
     assert float(M.attitude_error(R, R)) == 0.0
     Rz = jnp.array([[-1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]])
     assert float(M.attitude_error(R, Rz)) == 2.0
-
-
-def test_unrolled_and_looped_substeps_agree():
-    sc = scn.get("sim-wind", duration=2.0)
-    p = ro.default_params()
-    draw = sc.disturbance.nominal()
-    # euler: the substep structure is the same for both integrators, and five written-out
-    # RKMK-4 steps make a graph that takes long to compile
-    a = ro.rollout(ro.RolloutConfig(sc, C.super_twisting(), integrator="euler",
-                                    unroll_substeps=True), C.STGains(), p, draw)
-    b = ro.rollout(ro.RolloutConfig(sc, C.super_twisting(), integrator="euler",
-                                    unroll_substeps=False), C.STGains(), p, draw)
-    np.testing.assert_allclose(a.log.p, b.log.p, atol=2e-5)
 
 
 def test_blocked_batch_matches_one_vmap():

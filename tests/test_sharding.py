@@ -34,7 +34,7 @@ from jaxquad import controllers as C, rollout as ro, scenarios as scn
 assert len(jax.devices()) == 2, jax.devices()
 sc = scn.get("circle", wind="persistent", duration=0.3)
 con = C.make("st")
-cfg = ro.RolloutConfig(sc, con, integrator="euler", log=False, aerodynamics="drag")
+cfg = ro.RolloutConfig(sc, con, integrator="euler", log=False)
 p = ro.default_params()
 draws = ro.sample_draws(sc.disturbance, jax.random.key(1), 7)
 g = con.default_gains()
@@ -85,8 +85,7 @@ sc = scn.get("circle", wind="persistent", duration=0.5)
 p = ro.default_params()
 out = {"flags": os.environ.get("XLA_FLAGS", "")}
 for integ, n in (("euler", 256), ("rk4", 1)):
-    cfg = ro.RolloutConfig(sc, C.make("st"), integrator=integ, log=False,
-                           **dynamics.exact_models(p))
+    cfg = ro.RolloutConfig(sc, C.make("st"), integrator=integ, log=False)
     draws = ro.sample_draws(sc.disturbance, jax.random.key(3), n)
     f = jax.jit(lambda d: ro.rollout_batch(cfg, C.STGains(), p, d).metrics.rmse_m)
     out[integ] = [float(x) for x in f(draws)]
@@ -103,7 +102,7 @@ _SHIPPED = ("from jaxquad.devices import use_cpu_cores\nuse_cpu_cores()\n" + _PR
             + 'print("OUT" + json.dumps(out))\n')
 
 
-@pytest.mark.skipif(not devices._jaxlib_at_least(0, 7, 1), reason="jaxlib without the pass")
+@pytest.mark.skipif(not devices.jaxlib_at_least(0, 7, 1), reason="jaxlib without the pass")
 def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
     env = {k: v for k, v in os.environ.items()
            if k not in ("XLA_FLAGS", "JAXQUAD_SMALL_LOOP_BYTES")}
@@ -116,15 +115,15 @@ def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
     exec(_PROGRAMS, here)  # the same programs in this process, under the suite's settings
     plain = here["out"]
     assert "xla_cpu_small_while_loop_byte_threshold=10000000" in shipped["flags"]
-    unroll = not devices._jaxlib_at_least(*devices.LLVM_OPTIONS_BEFORE)
+    unroll = not devices.jaxlib_at_least(*devices.LLVM_OPTIONS_BEFORE)
     assert all((o in shipped["flags"]) == unroll for o in devices.LLVM_UNROLL_OPTIONS)
     assert "small_while_loop" not in plain["flags"]
     # 512-bit vectors exactly where the CPU has them
-    assert ("prefer_vector_width=512" in shipped["flags"]) == devices._has_avx512()
+    assert ("prefer_vector_width=512" in shipped["flags"]) == devices.has_avx512()
     assert "use_region_analysis=true" in shipped["flags"]
     assert "use_region_analysis=false" in plain["flags"]
     assert (("--xla_cpu_experimental_ynn_fusion_type= " in shipped["flags"] + " ")
-            == devices._knows_ynn_flag())
+            == devices.knows_ynn_flag())
     # LLVM at its shipped level there, at the suite's level 0 here (tests/conftest.py)
     assert "optimization_level" not in shipped["flags"]
     assert "--xla_backend_optimization_level=0" in plain["flags"]
@@ -142,10 +141,10 @@ def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
 
 
 def test_use_cpu_cores_reads_and_validates_its_setting(monkeypatch):
-    monkeypatch.setattr(devices, "_backends_started", lambda: False)
+    monkeypatch.setattr(devices, "backends_started", lambda: False)
     # a jaxlib after 0.7.1 and before LLVM_OPTIONS_BEFORE
-    monkeypatch.setattr(devices, "_jaxlib_at_least", lambda *r: r < devices.LLVM_OPTIONS_BEFORE)
-    monkeypatch.setattr(devices, "_has_avx512", lambda: True)
+    monkeypatch.setattr(devices, "jaxlib_at_least", lambda *r: r < devices.LLVM_OPTIONS_BEFORE)
+    monkeypatch.setattr(devices, "has_avx512", lambda: True)
     monkeypatch.delenv("JAXQUAD_SMALL_LOOP_BYTES", raising=False)  # the default
     region = "--xla_cpu_copy_insertion_use_region_analysis=true"
     unroll = "-unroll-allow-partial=false,-unroll-full-max-count=4"
@@ -173,10 +172,10 @@ def test_use_cpu_cores_reads_and_validates_its_setting(monkeypatch):
     assert devices.use_cpu_cores() == 1
     assert os.environ["XLA_FLAGS"] == f"{region} {hoist} {ynn} {vector}"
     # a CPU without AVX-512 keeps XLA's vector width
-    monkeypatch.setattr(devices, "_has_avx512", lambda: False)
+    monkeypatch.setattr(devices, "has_avx512", lambda: False)
     monkeypatch.setenv("XLA_FLAGS", "")
     assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == f"{region} {hoist} {ynn}"
-    monkeypatch.setattr(devices, "_has_avx512", lambda: True)
+    monkeypatch.setattr(devices, "has_avx512", lambda: True)
     # another limit, or none (XLA's own)
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("JAXQUAD_SMALL_LOOP_BYTES", "5000")
@@ -194,13 +193,13 @@ def test_use_cpu_cores_reads_and_validates_its_setting(monkeypatch):
     monkeypatch.delenv("JAXQUAD_SMALL_LOOP_BYTES")
     # a jaxlib newer than those checked keeps LLVM's unroller (LLVM exits on an unknown option)
     # and XLA's YNNPACK fusions (XLA aborts on an unknown flag)
-    monkeypatch.setattr(devices, "_jaxlib_at_least", lambda *release: True)
+    monkeypatch.setattr(devices, "jaxlib_at_least", lambda *release: True)
     monkeypatch.setenv("XLA_FLAGS", "")
     assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == (
         f"{region} --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=10000000 "
         f"{vector}")
     # a jaxlib that may not know them does not get them (XLA aborts on an unknown flag)
-    monkeypatch.setattr(devices, "_jaxlib_at_least", lambda *release: False)
+    monkeypatch.setattr(devices, "jaxlib_at_least", lambda *release: False)
     monkeypatch.setenv("XLA_FLAGS", "")
     assert devices.use_cpu_cores() == 1 and os.environ["XLA_FLAGS"] == ""
     monkeypatch.setenv("JAXQUAD_CPU_DEVICES", "two")
@@ -219,9 +218,9 @@ def test_jaxlib_release_comparison(monkeypatch):
                                     ("0.5", (0, 5), True), ("0.11.0.dev20261005", (0, 7, 1),
                                                              True)]:
         monkeypatch.setattr(md, "version", lambda name, have=have: have)
-        assert devices._jaxlib_at_least(*release) is expected, (have, release)
+        assert devices.jaxlib_at_least(*release) is expected, (have, release)
     monkeypatch.setattr(md, "version", lambda name: "unknown")
-    assert devices._jaxlib_at_least(0, 5) is False
+    assert devices.jaxlib_at_least(0, 5) is False
 
 
 def test_rollout_batch_rejects_an_unknown_devices_value():
@@ -249,24 +248,19 @@ def test_drag_model_is_the_full_model_without_side_force_lift_or_moments():
             np.testing.assert_allclose(g_drag, g_full, rtol=1e-10, atol=1e-14)
     finally:
         jax.config.update("jax_enable_x64", False)
-    assert dynamics.aero_model(ardrone2()) == "drag"
-    assert dynamics.aero_model(ardrone2(lift_area=0.01)) == "full"
-    assert dynamics.aero_model(ardrone2(aero_moment=np.array([0.0, 1e-4, 0.0]))) == "full"
+    assert ardrone2().structure.drag_only
+    assert not ardrone2(lift_area=0.01).structure.drag_only
+    assert not ardrone2(aero_moment=np.array([0.0, 1e-4, 0.0])).structure.drag_only
 
 
-def test_drag_only_rollout_flies_like_the_full_model_and_refuses_a_lifting_vehicle():
+def test_a_lifting_vehicle_flies_its_lift():
+    """The drag-only specialisation is taken only where the vehicle has no lift: a lifting
+    vehicle flies differently, the default one as the general model does."""
     sc = scn.get("circle", wind="persistent", duration=2.0)
     p = ro.default_params()
     draw = sc.disturbance.nominal()
-    logs = [ro.rollout(ro.RolloutConfig(sc, C.make("st"), aerodynamics=a), C.STGains(), p,
-                       draw).log.p for a in ("full", "drag")]
-    np.testing.assert_allclose(logs[0], logs[1], atol=2e-5)
+    cfg = ro.RolloutConfig(sc, C.make("st"))
+    drag = ro.rollout(cfg, C.STGains(), p, draw).log.p
     lifting = ardrone2(lift_area=0.02).astype(jnp.float32)
-    with pytest.raises(JaxquadError, match="aerodynamics='drag' ignores"):
-        ro.rollout(ro.RolloutConfig(sc, C.make("st"), aerodynamics="drag"), C.STGains(),
-                   lifting, draw)
-    # a lifting vehicle does fly differently under the full model (the choice matters)
-    lift = ro.rollout(ro.RolloutConfig(sc, C.make("st")), C.STGains(), lifting, draw).log.p
-    assert float(jnp.max(jnp.abs(lift - logs[0]))) > 1e-4
-    with pytest.raises(JaxquadError, match="unknown aerodynamic model"):
-        ro.RolloutConfig(sc, C.make("st"), aerodynamics="lift")
+    lift = ro.rollout(cfg, C.STGains(), lifting, draw).log.p
+    assert float(jnp.max(jnp.abs(lift - drag))) > 1e-4

@@ -130,11 +130,11 @@ def test_an_equal_config_reuses_its_tuner_and_another_does_not():
     from tuning import loop
 
     doc = {"scenario": "sim-wind", "duration": 1.0, "draws": {"train": 2, "validation": 2}}
-    first = loop._tuner(tc.from_dict(doc))
-    assert loop._tuner(tc.from_dict(doc)) is first
-    assert loop._tuner(tc.from_dict({**doc, "iterations": 7})) is not first
+    first = loop.cached_tuner(tc.from_dict(doc))
+    assert loop.cached_tuner(tc.from_dict(doc)) is first
+    assert loop.cached_tuner(tc.from_dict({**doc, "iterations": 7})) is not first
     with jax.enable_x64(True):
-        assert loop._tuner(tc.from_dict(doc)) is not first
+        assert loop.cached_tuner(tc.from_dict(doc)) is not first
 
 
 def test_reverse_mode_gradient_has_no_index_slice_transposes():
@@ -211,8 +211,8 @@ cfg = tc.from_dict({"scenario": "sim-wind", "duration": 1.0, "iterations": 3,
                     "draws": {"train": 2, "validation": 2, "seed": 1},
                     "tune": {"validate_every": 1}})
 loop.run(cfg, None, progress=False)
-t = loop._tuner(cfg)
-print("OUT", t._grad._cache_size(), t._eval._cache_size())
+t = loop.cached_tuner(cfg)
+print("OUT", t.cost_and_grad._cache_size(), t.evaluate_objective._cache_size())
 """
 
 

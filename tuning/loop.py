@@ -245,8 +245,6 @@ class Tuner:
             return optax.apply_updates(theta, updates), opt_state
 
         self.apply_update = apply
-        # the names tests/test_tuning.py reads
-        self._grad, self._eval = self.cost_and_grad, self.evaluate_objective
 
     def evaluate(self, theta, draws) -> tuple[float, dict[str, Any]]:
         """Objective and RMSE summary (failed draws excluded from the mean, counted)."""
@@ -367,7 +365,6 @@ def cached_tuner(cfg: TuneConfig) -> Tuner:
     return _TUNERS.get_or_make(key, lambda: Tuner(cfg))
 
 
-_tuner = cached_tuner  # the name tests/test_tuning.py reads
 
 
 def _on_host(tree):

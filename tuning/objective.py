@@ -26,7 +26,7 @@ import numpy as np
 from jaxquad import rollout as ro
 from jaxquad.errors import JaxquadError
 
-__all__ = ["CostWeights", "GainSpace", "aggregate", "make_objective", "gradient_config",
+__all__ = ["CostWeights", "GainSpace", "aggregate", "make_objective",
            "AGGREGATES"]
 
 AGGREGATES = ("mean", "cvar", "smoothmax")
@@ -274,22 +274,6 @@ def per_draw_cost(m, w: CostWeights):
 FORWARD_CHUNK = 128
 
 
-def gradient_config(cfg: ro.RolloutConfig) -> ro.RolloutConfig:
-    """The rollout configuration a gradient's objective runs: the soa physics where `cfg`
-    leaves the choice to the block width (`physics="auto"`).
-
-    "auto" picks the reference physics for blocks under `rollout.SOA_MIN_BATCH` vehicles
-    because a plain rollout of a narrow block runs faster with it; a gradient does not.
-    Measured when that limit was 128 (session 15, before the batch-last blocks), at the
-    tuner's 32 draws x 30 s (16 per device), 4 gains, one process, alternating rounds,
-    medians: Euler forward mode 380 -> 225 ms, reverse mode 340 -> 203 ms; RK4 936 -> 394 and
-    975 -> 400 ms (compiled in 19.8 -> 16.4 and 51.6 -> 33.8 s).  Since session 23 "auto"
-    itself takes the soa block from 4 vehicles, so this matters for narrower blocks only."""
-    if cfg.physics == "auto" and not cfg.unroll_substeps:
-        return dataclasses.replace(cfg, physics="soa")
-    return cfg
-
-
 def make_objective(cfg: ro.RolloutConfig, space: GainSpace, params, weights: CostWeights,
                    kind: str = "mean", alpha: float = 0.25, measure: str = "all",
                    chunk: int | None = None):
@@ -307,12 +291,11 @@ def make_objective(cfg: ro.RolloutConfig, space: GainSpace, params, weights: Cos
     objective to float rounding.  `FORWARD_CHUNK` for a forward-mode gradient."""
     if measure not in ("all", "cost"):
         raise JaxquadError(f"measure must be 'all' or 'cost', got {measure!r}")
-    if measure == "cost":
-        cfg = dataclasses.replace(cfg, measure=cost_metrics(weights))
+    names = cost_metrics(weights) if measure == "cost" else None
 
     def objective(theta, draws):
         gains = space.to_gains(theta)
-        m = ro.rollout_batch(cfg, gains, params, draws, chunk=chunk).metrics
+        m = ro.rollout_batch(cfg, gains, params, draws, chunk=chunk, metrics=names).metrics
         return aggregate(per_draw_cost(m, weights), kind, alpha), m
 
     return objective

@@ -79,13 +79,11 @@ def _timed_rounds(fns: dict[str, Callable[[], Any]], repeats: int,
     return times
 
 
-def _setup(duration: float, integrator: str, batch: int, *, remat_chunk: int = 0,
-           remat_steps: bool = False, unroll: bool = False, seed: int = 0,
-           adjoint: str = "jax"):
+def _setup(duration: float, integrator: str, batch: int, *, chunk: int = 0,
+           steps: bool = False, seed: int = 0):
     import jax
 
     from .. import controllers as ctl
-    from .. import dynamics
     from .. import rollout as ro
     from .. import scenarios as scn
 
@@ -93,9 +91,7 @@ def _setup(duration: float, integrator: str, batch: int, *, remat_chunk: int = 0
     con = ctl.make("st")
     params = ro.default_params()
     cfg = ro.RolloutConfig(sc, con, None, 1e-3, 5e-3, integrator, log=False,
-                           unroll_substeps=unroll, remat_chunk=remat_chunk,
-                           remat_steps=remat_steps, adjoint=adjoint,
-                           **dynamics.exact_models(params))
+                           adjoint=ro.CheckpointAdjoint(steps=steps, chunk=chunk))
     draws = ro.sample_draws(sc.disturbance, jax.random.key(seed), batch)
     return cfg, con.default_gains(), params, draws
 
@@ -108,34 +104,6 @@ def _forward_fn(cfg):
     return jax.jit(lambda g, p, d: ro.rollout_batch(cfg, g, p, d).metrics.rmse_m)
 
 
-def _flops_per_step(integrator: str) -> float:
-    """XLA's FLOP count of one control step of one vehicle, per physics step: the model's
-    arithmetic, counted on the reference physics.
-
-    Cost analysis counts a loop body once, so it is asked about one control step with its
-    substeps (and RK4's stages) written out, not about the scanned rollout.  The soa path does
-    the same arithmetic in its loop; written out, it would be fused across steps and counted
-    with the work XLA then duplicates, which the loop does not execute."""
-    import jax
-    import jax.numpy as jnp
-
-    from .. import dynamics
-    from .. import rollout as ro
-
-    cfg, gains, params, draws = _setup(0.005, integrator, 1, unroll=True)
-    cfg = dataclasses.replace(cfg, physics="reference")
-    draw = jax.tree_util.tree_map(lambda a: a[0], draws)
-    carry = ro._initial_carry(cfg, gains, params)
-    fn = jax.jit(lambda c, k: ro._control_step(cfg, (gains, params, draw), c, k)[0])
-    dynamics._UNROLL_STAGES = True
-    try:
-        cost = fn.lower(carry, jnp.zeros((), jnp.int32)).compile().cost_analysis()
-    finally:
-        dynamics._UNROLL_STAGES = False
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    return float(cost.get("flops", float("nan"))) / cfg.substeps
-
-
 def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
                 repeats: int = 5, progress=None) -> list[dict]:
     """Closed-loop physics steps per second at each batch size and integrator."""
@@ -145,11 +113,8 @@ def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
 
     rows = []
     for integ in integrators:
-        flops = _flops_per_step(integ)
         for b in batches:
             cfg, gains, params, draws = _setup(duration, integ, b)
-            # the path "auto" takes: the width of one block on one device
-            physics = ro.auto_physics(min(-(-b // len(jax.devices())), ro.BATCH_CHUNK))
             fn = _forward_fn(cfg)
             t = time.perf_counter()
             compiled = fn.lower(gains, params, draws).compile()
@@ -158,33 +123,28 @@ def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
             steps = b * round(duration / cfg.dt)
             sps = steps / t_run
             rows.append({"batch": b, "integrator": integ, "steps_per_s": sps,
-                         "seconds": t_run, "simulated_s": duration, "compile_s": t_compile,
-                         "physics": physics, "flops_per_step": flops,
-                         "gflops_per_s": flops * sps / 1e9})
+                         "seconds": t_run, "simulated_s": duration, "compile_s": t_compile})
             if progress:
                 progress(f"closed loop {integ:5s} batch {b:6d}: {sps / 1e6:8.3f} M steps/s "
                          f"(compile {t_compile:.1f} s)")
     return rows
 
 
-# Control steps per checkpointed chunk of the "reverse_chunked" gradient (`remat_chunk`,
-# without `remat_steps`): 10-30 measured alike at 256 draws x 30 s, 12 faster than 24 at 512
-# (BENCHMARKS.md, session 25).
+# Control steps per checkpointed chunk of the "reverse_chunked" gradient
+# (`CheckpointAdjoint(steps=False, chunk=CHUNK_STEPS)`, the tuner's `tune.remat_chunk`).
 CHUNK_STEPS = 12
 MODES = ("forward", "reverse", "reverse_chunked")
 
 
 def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "euler",
-                  modes=MODES, remat_chunk: int = 0, remat_steps: bool = True,
-                  repeats: int = 3, adjoint: str = "hand", progress=None) -> dict:
+                  modes=MODES, chunk: int = 0, steps: bool = True,
+                  repeats: int = 3, progress=None) -> dict:
     """One gradient of the tuner's objective (4 ST gains) against one forward rollout.
 
     Modes: "forward" (one tangent per gain, as the tuner's forward mode), "reverse"
-    (checkpointed as `remat_chunk` and `remat_steps` say: by default as the tuner's defaults
-    do, every control step, no chunks) and "reverse_chunked" (the tuner's `tune.remat_chunk =
-    CHUNK_STEPS`, `tune.remat_steps = false`: chunks of control steps, the faster reverse mode
-    for large batches, `RolloutConfig.remat_chunk`); both reverse modes with the tuner's
-    `RolloutConfig.adjoint`.
+    (`CheckpointAdjoint(steps, chunk)`: by default as the tuner's defaults, every control
+    step, no chunks) and "reverse_chunked" (`CheckpointAdjoint(steps=False,
+    chunk=CHUNK_STEPS)`, the faster reverse mode for large batches).
 
     Times are medians over `repeats` rounds (`_timed_rounds`: each round times the rollout and
     every gradient in turn, `BLOCK` calls each); a `{mode}_ratio` is the median of its
@@ -194,27 +154,27 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
         raise ValueError(f"unknown gradient modes {sorted(unknown)}; use some of {MODES}")
     import jax
 
-    from tuning.objective import (FORWARD_CHUNK, CostWeights, GainSpace, gradient_config,
-                                  make_objective, value_and_grad_forward)
+    from .. import rollout as ro
+    from tuning.objective import (FORWARD_CHUNK, CostWeights, GainSpace, make_objective,
+                                  value_and_grad_forward)
 
     cfg, gains, params, draws = _setup(duration, integrator, batch)
     space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
     # the tuner's programs: rollouts that compute the objective's terms only; reverse mode
     # checkpointed (as the tuner runs it), forward mode without, in its narrower blocks
     obj = make_objective(cfg, space, params, CostWeights(), measure="cost")
-    grad_cfg = gradient_config(cfg)  # the soa physics at any batch, as the tuner's gradients
-    obj_fwd = make_objective(grad_cfg, space, params, CostWeights(), measure="cost",
+    obj_fwd = make_objective(cfg, space, params, CostWeights(), measure="cost",
                              chunk=FORWARD_CHUNK)
-    checkpointing = {"reverse": dict(remat_chunk=remat_chunk, remat_steps=remat_steps),
-                     "reverse_chunked": dict(remat_chunk=CHUNK_STEPS, remat_steps=False)}
-    obj_rev = {m: make_objective(dataclasses.replace(grad_cfg, adjoint=adjoint, **kw), space,
-                                 params, CostWeights(), measure="cost")
-               for m, kw in checkpointing.items() if m in modes}
+    checkpointing = {"reverse": ro.CheckpointAdjoint(steps=steps, chunk=chunk),
+                     "reverse_chunked": ro.CheckpointAdjoint(steps=False, chunk=CHUNK_STEPS)}
+    obj_rev = {m: make_objective(cfg.replace(adjoint=a), space, params, CostWeights(),
+                                 measure="cost")
+               for m, a in checkpointing.items() if m in modes}
     theta = space.to_theta(gains)
     fwd = jax.jit(lambda th, d: obj(th, d)[0])
     t = time.perf_counter()
     compiled = {"rollout": fwd.lower(theta, draws).compile()}
-    out = {"batch": batch, "duration_s": duration, "integrator": integrator, "adjoint": adjoint,
+    out = {"batch": batch, "duration_s": duration, "integrator": integrator,
            "rounds": repeats, "calls_per_round": BLOCK,
            "chunk_steps": CHUNK_STEPS if "reverse_chunked" in modes else None,
            "rollout_compile_s": time.perf_counter() - t}
@@ -252,39 +212,36 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
     return out
 
 
-def gradient_memory(horizons=(10.0, 30.0, 60.0), batch: int = 64, remat_chunk: int = 100,
-                    integrator: str = "euler", adjoint: str = "hand",
-                    progress=None) -> list[dict]:
-    """Peak memory of one reverse-mode gradient: without checkpointing, with checkpointed
-    chunks of `remat_chunk` control steps, and with every control step checkpointed (the
-    tuner's gradient programs: `gradient_config`, the hand adjoint).
+def gradient_memory(horizons=(10.0, 30.0, 60.0), batch: int = 64, chunk: int = 100,
+                    integrator: str = "euler", progress=None) -> list[dict]:
+    """Peak memory of one reverse-mode gradient of the tuner's objective: without
+    checkpointing, with checkpointed chunks of `chunk` control steps, and with every control
+    step checkpointed.
 
     Read from XLA's memory analysis of the compiled gradient (arguments + outputs + temporaries;
     nothing is run), in MB."""
     import jax
 
-    from tuning.objective import CostWeights, GainSpace, gradient_config, make_objective
+    from tuning.objective import CostWeights, GainSpace, make_objective
 
     rows = []
     for h in horizons:
-        for chunk, steps in ((0, False), (remat_chunk, False), (0, True)):
-            cfg, gains, params, draws = _setup(h, integrator, batch, remat_chunk=chunk,
-                                               remat_steps=steps, adjoint=adjoint)
+        for c, steps in ((0, False), (chunk, False), (0, True)):
+            cfg, gains, params, draws = _setup(h, integrator, batch, chunk=c, steps=steps)
             space = GainSpace.build(gains, ("k_n", "k_a", "H_n", "H_a"))
-            obj = make_objective(gradient_config(cfg), space, params, CostWeights(),
-                                 measure="cost")
+            obj = make_objective(cfg, space, params, CostWeights(), measure="cost")
             theta = space.to_theta(gains)
             t = time.perf_counter()
             comp = jax.jit(jax.grad(lambda th, d: obj(th, d)[0])).lower(theta, draws).compile()
             ma = comp.memory_analysis()
             peak = (ma.temp_size_in_bytes + ma.argument_size_in_bytes
                     + ma.output_size_in_bytes) / 2 ** 20
-            rows.append({"horizon_s": h, "batch": batch, "checkpoint_chunk": chunk,
+            rows.append({"horizon_s": h, "batch": batch, "checkpoint_chunk": c,
                          "checkpoint_steps": steps,
                          "peak_mb": peak, "temp_mb": ma.temp_size_in_bytes / 2 ** 20,
                          "compile_s": time.perf_counter() - t})
             if progress:
-                how = "every step" if steps else f"chunk {chunk}" if chunk else "none"
+                how = "every step" if steps else f"chunk {c}" if c else "none"
                 progress(f"gradient memory {h:g} s x {batch}, checkpoint {how}: {peak:.0f} MB")
     return rows
 
@@ -332,6 +289,18 @@ def _machine() -> dict:
             "xla_flags": os.environ.get("XLA_FLAGS", "")}  # devices, copy insertion, loop limit
 
 
+def _numpy_loop():
+    """The NumPy baseline, `benchmarks/numpy_loop.py` of the checkout this package runs from
+    (it is not part of the package: an independent oracle); None when it is not there."""
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "numpy_loop.py"
+    if not path.is_file():
+        return None
+    spec = importlib.util.spec_from_file_location("jaxquad_numpy_loop", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def run(batches=DEFAULT_BATCHES, integrators=("euler", "rk4"), duration: float = 2.0,
         repeats: int = 5, grad_batch: int = 256, grad_duration: float = 30.0,
         memory_horizons=(10.0, 30.0, 60.0), memory_batch: int = 64,
@@ -344,12 +313,16 @@ def run(batches=DEFAULT_BATCHES, integrators=("euler", "rk4"), duration: float =
     if "closed_loop" not in skip:
         res["closed_loop"] = closed_loop(batches, integrators, duration, repeats, progress)
     if "numpy" not in skip:
-        from . import numpy_loop
-
-        sps = numpy_loop.steps_per_second(duration=min(duration, 2.0))
-        res["numpy"] = {"batch": 1, "steps_per_s": sps}
-        if progress:
-            progress(f"numpy baseline (1 vehicle): {sps / 1e3:.1f} k steps/s")
+        numpy_loop = _numpy_loop()
+        if numpy_loop is None:
+            res["numpy"] = None
+            if progress:
+                progress("numpy baseline: not found (benchmarks/numpy_loop.py of a checkout)")
+        else:
+            sps = numpy_loop.steps_per_second(duration=min(duration, 2.0))
+            res["numpy"] = {"batch": 1, "steps_per_s": sps}
+            if progress:
+                progress(f"numpy baseline (1 vehicle): {sps / 1e3:.1f} k steps/s")
     if "crazyflow" not in skip:
         cf = []
         for b in batches:
