@@ -5,13 +5,14 @@ from . import (controllers, disturbances, dynamics, guidance, metrics, params, r
 from .dynamics import Exogenous, State
 from .errors import JaxquadError
 from .params import VehicleParams, ardrone2
-from .rollout import Result, simulate, simulate_batch
+from .rollout import (CheckpointAdjoint, Result, RolloutConfig, rollout_batch, simulate,
+                      simulate_batch)
 
 __version__ = "0.1.0"
 
 __all__ = [
     "controllers", "disturbances", "dynamics", "guidance", "metrics", "params", "rollout",
     "scenarios", "so3", "trajectories",
-    "simulate", "simulate_batch", "Result",
+    "simulate", "simulate_batch", "rollout_batch", "RolloutConfig", "CheckpointAdjoint", "Result",
     "State", "Exogenous", "VehicleParams", "ardrone2", "JaxquadError",
 ]

@@ -192,9 +192,9 @@ print("start gains:", space.values(space.to_gains(theta0)))
 Forward mode (`jax.jacfwd`: one tangent per tuned gain), which compiles faster than reverse
 mode and is what the tuner takes for up to 2 gains. For 3 gains or more `jaxquad tune` takes
 reverse mode through the long `lax.scan` (checkpointed per control step, unless the stored
-steps would pass 2 GB), whose cost does not grow with the number of gains: at its 32 draws × 30 s, 60–62 ms (4.5–4.6× a rollout) against forward
-mode's 78–81 ms (6.0–6.1×) with 4 gains (BENCHMARKS.md, session 23). The check runs in float64 on a short horizon,
-where central differences are accurate to ~1e-9 relative.
+steps would pass 2 GB), whose cost does not grow with the number of gains (BENCHMARKS.md
+compares the two). The check runs in float64 on a short horizon, where central differences
+are accurate to ~1e-9 relative.
 """),
     code('''
 with jax.enable_x64(True):
@@ -484,12 +484,10 @@ for c in summary["controllers"].values():  # quantiles in order where any draw f
         assert c["rmse_m"]["p50"] <= c["rmse_m"]["p95"] <= c["rmse_m"]["p99"]
 """),
     md("""
-A measured outcome: in a full run of this notebook (1000 draws of 30 s; the study took 7.5 min
-on two busy CPU cores) the tuned gains came out *worse* than the defaults, mean RMSE 0.80 cm
-against 0.56 cm (p95 1.26 against 0.86 cm), while the tuner's own validation had improved
-(0.076 → 0.064 cm). They were tuned on exact measurements of the nominal vehicle; the study adds
-2 mm position noise, up to 5 ms of latency, ±10 % mass, ±20 % inertia and ±10 cm initial
-offsets. Gains meant for such conditions should be tuned over such draws — and checked here.
+The tuned gains were tuned on exact measurements of the nominal vehicle; the study adds 2 mm
+position noise, up to 5 ms of latency, ±10 % mass, ±20 % inertia and ±10 cm initial offsets.
+Gains tuned for one world can fly worse than the defaults in another (BENCHMARKS.md, Monte
+Carlo): gains meant for such conditions should be tuned over such draws, and checked here.
 
 ## The study's plots
 
