@@ -76,8 +76,7 @@ def tie_to(inputs: Any, tree: T) -> T:
     differentiates the loop body, finds those tangents nonzero after one step, and
     differentiates the body again; a vmap does the same with a carry that starts unbatched
     (one initial state for all draws).  With every tangent nonzero and every leaf batched from
-    the start each happens once (tracing the tuner's forward-mode gradient, 256
-    draws x 30 s: 3.5 -> 2.0 s; reverse mode 3.3 -> 2.2 s; measured).  A select on a constant
+    the start each happens once (a faster trace and a smaller program).  A select on a constant
     predicate does it: the values stay exact (even when an input is not finite) and XLA folds
     the select and the unused sum away.
     """

@@ -405,6 +405,14 @@ def _initial_rates(un_fn, params, heading, rates, state, ref, R_d, extra=None, e
                     freeze_extra)[1]
 
 
+def _pd_position_law(kp, kd) -> Callable:
+    """The PD position law with feed-forward, u_n = a_d - kp e_p - kd e_v (PD and Lee):
+    (p, v, ref, _) -> u_n (3,) m/s^2 NED; kp in 1/s^2, kd in 1/s (scalars or per axis)."""
+    def un_fn(p, v, ref, _):
+        return ref.a - kp * (p - ref.p) - kd * (v - ref.v)
+    return un_fn
+
+
 def _cascade_init(un_fn_of: Callable, heading: str, rates: str) -> Callable:
     """`init` of the stateless-position baselines: the first R_d and Omega_d."""
 
@@ -457,12 +465,11 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
       rates: "fd" (default) -- the paper's finite difference of R_d with dOmega_d = 0 --,
         "fd2" (the same Omega_d, and dOmega_d by a finite difference of it) or "jvp" (Omega_d
         exact by forward-mode differentiation of the guidance map, dOmega_d by a finite
-        difference of it).  "fd" is the default because it measured better in every preset
-        (circle with the persistent wind, rk4: RMSE 1.0 vs 2.4 mm, chattering 0.09 vs 0.47
-        N/s): the exact derivative also carries the fast ST switching term into Omega_d, and
-        its backward-differenced dOmega_d adds noise, while the one-step lag of "fd" is
-        absorbed by the ST.  Its dOmega_d = 0 for the same reason: the second difference of
-        R_d is mostly noise ("fd2": RMSE 1.03 mm as "fd"'s, chattering 1.08 N/s, 12x).
+        difference of it).  "fd" is the default because it tracks better in every preset
+        (BENCHMARKS.md): the exact derivative also carries the fast ST switching term into
+        Omega_d, and its backward-differenced dOmega_d adds noise, while the one-step lag of
+        "fd" is absorbed by the ST.  Its dOmega_d = 0 for the same reason: the second
+        difference of R_d is mostly noise ("fd2" tracks as "fd" with more chattering).
       heading: "tangent" (default; yaw along the path) or "fixed" (the reference's yaw).
       anti_windup: freeze the position integrator w_n while u_n is saturated.
     """
@@ -550,9 +557,7 @@ def pd(rates: str = "fd", heading: str = "tangent") -> Controller:
     _check_options(rates, heading)
 
     def un_fn_of(gains):
-        def un_fn(p, v, ref, _):
-            return ref.a - gains.kp_n * (p - ref.p) - gains.kd_n * (v - ref.v)
-        return un_fn
+        return _pd_position_law(gains.kp_n, gains.kd_n)
 
     init = _cascade_init(un_fn_of, heading, rates)
 
@@ -655,19 +660,16 @@ def lee(rates: str = "fd", heading: str = "tangent") -> Controller:
         R^T R_d dOmega_d term, so it is not the published controller (rates="fd2" and "jvp"
         keep the term, dOmega_d a backward difference of their Omega_d).  `_desired`'s reason, "the
         ST absorbs the rest" (DESIGN §3e), does not hold here: Lee has no robust term, and
-        only the k_R, k_Omega feedback answers for what is dropped.  "fd" stays the default
-        (as for every controller here; the recorded benchmarks use it): it still tracked
-        better, measured on the lemniscate and circle presets (no wind), default gains, rk4:
-        RMSE 0.50 mm fd vs 0.72 mm jvp, and 0.78 vs 1.13 mm.
+        only the k_R, k_Omega feedback answers for what is dropped.  "fd" stays the default,
+        as for every controller here: it still tracks the lemniscate and circle presets
+        better than "jvp".
 
     Returns a `Controller` (its gains: `LeeGains`).
     """
     _check_options(rates, heading)
 
     def un_fn_of(gains):
-        def un_fn(p, v, ref, _):
-            return ref.a - gains.k_x * (p - ref.p) - gains.k_v * (v - ref.v)
-        return un_fn
+        return _pd_position_law(gains.k_x, gains.k_v)
 
     init = _cascade_init(un_fn_of, heading, rates)
 

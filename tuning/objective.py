@@ -267,10 +267,7 @@ def per_draw_cost(m, w: CostWeights):
 # Vehicles per vmapped block of a forward-mode gradient's rollouts (`value_and_grad_forward`).
 # Every value there carries one tangent per gain, so a block's working set is (1 + gains)
 # times a rollout's, and at 4 gains the rollouts' blocks of 256 (`rollout.BATCH_CHUNK`) leave
-# the cache.  Measured on one device, 256 draws x 10 s, in-process A/B: forward mode 1.07 /
-# 1.38 s in one block of 256 against 0.59 / 0.60 s in two of 128 (compiled in 7.2 against
-# 9.7-10.7 s: the blocks' loop); reverse mode 0.58 against 0.65 s, so it keeps 256.  On 2
-# devices the tuner's 32 draws and bench's 256 are within one block either way.
+# the cache; reverse mode keeps the rollouts' blocks.
 FORWARD_CHUNK = 128
 
 

@@ -58,9 +58,7 @@ def _timed_rounds(fns: dict[str, Callable[[], Any]], repeats: int,
     made under the same load (on a shared host a program's time can drift by 2x between
     minutes).  The untimed call keeps each program's timed calls clear of the program before
     it: a reverse-mode gradient ends by freeing its large stack of carries (glibc unmaps it),
-    and a rollout run right after it took 104-109 ms against 93 ms in a row (256 x 30 s; with
-    one call of each per round, as this was until session 24, the gradient's ratio to the
-    rollout came out 4.95-5.03x against 5.76x, BENCHMARKS.md).
+    which slows the call after it.
     """
     import jax
 
@@ -195,7 +193,7 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
         out[f"{mode}_xla_s"] = time.perf_counter() - t_lower
     # Timed in rounds, the rollout and each gradient in turn (`_timed_rounds`), so that every
     # ratio compares calls made moments apart: on a shared host the same program's time can
-    # shift by 2x between minutes (measured 0.11 / 0.20 s for this rollout in one process).
+    # shift by 2x between minutes.
     times = _timed_rounds({k: (lambda c=c: c(theta, draws)) for k, c in compiled.items()},
                           repeats)
     out["rollout_s"] = statistics.median(times["rollout"])
@@ -346,10 +344,8 @@ def run(batches=DEFAULT_BATCHES, integrators=("euler", "rk4"), duration: float =
     if "gradient" not in skip:
         res["gradient"] = gradient_cost(grad_batch, grad_duration, progress=progress,
                                         repeats=max(1, min(repeats, 5)))
-        # the same programs at the tuner's batch (its default 32 training draws), whose
-        # rollout takes the physics `physics="auto"` picks for 16 per device, as the tuner's
-        # does (the batch-last soa block since session 23); more rounds: each call is short,
-        # and the host's noise is not
+        # the same programs at the tuner's batch (its default 32 training draws); more rounds:
+        # each call is short, and the host's noise is not
         res["tuner_gradient"] = gradient_cost(tuner_batch, grad_duration, progress=progress,
                                               repeats=max(1, min(repeats, 5)) + 4)
     if "memory" not in skip:
