@@ -18,7 +18,8 @@ runs in that copy with PYTHONPATH=<copy>.  Before the tests, a subprocess with t
 environment checks that `jaxquad.__file__` and `tuning.__file__` lie inside the copy (so the
 mutated package is the one imported, not the installed one).  A mutation is caught when pytest
 exits non-zero with a failing test; the first failing test's node id is then rerun in the clean
-snapshot, where it must pass (otherwise the failure is not the mutation's doing).
+snapshot, where it must pass; one that fails there too is not the mutation's doing, so it is
+deselected (`--deselect`) and the mutation's tests run again, up to three times.
 
 Output: a Markdown table `| mutation | file | caught by |` on stdout (progress on stderr).
 Exit status: 0 when every mutation is caught; 1 when one survives (or its failure also happens
@@ -258,30 +259,47 @@ def pytest(tree: Path, tests, timeout: float, extra=()) -> tuple[int | None, str
     return r.returncode, r.stdout + r.stderr
 
 
-def run_one(clean: Path, work: Path, m: Mutation, timeout: float) -> tuple[bool, str]:
-    """(caught, what the table says) for one mutation."""
+def fails_without_mutation(clean: Path, node: str, timeout: float) -> bool:
+    """Whether test `node` (or, for a file that failed to collect, its collection) fails in the
+    clean snapshot too."""
+    extra = () if "::" in node else ("--collect-only",)
+    rc, _ = pytest(clean, [node], timeout, extra=extra)
+    return rc != 0
+
+
+def run_one(clean: Path, work: Path, m: Mutation, timeout: float,
+            retries: int = 3) -> tuple[bool, str]:
+    """(caught, what the table says) for one mutation.
+
+    A failing test that fails in the clean snapshot too is deselected and the run repeated (at
+    most `retries` times): another engineer's broken test must not pass for a catch, nor hide
+    one."""
     tree = work / m.name
     shutil.copytree(clean, tree)
     apply(tree, m)
     check_imports(tree)
-    rc, out = pytest(tree, m.tests, timeout)
-    shutil.rmtree(tree, ignore_errors=True)
-    if rc is None:
-        return False, f"**timed out** after {timeout:g} s"
-    if rc == 0:
-        return False, "**survived**"
-    node = first_failure(out)
-    if rc not in (1, 2) or node is None:  # 3 internal error, 4 usage, 5 nothing collected
-        tail = "\n".join(out.strip().splitlines()[-5:])
-        return False, f"**pytest exit {rc}, no failing test**: {tail!r}"
-    # the same test without the mutation must pass: the failure is the mutation's doing
-    if "::" in node:
-        rc0, out0 = pytest(clean, [node], timeout)
-    else:  # a file that failed to collect
-        rc0, out0 = pytest(clean, [node], timeout, extra=("--collect-only",))
-    if rc0 != 0:
-        return False, f"**fails without the mutation too**: `{node}`"
-    return True, f"`{node}`"
+    broken: list[str] = []
+    try:
+        while True:
+            deselect = [a for n in broken for a in ("--deselect", n)]
+            rc, out = pytest(tree, m.tests, timeout, extra=deselect)
+            also = f" (deselected, failing without it too: {', '.join(broken)})" if broken else ""
+            if rc is None:
+                return False, f"**timed out** after {timeout:g} s{also}"
+            if rc == 0:
+                return False, f"**survived**{also}"
+            node = first_failure(out)
+            if rc not in (1, 2) or node is None:  # 3 internal error, 4 usage, 5 none collected
+                tail = "\n".join(out.strip().splitlines()[-5:])
+                return False, f"**pytest exit {rc}, no failing test**: {tail!r}{also}"
+            # the same test without the mutation must pass: the failure is the mutation's doing
+            if not fails_without_mutation(clean, node, timeout):
+                return True, f"`{node}`{also}"
+            broken.append(node)
+            if len(broken) > retries or "::" not in node:  # a whole file cannot be deselected
+                return False, f"**fails without the mutation too**: {', '.join(broken)}"
+    finally:
+        shutil.rmtree(tree, ignore_errors=True)
 
 
 def main(argv=None) -> int:

@@ -7,6 +7,7 @@ constant, a sign or a row fails it.  Run: `python -m pytest -q tests/test_mutati
 
 import contextlib
 import errno
+import importlib
 import io
 import json
 import os
@@ -16,7 +17,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import jaxquad.rollout
 from jaxquad import _io
 from jaxquad import controllers as C
 from jaxquad import dynamics as D
@@ -166,7 +166,7 @@ def test_a_draws_random_inputs_do_not_depend_on_its_chunk(tmp_path):
     assert len(set(got["param_mass"].tolist())) == 5  # five different draws
 
 
-# --- seeds: the whole 64-bit range that jax.random.key takes ---------------------------------------
+# --- seeds: the whole 64-bit range that jax.random.key takes -------------------------------------
 
 class _Reached(Exception):
     """The stub in place of the flight: the command line passed validation."""
@@ -186,7 +186,8 @@ def test_cli_seed_range_is_0_to_2_63_minus_1(tmp_path, monkeypatch):
         seen["key"] = key
         raise _Reached
 
-    monkeypatch.setattr(jaxquad.rollout, "simulate", stub)
+    # the module object: a package may export a function of its module's name (`rollout`)
+    monkeypatch.setattr(importlib.import_module("jaxquad.rollout"), "simulate", stub)
     out = tmp_path / "run"
     with pytest.raises(_Reached):
         _cli(["simulate", "circle", "--seed", str(2 ** 63 - 1), "--out", str(out)])
