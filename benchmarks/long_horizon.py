@@ -1,11 +1,11 @@
 """One simulated hour of the circle in the persistent wind (issue 8, item 5).
 
 3600 s at the 1 kHz physics step is 3.6 M physics steps (720 000 control steps at 200 Hz), in
-float32, in one `jaxquad.rollout.rollout` call under `lax.scan` (the circle and the wind are
+float32, in one `jaxquad.simulation.rollout.rollout` call under `lax.scan` (the circle and the wind are
 defined for every t, so nothing is restarted).  Prints, over the whole run:
 
   - max |R^T R - I| and max |det R - 1| of the attitude at every control step
-    (jaxquad.so3.orthogonality_error; the rollout re-orthonormalizes once per control step);
+    (jaxquad.math.so3.orthogonality_error; the rollout re-orthonormalizes once per control step);
   - position error: RMSE and max after the transient, per 10-minute block (boundedness:
     no growth from the first block to the last), and the final error;
   - failed flag, wall time.
@@ -23,10 +23,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad import controllers as ctl
-from jaxquad import rollout as ro
-from jaxquad import scenarios as scn
-from jaxquad import so3
+from jaxquad.control import controllers as ctl
+from jaxquad.simulation import rollout as ro
+from jaxquad.simulation import scenarios as scn
+from jaxquad.math import so3
 
 
 def run(duration: float = 3600.0, integrator: str = "rk4", wind: str = "persistent",

@@ -72,62 +72,62 @@ PHYSICS = ("tests/test_dynamics.py", "tests/test_numpy_baseline.py", GUARDS)
 MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
         "st-rule-c-position", "c = 1.5 sqrt(H) -> 1.4 sqrt(H) for the position loop",
-        (Edit("jaxquad/controllers.py",
+        (Edit("jaxquad/control/controllers.py",
               "c_n = 1.5 * jnp.sqrt(self.H_n) if self.c_n is None",
               "c_n = 1.4 * jnp.sqrt(self.H_n) if self.c_n is None"),),
         ("tests/test_controllers.py", GUARDS)),
     Mutation(
         "st-rule-b-attitude", "b = 1.1 H -> 1.02 H for the attitude loop",
-        (Edit("jaxquad/controllers.py",
+        (Edit("jaxquad/control/controllers.py",
               "b_a = 1.1 * self.H_a if self.b_a is None",
               "b_a = 1.02 * self.H_a if self.b_a is None"),),
         ("tests/test_controllers.py", GUARDS)),
     Mutation(
         "drag-half", "drag's 1/2 -> 0.6 in `_drag`",
-        (Edit("jaxquad/dynamics.py",
+        (Edit("jaxquad/model/dynamics.py",
               "return (-0.5 * params.air_density * params.drag_area * rel.norm()) * rel",
               "return (-0.6 * params.air_density * params.drag_area * rel.norm()) * rel"),),
         PHYSICS),
     Mutation(
         "mixer-roll-entries", "two entries of the ROLL row swapped (rotors 3 and 4)",
-        (Edit("jaxquad/dynamics.py",
+        (Edit("jaxquad/model/dynamics.py",
               "ROLL = (-1.0, 1.0, -1.0, 1.0)",
               "ROLL = (-1.0, 1.0, 1.0, -1.0)"),),
         PHYSICS),
     Mutation(
         "mixer-rows-swapped", "the ROLL and PITCH rows exchanged (still invertible)",
-        (Edit("jaxquad/dynamics.py",
+        (Edit("jaxquad/model/dynamics.py",
               "ROLL = (-1.0, 1.0, -1.0, 1.0)\nPITCH = (-1.0, -1.0, 1.0, 1.0)",
               "ROLL = (-1.0, -1.0, 1.0, 1.0)\nPITCH = (-1.0, 1.0, -1.0, 1.0)"),),
         PHYSICS),
     Mutation(
         "spin-flip", "SPIN = (+,-,-,+) -> (+,-,+,-) (the yaw mixing, derived, changes too)",
-        (Edit("jaxquad/dynamics.py",
+        (Edit("jaxquad/model/dynamics.py",
               "SPIN = (1.0, -1.0, -1.0, 1.0)",
               "SPIN = (1.0, -1.0, 1.0, -1.0)"),),
         PHYSICS),
     Mutation(
         "gyro-sense", "the gyroscopic moment's sense flipped in `_gyroscopic`",
-        (Edit("jaxquad/dynamics.py",
+        (Edit("jaxquad/model/dynamics.py",
               "return Vec3(-h * Omega.y, h * Omega.x, jnp.zeros_like(Omega.x))",
               "return Vec3(h * Omega.y, -h * Omega.x, jnp.zeros_like(Omega.x))"),),
         PHYSICS),
     Mutation(
         "gyro-spin-paper", "the paper's (-1)^(i+1) spin senses in the gyroscopic sum only",
-        (Edit("jaxquad/dynamics.py",
+        (Edit("jaxquad/model/dynamics.py",
               "sum(s * _sqrt_pos(fi) for s, fi in zip(SPIN, f))",
               "sum(s * _sqrt_pos(fi) for s, fi in zip((1.0, -1.0, 1.0, -1.0), f))"),),
         PHYSICS),
     Mutation(
         "mc-key-chunk", "a draw's key from its position in the chunk, not its index",
-        (Edit("jaxquad/montecarlo.py",
+        (Edit("jaxquad/studies/montecarlo.py",
               "idx = _indices(i * c, c, sharding)",
               "idx = _indices(0, c, sharding)"),),
         ("tests/test_montecarlo.py::test_reproducible_from_seed_and_index_independent_of_chunk",
          GUARDS)),
     Mutation(
         "seed-cli", "the CLI's --seed limit 2**63 - 1 -> 2**32 - 1",
-        (Edit("jaxquad/cli.py",
+        (Edit("jaxquad/cli/commands.py",
               "SEED_MAX = 2 ** 63 - 1",
               "SEED_MAX = 2 ** 32 - 1"),),
         ("tests/test_cli.py", GUARDS)),
@@ -139,7 +139,7 @@ MUTATIONS: tuple[Mutation, ...] = (
         ("tests/test_fuzz.py::test_fuzz_tune_from_dict", GUARDS)),
     Mutation(
         "io-in-place", "atomic_write writes the target directly (no temporary, no rename)",
-        (Edit("jaxquad/_io.py",
+        (Edit("jaxquad/io/files.py",
               '''    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, mode) as f:

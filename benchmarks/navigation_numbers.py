@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 
-from jaxquad.compare import comparison_table, run_comparison
-from jaxquad.rollout import simulate
+from jaxquad.studies.compare import comparison_table, run_comparison
+from jaxquad.simulation.rollout import simulate
 
 out = {}
 for name, sc, wind in [("circle", "circle", None), ("circle+wind", "circle", "persistent"),

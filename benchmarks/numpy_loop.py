@@ -1,7 +1,7 @@
 """Plain-NumPy baseline of the benchmark closed loop, written the way a user would by hand.
 
 One vehicle, a Python ``for`` loop, float64 NumPy scalars and (3,) / (3, 3) arrays.  It is a
-line-by-line port (no JAX, no jaxquad import) of what ``jaxquad.rollout.simulate("circle", "st",
+line-by-line port (no JAX, no jaxquad import) of what ``jaxquad.simulation.rollout.simulate("circle", "st",
 wind="persistent", integrator="euler")`` runs:
 
 * reference: ``trajectories.Circle(radius=1.5, period=25, altitude=1.5)`` in closed form;
@@ -37,7 +37,7 @@ import numpy as np
 
 __all__ = ["DEFAULT_PARAMS", "GAINS", "simulate", "steps_per_second"]
 
-# The AR.Drone 2.0 preset (jaxquad.params.ardrone2); the test checks these against it.
+# The AR.Drone 2.0 preset (jaxquad.model.params.ardrone2); the test checks these against it.
 DEFAULT_PARAMS: dict = {
     "mass": 0.42,
     "inertia": np.diag([2.2376e-3, 2.9852e-3, 4.8037e-3]),
@@ -57,11 +57,11 @@ DEFAULT_PARAMS: dict = {
     "tilt_max": 0.5,
 }
 
-# Default super-twisting gains (jaxquad.controllers.STGains); c = 1.5 sqrt(H), b = 1.1 H.
+# Default super-twisting gains (jaxquad.control.controllers.STGains); c = 1.5 sqrt(H), b = 1.1 H.
 GAINS: dict = {"k_n": 2.5, "H_n": 4.0, "k_a": 8.0, "H_a": 30.0, "sharp_n": 20.0,
                "sharp_a": 20.0}
 
-# Scenario "circle" (jaxquad.scenarios) and its timing.
+# Scenario "circle" (jaxquad.simulation.scenarios) and its timing.
 RADIUS, PERIOD, ALTITUDE, PATH_YAW = 1.5, 25.0, 1.5, 0.0
 DT, CONTROL_DT, SUBSTEPS = 1e-3, 5e-3, 5
 SCENARIO_TRANSIENT = 5.0
@@ -77,7 +77,7 @@ _SMALL_SQ = 1e-3  # so3.exp: Taylor series below this squared angle
 I3 = np.eye(3)
 
 
-# --- small vector / matrix helpers (left-to-right sums, like jaxquad.so3) ------------------------
+# --- small vector / matrix helpers (left-to-right sums, like jaxquad.math.so3) ------------------------
 
 def dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]

@@ -13,8 +13,8 @@ import sys
 import jax
 import numpy as np
 
-from jaxquad import controllers as C
-from jaxquad.rollout import simulate_batch
+from jaxquad.control import controllers as C
+from jaxquad.simulation.rollout import simulate_batch
 
 for folder in sys.argv[1:]:
     g = json.load(open(f"{folder}/gains.json"))

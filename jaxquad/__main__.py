@@ -1,7 +1,7 @@
-"""`python -m jaxquad ...`: the `jaxquad` command line, for an environment without its script."""
+"""`python -m jaxquad ARGS`: the `jaxquad` command line."""
 
 import sys
 
-from .cli import main
+from jaxquad.cli.commands import main
 
 sys.exit(main())

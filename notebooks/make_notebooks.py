@@ -19,8 +19,10 @@ HERE = Path(__file__).resolve().parent
 SETUP = '''\
 import os
 SMALL = os.environ.get("JAXQUAD_NB_SMALL", "") == "1"  # the test suite's small configuration
-import jaxquad.devices
-jaxquad.devices.use_cpu_cores()  # one JAX CPU device per core; before the first computation
+import jaxquad.simulation.devices
+jaxquad.simulation.devices.use_cpu_cores()  # one JAX CPU device per core; before the first computation
+from jaxquad.io.cache import enable_persistent_cache
+enable_persistent_cache()                   # compiled programs kept on disk for the next run
 '''
 
 
@@ -53,8 +55,9 @@ WIND = "persistent"                  # the paper's persistent wind, sin/cos mix 
     code('''
 import numpy as np
 import matplotlib.pyplot as plt
-from jaxquad import rollout, scenarios, figures
-from jaxquad.plots import flight_figure
+from jaxquad.simulation import rollout, scenarios
+from jaxquad.studies import figures
+from jaxquad.studies.plots import flight_figure
 
 for name in scenarios.names():
     sc = scenarios.get(name)
@@ -77,7 +80,7 @@ print(f"RMSE {float(m.rmse_m) * 100:.3f} cm; max error per axis "
 fig = flight_figure(log, f"circle + {WIND} wind, ST, default gains")
 '''),
     md("""
-The same panels as the paper's figures are in `jaxquad.figures` (the command `jaxquad figures`
+The same panels as the paper's figures are in `jaxquad.studies.figures` (the command `jaxquad figures`
 draws them all). The yaw turns with the path tangent: the guidance frame's heading is the path
 direction (DESIGN §3c).
 """),
@@ -100,7 +103,7 @@ rule `c = 1.5 √H`, `b = 1.1 H`, a smaller `H_n` means a weaker integral action
 lags the wind.
 """),
     code('''
-from jaxquad import controllers
+from jaxquad.control import controllers
 
 variants = {"default (k_n 2.5, H_n 4)": {},
             "k_n = 0.5 /s": {"k_n": 0.5},
@@ -165,7 +168,8 @@ START_SCALE = 0.3                       # start from poor gains: 0.3 x the defau
 import time
 import jax, jax.numpy as jnp, numpy as np, optax
 import matplotlib.pyplot as plt
-from jaxquad import controllers as C, rollout as ro, scenarios as scn
+from jaxquad.control import controllers as C
+from jaxquad.simulation import rollout as ro, scenarios as scn
 from tuning.objective import CostWeights, GainSpace, make_objective
 
 NAMES = ("k_n", "H_n", "k_a", "H_a")
@@ -315,7 +319,10 @@ INITIAL_ERROR_DEG = 15.0
 import numpy as np
 import jax, jax.numpy as jnp
 import matplotlib.pyplot as plt
-from jaxquad import controllers as C, rollout, scenarios, so3, guidance, plots
+from jaxquad.control import controllers as C, guidance
+from jaxquad.simulation import rollout, scenarios
+from jaxquad.math import so3
+from jaxquad.studies import plots
 plots.style()  # jaxquad's figure style
 
 # Hover without wind, starting with a 15 deg roll error (the test of the claim).
@@ -377,7 +384,7 @@ yaw at hover), so the yaw turns with the path as in the paper's Figs. 12 and 17;
 `heading="fixed"` the vehicle keeps the reference yaw and flies the circle sideways.
 """),
     code('''
-from jaxquad.figures import break_wraps  # no vertical line where the angle wraps at +-180 deg
+from jaxquad.studies.figures import (break_wraps)  # no vertical line where the angle wraps at +-180 deg
 
 fig, ax = plt.subplots(figsize=(8, 3.5))
 for heading, style in (("tangent", {"lw": 1.5}), ("fixed", {"lw": 1.5, "ls": "--"})):
@@ -405,7 +412,7 @@ initial offsets — with common random numbers (all controllers see the same dra
 reproducible draws (draw i comes from `fold_in(key(seed), i)`). It is one jitted, vmapped
 function per controller over chunks of draws, so thousands of 30 s flights take minutes.
 
-`jaxquad.montecarlo.run_study` is the library call; `jaxquad montecarlo CONFIG.toml --out DIR`
+`jaxquad.studies.montecarlo.run_study` is the library call; `jaxquad montecarlo CONFIG.toml --out DIR`
 the command line (configs in `jaxquad/configs/montecarlo/`). This notebook tunes the ST gains
 by gradient (as in notebook 02), then runs one study of the default ST gains, the tuned ones
 and the PD baseline, and looks at its outputs.
@@ -423,7 +430,7 @@ OUT = Path(os.environ.get("JAXQUAD_NB_OUT", "out/notebook-03"))  # study outputs
 import numpy as np
 import matplotlib.pyplot as plt
 from IPython.display import Image, display
-from jaxquad import montecarlo, plots
+from jaxquad.studies import montecarlo, plots
 from tuning import config as tuning_config
 from tuning.loop import run as tune
 plots.style()

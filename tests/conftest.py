@@ -6,7 +6,8 @@ import tempfile
 import jax
 import pytest
 
-from jaxquad.devices import REGION_FLAG, jaxlib_at_least, use_cpu_cores
+from jaxquad.io.cache import enable_persistent_cache
+from jaxquad.simulation.devices import REGION_FLAG, jaxlib_at_least, use_cpu_cores
 
 # One JAX CPU device for the suite, in-process and in the CLI subprocesses tests start (they
 # inherit JAXQUAD_CPU_DEVICES), so that both see the same devices (results are bit-reproducible
@@ -58,12 +59,15 @@ def x64():
         yield
 
 
-# One persistent compilation cache for the session: the many rollouts built from equal
-# configurations (fresh closures each) then compile once.
-# One per process (each xdist worker its own: JAX writes cache entries non-atomically, so a
-# worker could read another's half-written entry and warn), removed when the process ends.
-_CACHE_DIR = tempfile.mkdtemp(prefix="jaxquad-test-xla-")
-atexit.register(shutil.rmtree, _CACHE_DIR, ignore_errors=True)
-jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+# One persistent compilation cache for the whole run, shared by the xdist workers, the CLI
+# subprocesses and the notebook kernels (they inherit JAXQUAD_CACHE): a program that several
+# tests build compiles once.  The first process of the run (pytest's controller) makes it and
+# removes it at exit; JAX locks a size-bounded cache's entries across processes.  A user's own
+# JAXQUAD_CACHE is not used: a run starts cold, as CI does.
+if os.environ.get("JAXQUAD_TEST_RUN_CACHE") is None:
+    _CACHE_DIR = tempfile.mkdtemp(prefix="jaxquad-test-xla-")
+    os.environ["JAXQUAD_TEST_RUN_CACHE"] = _CACHE_DIR
+    atexit.register(shutil.rmtree, _CACHE_DIR, ignore_errors=True)
+_CACHE_DIR = os.environ["JAXQUAD_TEST_RUN_CACHE"]
+os.environ["JAXQUAD_CACHE"] = _CACHE_DIR
+enable_persistent_cache(_CACHE_DIR, min_compile_s=0.0)

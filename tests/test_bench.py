@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from jaxquad.bench import closed_loop
-from jaxquad.cli import main
+from jaxquad.studies.bench import closed_loop
+from jaxquad.cli.commands import main
 
 
 def test_bench_json_closed_loop_and_numpy(tmp_path, capsys):
@@ -48,7 +48,7 @@ def test_bench_bad_arguments(tmp_path, capsys, argv, word):
 def test_timed_rounds_interleaves_the_programs_in_blocks(monkeypatch):
     """The gradient's ratio to a rollout compares calls made in the same round, each program's
     timed calls after one untimed call of its own (not right after the other program)."""
-    from jaxquad.bench import _timed_rounds
+    from jaxquad.studies.bench import _timed_rounds
 
     calls = []
     times = _timed_rounds({"a": lambda: calls.append("a") or 0,
@@ -59,7 +59,7 @@ def test_timed_rounds_interleaves_the_programs_in_blocks(monkeypatch):
     assert all(t >= 0 for v in times.values() for t in v)
 
     # a round's time is the median of its block: a slow first timed call does not count
-    import jaxquad.bench as bench
+    import jaxquad.studies.bench as bench
 
     clock = iter([0.0, 5.0, 5.0, 6.0, 6.0, 7.0])  # perf_counter pairs: 5, 1, 1 s
     monkeypatch.setattr(bench.time, "perf_counter", lambda: next(clock))
@@ -70,7 +70,7 @@ def test_gradient_cost_reports_every_mode_against_the_rollout():
     """`jaxquad bench`'s gradient figures, on a tiny problem: every mode (forward, reverse,
     reverse in checkpointed chunks) compiled and timed in the same rounds, its ratio the median
     of per-round ratios to the rollout; an unknown mode is refused."""
-    from jaxquad import bench
+    from jaxquad.studies import bench
 
     r = bench.gradient_cost(batch=4, duration=0.12, repeats=2)  # 24 steps: 2 chunks of 12
     assert (r["batch"], r["rounds"], r["calls_per_round"]) == (4, 2, bench.BLOCK)

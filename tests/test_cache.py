@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from jaxquad._cache import BoundedCache
+from jaxquad.io.cache import BoundedCache
 
 
 def test_keeps_the_newest_entries_and_makes_each_once():

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxquad.cli import main
+from jaxquad.cli.commands import main
 from jaxquad.errors import JaxquadError
 
 
@@ -151,7 +151,7 @@ def test_main_restores_the_callers_gc_thresholds(monkeypatch, capsys, tmp_path):
     caller's back afterwards, also when the command fails."""
     import gc
 
-    import jaxquad.cli as cli
+    import jaxquad.cli.commands as cli
 
     during, real = [], cli.cmd_scenarios
     monkeypatch.setattr(cli, "cmd_scenarios", lambda args: during.append(gc.get_threshold())
@@ -169,12 +169,12 @@ def test_main_restores_the_callers_gc_thresholds(monkeypatch, capsys, tmp_path):
 
 def _no_run(monkeypatch):
     """Make a simulation that starts fail the test: a refusal must come before the run."""
-    import jaxquad.rollout
+    import jaxquad.simulation.rollout
 
     def ran(*a, **k):
         raise AssertionError("the simulation ran before --out was refused")
 
-    monkeypatch.setattr(jaxquad.rollout, "simulate", ran)
+    monkeypatch.setattr(jaxquad.simulation.rollout, "simulate", ran)
 
 
 @pytest.mark.parametrize("make, word", [
@@ -212,8 +212,8 @@ def test_simulate_outputs_land_as_a_set_or_not_at_all(tmp_path, capsys, monkeypa
     and the folder holds the earlier run's three files, byte for byte, and no temporaries (it
     held the new log.npz beside the old metrics.json, after a traceback); a fresh folder is not
     left behind.  Then a good run replaces all three."""
-    import jaxquad._io as _io
-    from jaxquad.cli import SIMULATE_OUTPUTS
+    import jaxquad.io.files as _io
+    from jaxquad.cli.commands import SIMULATE_OUTPUTS
 
     out = tmp_path / "run"
     assert main(["simulate", "circle", "--duration", "1", "--out", str(out)]) == 0
@@ -244,7 +244,7 @@ def test_output_set_defers_only_its_files(tmp_path):
     """Inside `output_set` the set's files stay temporaries (the old content is what a reader
     sees) and other files are written at once; at the end all are renamed; an error removes the
     temporaries, keeps the old files, and an OSError becomes a one-line OutputError."""
-    from jaxquad import _io
+    from jaxquad.io import files as _io
 
     (tmp_path / "a.json").write_text("old a")
     with _io.output_set(tmp_path, ("a.json", "b.txt")):
@@ -275,8 +275,8 @@ def test_output_set_defers_only_its_files(tmp_path):
 def test_montecarlo_outputs_land_as_a_set(tmp_path, capsys, monkeypatch):
     """montecarlo's five outputs go through the same set: a plot that cannot be written leaves
     none of them (the draws and the first plot were on disk), one line, exit 1."""
-    import jaxquad._io as _io
-    from jaxquad.montecarlo import OUTPUTS
+    import jaxquad.io.files as _io
+    from jaxquad.studies.montecarlo import OUTPUTS
 
     cfg = tmp_path / "m.toml"
     cfg.write_text("duration = 0.5\ndraws = 2\n")
@@ -300,8 +300,8 @@ def test_simulate_wind_choices_do_nothing_silently(capsys):
     """`--wind constant` flew ConstantWind's zero velocity, the run of `--wind none`: no wind
     name means that now (simulate, config files, scenarios.get), and `jaxquad scenarios` lists
     the names simulate offers."""
-    from jaxquad import scenarios as scn
-    from jaxquad.cli import SIMULATE_WINDS
+    from jaxquad.simulation import scenarios as scn
+    from jaxquad.cli.commands import SIMULATE_WINDS
 
     assert SIMULATE_WINDS == scn.WINDS and "constant" not in scn.WINDS
     with pytest.raises(JaxquadError, match="unknown wind 'constant'; choose one of none, "):
@@ -319,9 +319,9 @@ def test_wind_name_is_the_cli_name():
     """metrics.json's wind: the --wind given, else the WINDS name of the preset's family (it
     was the class name, "NoWind", beside "none" for the same flight); a family with no name
     keeps its class name."""
-    from jaxquad import disturbances as dist
-    from jaxquad import scenarios as scn
-    from jaxquad.cli import wind_name
+    from jaxquad.model import disturbances as dist
+    from jaxquad.simulation import scenarios as scn
+    from jaxquad.cli.commands import wind_name
 
     assert wind_name(scn.get("circle").disturbance) == "none"
     assert wind_name(scn.get("hover-fan").disturbance) == "fan"
@@ -333,7 +333,7 @@ def test_wind_name_is_the_cli_name():
 def test_failed_run_records_when_and_says_so_in_the_title(tmp_path, monkeypatch):
     """A run that fails inside the transient has every metric 0: metrics.json's fail_time_s
     (before transient_s) tells it from a perfect run, and the figure's title says it failed."""
-    import jaxquad.plots as plots
+    import jaxquad.studies.plots as plots
 
     titles, real = [], plots.flight_figure
 

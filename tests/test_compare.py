@@ -1,8 +1,8 @@
 """`jaxquad compare`: the paper's comparison (Figs. 6-8) and the claims the README makes of it."""
 import json
 
-from jaxquad.cli import main
-from jaxquad.compare import CASES, ENTRIES, comparison_table
+from jaxquad.cli.commands import main
+from jaxquad.studies.compare import CASES, ENTRIES, comparison_table
 
 
 def test_comparison_table_shows_a_failure_instead_of_its_figures():

@@ -5,13 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxquad import controllers as C
-from jaxquad import disturbances as D
-from jaxquad import scenarios as scn
-from jaxquad import so3
-from jaxquad import trajectories as T
+from jaxquad.control import controllers as C
+from jaxquad.model import disturbances as D
+from jaxquad.simulation import scenarios as scn
+from jaxquad.math import so3
+from jaxquad.control import trajectories as T
 from jaxquad.errors import JaxquadError
-from jaxquad.rollout import simulate
+from jaxquad.simulation.rollout import simulate
 
 
 def test_gain_validation():
@@ -115,7 +115,7 @@ def test_lee_torque_matches_lee_leok_mcclamroch(x64):
     state with nonzero Omega, Omega_d and dOmega_d, a full (non-diagonal) inertia and per-axis
     gains: that pins the feed-forward's signs (the circle tracks even with it negated) and
     where J enters (the gains are per unit inertia, J^-1 (M - Omega x J Omega) = u_a)."""
-    from jaxquad import rollout as ro
+    from jaxquad.simulation import rollout as ro
 
     rng = np.random.default_rng(3)
     J = np.array([[2.2e-3, 1.0e-4, -6.0e-5], [1.0e-4, 2.9e-3, 8.0e-5],
@@ -213,7 +213,7 @@ def test_exact_desired_rates_start_without_a_spike():
     backward-differenced dOmega_d starts at 0 (from Omega_d = 0 it spiked: Lee's first yaw
     command on the circle was 54 rad/s^2, past the rotors' range, against ~4 at the next steps);
     rates="fd" starts from 0 as before."""
-    from jaxquad import rollout as ro
+    from jaxquad.simulation import rollout as ro
 
     for con in (C.lee(rates="jvp"), C.smc(rates="jvp"), C.super_twisting(rates="jvp")):
         log = ro.simulate("circle", con, duration=0.05, integrator="euler").log
@@ -237,7 +237,7 @@ def test_exact_desired_rates_follow_a_turning_yaw_and_a_frozen_integrator():
     position integrator (the jvp moved it at -b tanh(k s): 90 % off the true rate) and (b) when
     the reference's yaw turns (the jvp took the yaw as constant: Omega_d_z 0 for a 0.5 rad/s
     fixed-heading turn). Hover 2.5 m off the point, yaw = 0.5 t, heading="fixed"."""
-    from jaxquad import rollout as ro
+    from jaxquad.simulation import rollout as ro
 
     path = T.FromFunction(lambda t: jnp.stack([0.0 * t, 0.0 * t, -1.5 + 0.0 * t]),
                           yaw_fn=lambda t: 0.5 * t)
@@ -266,9 +266,9 @@ def test_bad_controller_options_are_refused_where_the_controller_is_built(factor
 @pytest.mark.parametrize("options", [{}, {"rates": "jvp"}, {"surface": "paper"}])
 def test_st_update_fences_its_shared_values_without_changing_them(options):
     """`Controller.takes_fence`: the ST update applies the rollout's `fence` to its shared
-    values (`jaxquad.fence`), and that changes no value."""
-    from jaxquad import rollout as ro
-    from jaxquad.fence import make_fence
+    values (`jaxquad.math.fence`), and that changes no value."""
+    from jaxquad.simulation import rollout as ro
+    from jaxquad.math.fence import make_fence
 
     con = C.make("st", **options)
     assert con.takes_fence and not C.make("pd").takes_fence

@@ -1,4 +1,4 @@
-"""Tests of jaxquad.disturbances: the paper's formulas, statistics, purity and NaN-safe gradients.
+"""Tests of jaxquad.model.disturbances: the paper's formulas, statistics, purity and NaN-safe gradients.
 
 Each check runs as few `jit`s as it can (one per family where possible): on a small CPU the
 compilations, not the arithmetic, are what cost time.
@@ -16,9 +16,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxquad import disturbances as D
-from jaxquad import scenarios as scn
-from jaxquad import so3
+from jaxquad.model import disturbances as D
+from jaxquad.simulation import scenarios as scn
+from jaxquad.math import so3
 from jaxquad.errors import JaxquadError
 
 FAN = D.FanJet()

@@ -3,10 +3,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxquad import dynamics as D
-from jaxquad import so3
+from jaxquad.model import dynamics as D
+from jaxquad.math import so3
 from jaxquad.errors import JaxquadError
-from jaxquad.params import ardrone2
+from jaxquad.model.params import ardrone2
 
 step_jit = jax.jit(D.step, static_argnames="integrator")
 rollout = jax.jit(D.rollout_open_loop, static_argnames="integrator")

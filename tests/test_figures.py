@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from matplotlib.text import Text
 
-from jaxquad import figures
+from jaxquad.studies import figures
 
 # one figure of each 2D layout (the others share these builders): Fig. 5's 2x2 panels, the
 # comparison, yaw, two flights, per-axis tracking, control vectors, sliding variables

@@ -39,10 +39,10 @@ import pytest
 from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
-from jaxquad import controllers as ctl
-from jaxquad import dynamics
-from jaxquad import scenarios as scn
-from jaxquad.cli import main
+from jaxquad.control import controllers as ctl
+from jaxquad.model import dynamics
+from jaxquad.simulation import scenarios as scn
+from jaxquad.cli.commands import main
 from jaxquad.errors import JaxquadError
 from tuning import config as tc
 from tuning.loop import GRADIENTS, PRIMARY_GAINS, SCHEDULES
@@ -69,7 +69,7 @@ def fuzz(n: int) -> settings:
 # Every test here is a fuzz study: a small one in CI, FUZZ_SCALE times larger with JAXQUAD_FULL=1.
 pytestmark = pytest.mark.slow
 
-HAS_MC = importlib.util.find_spec("jaxquad.montecarlo") is not None
+HAS_MC = importlib.util.find_spec("jaxquad.studies.montecarlo") is not None
 # the session's compilation cache (tests/conftest.py), for main() and the subprocesses
 _SESSION_CACHE = jax.config.jax_compilation_cache_dir
 
@@ -383,19 +383,19 @@ def _fake_tune_run(cfg, out=None, resume=False, progress=True, **kwargs):
 
 @pytest.fixture
 def stubs(monkeypatch):
-    import jaxquad.compare
-    import jaxquad.rollout
+    import jaxquad.studies.compare
+    import jaxquad.simulation.rollout
     import tuning.loop
 
     if _SESSION_CACHE:
         monkeypatch.setenv("JAXQUAD_CACHE", _SESSION_CACHE)
-    monkeypatch.setattr(jaxquad.rollout, "simulate", _stub)
-    monkeypatch.setattr(jaxquad.compare, "run_comparison", _stub)
+    monkeypatch.setattr(jaxquad.simulation.rollout, "simulate", _stub)
+    monkeypatch.setattr(jaxquad.studies.compare, "run_comparison", _stub)
     monkeypatch.setattr(tuning.loop, "run", _fake_tune_run)
     if HAS_MC:
-        import jaxquad.montecarlo
+        import jaxquad.studies.montecarlo
 
-        monkeypatch.setattr(jaxquad.montecarlo, "run_study", _stub)
+        monkeypatch.setattr(jaxquad.studies.montecarlo, "run_study", _stub)
 
 
 def run_cli(argv) -> tuple[int, str, str]:
@@ -624,7 +624,7 @@ def test_fuzz_cli_argv(stubs, data):
 def _mc_invalid_value(section, key):
     """(value, strict): a wrong value for the key; strict ones must be refused naming the key,
     the others (a negative number, a table) may be valid for some keys."""
-    import jaxquad.montecarlo as mc
+    import jaxquad.studies.montecarlo as mc
 
     typ = mc.SCHEMA[section][key].type
     typs = typ if isinstance(typ, tuple) else (typ,)
@@ -649,7 +649,7 @@ _nonneg = _num(0.0, 1.7e308)
 @st.composite
 def valid_mc_dict(draw):
     """A valid study (a random subset of keys, each over its whole range; written
-    independently of jaxquad/montecarlo.py's rules, the names from their registries)."""
+    independently of jaxquad/studies/montecarlo.py's rules, the names from their registries)."""
     doc: dict = {}
 
     def some(key, strat, section=""):
@@ -689,7 +689,7 @@ def valid_mc_dict(draw):
 
 @st.composite
 def mc_case(draw):
-    import jaxquad.montecarlo as mc
+    import jaxquad.studies.montecarlo as mc
 
     kind = draw(st.sampled_from(["valid", "value", "unknown", "section"]))
     if kind == "valid":
@@ -712,7 +712,7 @@ def mc_case(draw):
     return doc, [section]
 
 
-@pytest.mark.skipif(not HAS_MC, reason="jaxquad/montecarlo.py not there yet")
+@pytest.mark.skipif(not HAS_MC, reason="jaxquad/studies/montecarlo.py not there yet")
 @fuzz(N_MC)
 @given(mc_case(), st.booleans())
 # the ends of the ranges, every run
@@ -721,7 +721,7 @@ def mc_case(draw):
 @example(({"seed": 2 ** 32, "duration": 0.5}, ["seed"]), False)
 @example(({"draws": 10 ** 7 + 1, "duration": 0.5}, ["draws"]), True)
 def test_fuzz_montecarlo_loader_and_cli(stubs, case, through_cli):
-    import jaxquad.montecarlo as mc
+    import jaxquad.studies.montecarlo as mc
 
     doc, expect = case
     if not through_cli:
@@ -773,20 +773,20 @@ def test_subprocess_no_traceback(tmp_path, args, files, status):
         assert not [p for p in (tmp_path / "o").iterdir() if p.name.startswith(".")]
 
 
-# --- found by fuzzing jaxquad/montecarlo.py (fixed there in 8996ddd; regression tests) ----------
+# --- found by fuzzing jaxquad/studies/montecarlo.py (fixed there in 8996ddd; regression tests) ----------
 # draws = 2**40 hung / ran out of memory, duration = 1e-30 gave a zero-step "successful" study,
 # dt = 1e-300 died in a JAX traceback, and an unwritable --out failed only after the study.
 
-@pytest.mark.skipif(not HAS_MC, reason="jaxquad/montecarlo.py not there yet")
+@pytest.mark.skipif(not HAS_MC, reason="jaxquad/studies/montecarlo.py not there yet")
 @pytest.mark.parametrize("key, value", [("draws", 2 ** 40), ("duration", 1e-30), ("dt", 1e-300)])
 def test_montecarlo_loader_refuses_values_that_cannot_run(key, value):
-    import jaxquad.montecarlo as mc
+    import jaxquad.studies.montecarlo as mc
 
     with pytest.raises(JaxquadError, match=key):
         mc.from_dict({"duration": 0.5, "draws": 4, key: value})
 
 
-@pytest.mark.skipif(not HAS_MC, reason="jaxquad/montecarlo.py not there yet")
+@pytest.mark.skipif(not HAS_MC, reason="jaxquad/studies/montecarlo.py not there yet")
 def test_montecarlo_refuses_an_unwritable_out_before_running(stubs, tmp_path):
     cfg = tmp_path / "mc.toml"
     cfg.write_text("duration = 0.5\ndraws = 4\n")
@@ -806,7 +806,7 @@ _number_text = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr
 @st.composite
 def figures_or_bench_argv(draw, base: Path):
     """(argv, out folder or None): random options, valid and invalid, for figures or bench."""
-    import jaxquad.figures as jf
+    import jaxquad.studies.figures as jf
 
     if draw(st.booleans()):
         out = base / "figs"
@@ -862,7 +862,7 @@ def _figures_bench_expected(argv, base: Path):
     """True if `argv` (figures or bench, options in pairs) is valid, False if not, None where
     argparse's reading of a value that starts with "-" decides (written independently of the
     command's code, from its documented rules)."""
-    import jaxquad.figures as jf
+    import jaxquad.studies.figures as jf
 
     cmd, pairs = argv[0], list(zip(argv[1::2], argv[2::2]))
     if any(v.startswith("-") and not _NEG_NUMBER.match(v) for _, v in pairs):
@@ -905,11 +905,11 @@ def _figures_bench_expected(argv, base: Path):
 def test_fuzz_figures_and_bench_argv(monkeypatch, data):
     """figures and bench validate every argument before any simulation: exit 0 (accepted, the
     work stubbed) exactly for the valid arguments, else 2 with one line; nothing written."""
-    import jaxquad.bench
-    import jaxquad.figures
+    import jaxquad.studies.bench
+    import jaxquad.studies.figures
 
-    monkeypatch.setattr(jaxquad.figures, "make_figures", _stub)
-    monkeypatch.setattr(jaxquad.bench, "run", _stub)
+    monkeypatch.setattr(jaxquad.studies.figures, "make_figures", _stub)
+    monkeypatch.setattr(jaxquad.studies.bench, "run", _stub)
     with tempfile.TemporaryDirectory() as d:
         base = Path(d)
         (base / "afile").write_text("not a folder")

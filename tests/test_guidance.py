@@ -4,9 +4,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxquad import so3
-from jaxquad.guidance import guidance_frame, heading_vector, limits, saturate_un
-from jaxquad.params import ardrone2
+from jaxquad.math import so3
+from jaxquad.control.guidance import guidance_frame, heading_vector, limits, saturate_un
+from jaxquad.model.params import ardrone2
 
 P = ardrone2()
 LIM = limits(P)
@@ -93,7 +93,9 @@ def test_st_flies_a_waypoint_reversal_facing_its_legs():
     each leg (with a constant yaw, opposing the return leg, R_d flips in one step as it sets
     off: this flight was then 24 cm RMSE off the path and saturated 20 % of the time)."""
     import jaxquad
-    from jaxquad import controllers, disturbances, scenarios, trajectories
+    from jaxquad.control import controllers, trajectories
+    from jaxquad.model import disturbances
+    from jaxquad.simulation import scenarios
 
     w = trajectories.Waypoints(points=((0.0, 0.0, -1.5), (2.0, 0.0, -1.5), (2.0, 0.0, -1.5),
                                        (0.0, 0.0, -1.5)), times=(0.0, 4.0, 6.0, 10.0))

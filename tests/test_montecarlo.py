@@ -20,12 +20,12 @@ import numpy as np
 import pytest
 from subprocess_util import xla_flags_with_devices
 
-import jaxquad._io as _io
-from jaxquad import controllers as C
-from jaxquad import montecarlo as mc
-from jaxquad import rollout as ro
-from jaxquad import scenarios as scn
-from jaxquad.cli import main
+import jaxquad.io.files as _io
+from jaxquad.control import controllers as C
+from jaxquad.studies import montecarlo as mc
+from jaxquad.simulation import rollout as ro
+from jaxquad.simulation import scenarios as scn
+from jaxquad.cli.commands import main
 from jaxquad.errors import JaxquadError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -328,7 +328,7 @@ def test_study_without_errors_matches_plain_rollout(tmp_path):
 
 _SHARD = """
 import json, sys, jax
-from jaxquad import montecarlo as mc
+from jaxquad.studies import montecarlo as mc
 assert len(jax.devices()) == {n}, jax.devices()
 s = mc.run_study(json.loads(sys.argv[1]))
 print("SUMMARY" + json.dumps(s))

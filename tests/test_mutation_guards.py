@@ -17,14 +17,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxquad import _io
-from jaxquad import controllers as C
-from jaxquad import dynamics as D
-from jaxquad import montecarlo as mc
-from jaxquad import so3
-from jaxquad.cli import main
+from jaxquad.io import files as _io
+from jaxquad.control import controllers as C
+from jaxquad.model import dynamics as D
+from jaxquad.studies import montecarlo as mc
+from jaxquad.math import so3
+from jaxquad.cli.commands import main
 from jaxquad.errors import JaxquadError
-from jaxquad.params import ardrone2
+from jaxquad.model.params import ardrone2
 from tuning import config as tc
 
 # Rotor thrusts with no two alike: every rotor's sign shows in every formula below.
@@ -187,7 +187,7 @@ def test_cli_seed_range_is_0_to_2_63_minus_1(tmp_path, monkeypatch):
         raise _Reached
 
     # the module object: a package may export a function of its module's name (`rollout`)
-    monkeypatch.setattr(importlib.import_module("jaxquad.rollout"), "simulate", stub)
+    monkeypatch.setattr(importlib.import_module("jaxquad.simulation.rollout"), "simulate", stub)
     out = tmp_path / "run"
     with pytest.raises(_Reached):
         _cli(["simulate", "circle", "--seed", str(2 ** 63 - 1), "--out", str(out)])

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from jaxquad.cli import main
+from jaxquad.cli.commands import main
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
@@ -92,7 +92,7 @@ def test_figures_only_writes_png_and_pdf(tmp_path, capsys):
 
 
 def test_figures_prefix_and_names_match_the_paper():
-    from jaxquad import figures
+    from jaxquad.studies import figures
 
     assert figures.resolve(["fig12"]) == ["fig12-circle-yaw"]
     numbers = sorted({int(n[3:5]) for n in figures.names()})

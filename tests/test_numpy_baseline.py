@@ -10,8 +10,10 @@ import pathlib
 import numpy as np
 import pytest
 
-from jaxquad import controllers, disturbances, rollout, scenarios
-from jaxquad.params import ardrone2
+from jaxquad.control import controllers
+from jaxquad.model import disturbances
+from jaxquad.simulation import rollout, scenarios
+from jaxquad.model.params import ardrone2
 
 
 def _load():
@@ -26,7 +28,7 @@ def _load():
 nl = _load()
 
 # Observed: at most 2.2e-16 m over 2 s (and 6.7e-16 m over 20 s), i.e. 1-3 ulp of a 1.5 m
-# coordinate.  The NumPy loop does every sum in the same left-to-right order as jaxquad.so3's
+# coordinate.  The NumPy loop does every sum in the same left-to-right order as jaxquad.math.so3's
 # component forms, so the only differences left are last-bit roundings of the transcendental
 # functions (XLA's own sin / tanh / sqrt kernels vs libm / NumPy's), which the closed loop does
 # not amplify.  1e-12 m leaves room for another libm or XLA version while still catching any

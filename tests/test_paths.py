@@ -1,6 +1,6 @@
 """Every computation path gives the same flights and gradients (float64).
 
-The physics is written once (component form, `jaxquad.vec`); what differs between paths is how
+The physics is written once (component form, `jaxquad.math.vec`); what differs between paths is how
 it is laid out and differentiated: scalar components for one vehicle, (B,) rows under `vmap` or
 in a batch-last block, the exact specialisations a vehicle's `structure` allows, and the
 reverse-mode checkpointing of `CheckpointAdjoint`.  Each pair is held to rounding here.
@@ -15,14 +15,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxquad import controllers as C
-from jaxquad import disturbances as D
-from jaxquad import dynamics, so3, vec
-from jaxquad import rollout as ro
-from jaxquad import scenarios as scn
+from jaxquad.control import controllers as C
+from jaxquad.model import disturbances as D
+from jaxquad.model import dynamics
+from jaxquad.math import so3, vec
+from jaxquad.simulation import rollout as ro
+from jaxquad.simulation import scenarios as scn
 from jaxquad.errors import JaxquadError
-from jaxquad.fence import make_fence
-from jaxquad.params import Structure, ardrone2
+from jaxquad.math.fence import make_fence
+from jaxquad.model.params import Structure, ardrone2
 
 three = st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3)
 

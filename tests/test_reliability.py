@@ -29,12 +29,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from jaxquad import controllers as ctl
-from jaxquad import disturbances as dist
-from jaxquad import guidance
-from jaxquad import rollout as ro
-from jaxquad import scenarios as scn
-from jaxquad.cli import main
+from jaxquad.control import controllers as ctl
+from jaxquad.model import disturbances as dist
+from jaxquad.control import guidance
+from jaxquad.simulation import rollout as ro
+from jaxquad.simulation import scenarios as scn
+from jaxquad.cli.commands import main
 from tuning.loop import PRIMARY_GAINS
 from tuning.objective import CostWeights, GainSpace, per_draw_cost
 
@@ -469,7 +469,7 @@ def test_tune_crash_between_checkpoint_files_resumes_exactly(tune_setup, tmp_pat
 
     import matplotlib.pyplot as plt
 
-    import jaxquad._io as _io
+    import jaxquad.io.files as _io
     import tuning.loop as loop
     from tuning import config as tc
 
@@ -503,8 +503,8 @@ def test_tune_crash_between_checkpoint_files_resumes_exactly(tune_setup, tmp_pat
 
 # --- the same for `jaxquad montecarlo` -------------------------------------------------------------
 
-HAS_MC_CLI = (importlib.util.find_spec("jaxquad.montecarlo_cli") is not None
-              and importlib.util.find_spec("jaxquad.montecarlo") is not None)
+HAS_MC_CLI = (importlib.util.find_spec("jaxquad.cli.montecarlo") is not None
+              and importlib.util.find_spec("jaxquad.studies.montecarlo") is not None)
 TINY_MC = """# issue 8: a study of a few seconds, 8 chunks of 2 draws
 scenario = "sim-wind"
 duration = 0.5

@@ -3,10 +3,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxquad import controllers as C
-from jaxquad import metrics as M
-from jaxquad import rollout as ro
-from jaxquad import scenarios as scn
+from jaxquad.control import controllers as C
+from jaxquad.simulation import metrics as M
+from jaxquad.simulation import rollout as ro
+from jaxquad.simulation import scenarios as scn
 from jaxquad.errors import JaxquadError
 
 
@@ -199,7 +199,7 @@ def test_config_validation():
 def test_the_start_faces_the_guidance_frame_on_a_slow_path():
     """initial_state's yaw is the guidance frame's heading, blend included: a hard switch to the
     tangent started a 9 mm/s circle 79 deg off its first R_d."""
-    import jaxquad.trajectories as T
+    import jaxquad.control.trajectories as T
 
     slow = scn.get("circle").replace(trajectory=T.Circle(radius=1.5, period=1000.0))
     p = ro.default_params()
@@ -272,7 +272,7 @@ def test_tie_to_keeps_values_exact_and_compiles_away():
     for a non-finite input, nor an integer's or a flag's, has an exactly zero derivative,
     batches every leaf under a vmap over its inputs (so a scan body is batched once), and XLA
     removes it."""
-    from jaxquad._pytree import tie_to
+    from jaxquad.math.pytree import tie_to
 
     tree = (jnp.array([1.0, -2.0, 3.0]), jnp.arange(2), jnp.float32(0.5), jnp.array(True))
 
@@ -336,7 +336,7 @@ def test_simulate_overrides_apply_to_scenario_objects_and_the_start_faces_the_he
     """duration= reaches a Scenario object as it does a preset name (it was ignored), wind=
     takes a disturbance family with a preset name too, and the initial yaw is the one the
     controller's heading mode asks for (heading="fixed" started 90 deg off on the circle)."""
-    from jaxquad import disturbances as D
+    from jaxquad.model import disturbances as D
 
     obj = scn.get("circle").replace(duration=0.3, transient=0.1)
     assert ro.simulate(obj, duration=0.1, integrator="euler").log.t.shape == (20,)

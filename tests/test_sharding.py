@@ -15,12 +15,13 @@ import numpy as np
 import pytest
 from subprocess_util import xla_flags_with_devices
 
-from jaxquad import controllers as C
-from jaxquad import devices, dynamics
-from jaxquad import rollout as ro
-from jaxquad import scenarios as scn
+from jaxquad.control import controllers as C
+from jaxquad.simulation import devices
+from jaxquad.model import dynamics
+from jaxquad.simulation import rollout as ro
+from jaxquad.simulation import scenarios as scn
 from jaxquad.errors import JaxquadError
-from jaxquad.params import ardrone2
+from jaxquad.model.params import ardrone2
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,7 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 _TWO = r"""
 import json, jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
-from jaxquad import controllers as C, rollout as ro, scenarios as scn
+from jaxquad.control import controllers as C
+from jaxquad.simulation import rollout as ro, scenarios as scn
 assert len(jax.devices()) == 2, jax.devices()
 sc = scn.get("circle", wind="persistent", duration=0.3)
 con = C.make("st")
@@ -70,16 +72,18 @@ def test_two_devices_same_runs_and_gradients():
     assert any(abs(x) > 0 for x in g1)
 
 
-# The shipped XLA settings (`jaxquad.devices.use_cpu_cores` with nothing set: region-analysis
+# The shipped XLA settings (`jaxquad.simulation.devices.use_cpu_cores` with nothing set: region-analysis
 # copy insertion, loops up to 10 MB compiled into single kernels) in a fresh process, against
 # the suite's own (XLA's small-loop limit, no region analysis: tests/conftest.py) in this one:
 # the same runs and forward-mode gradient, on the soa physics (a block of 256, whose sums in
-# `jaxquad.so3` are wide enough for XLA's YNNPACK fusions to take them) and the reference (one
+# `jaxquad.math.so3` are wide enough for XLA's YNNPACK fusions to take them) and the reference (one
 # vehicle, RK4).
 _PROGRAMS = r"""
 import json, os
 import jax, jax.numpy as jnp
-from jaxquad import controllers as C, dynamics, rollout as ro, scenarios as scn
+from jaxquad.control import controllers as C
+from jaxquad.model import dynamics
+from jaxquad.simulation import rollout as ro, scenarios as scn
 from tuning.objective import CostWeights, GainSpace, make_objective, value_and_grad_forward
 sc = scn.get("circle", wind="persistent", duration=0.5)
 p = ro.default_params()
@@ -98,7 +102,7 @@ v, g = jax.jit(value_and_grad_forward(lambda th, d: obj(th, d)[0]))(
     space.to_theta(C.STGains()), ro.sample_draws(sc.disturbance, jax.random.key(4), 4))
 out["grad"] = [float(v)] + [float(x) for x in g]
 """
-_SHIPPED = ("from jaxquad.devices import use_cpu_cores\nuse_cpu_cores()\n" + _PROGRAMS
+_SHIPPED = ("from jaxquad.simulation.devices import use_cpu_cores\nuse_cpu_cores()\n" + _PROGRAMS
             + 'print("OUT" + json.dumps(out))\n')
 
 
@@ -132,7 +136,7 @@ def test_shipped_xla_settings_hoist_the_loops_and_fly_the_same_runs():
     assert shipped["euler_hoisted"] > plain["euler_hoisted"], (shipped, plain)
     assert shipped["rk4_hoisted"] > plain["rk4_hoisted"], (shipped, plain)
     # every loop of them, the control loop too (a YNNPACK reduction in it kept it out, and a
-    # batch-4096 rollout ran 7x slower; `jaxquad.devices`)
+    # batch-4096 rollout ran 7x slower; `jaxquad.simulation.devices`)
     for integ in ("euler", "rk4"):
         assert shipped[integ + "_hoisted"] == shipped[integ + "_loops"] > 0, (integ, shipped)
     for key in ("euler", "rk4", "grad"):

@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxquad import so3
+from jaxquad.math import so3
 from jaxpr_util import primitive_counts
 
 vec = st.lists(st.floats(-3.0, 3.0, allow_nan=False), min_size=3, max_size=3)

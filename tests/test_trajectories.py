@@ -1,4 +1,4 @@
-"""Properties of the reference trajectories (jaxquad.trajectories)."""
+"""Properties of the reference trajectories (jaxquad.control.trajectories)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxquad import trajectories as tr
+from jaxquad.control import trajectories as tr
 from jaxquad.errors import JaxquadError
 
 
@@ -220,7 +220,7 @@ REVERSAL = ((0.0, 0.0, -1.5), (2.0, 0.0, -1.5), (0.0, 0.0, -1.5), (-1.0, 1.0, -1
 
 def _headings(w, n=80001):
     """(t, reference, unwrapped tangent heading angle, |h|) on a dense grid over w's times."""
-    from jaxquad import guidance
+    from jaxquad.control import guidance
 
     ts = jnp.linspace(w.times[0], w.times[-1], n)
     r = evaluate(w, ts)

@@ -14,10 +14,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxquad import controllers as C
-from jaxquad import rollout as ro
-from jaxquad import scenarios as scn
-from jaxquad.cli import main
+from jaxquad.control import controllers as C
+from jaxquad.simulation import rollout as ro
+from jaxquad.simulation import scenarios as scn
+from jaxquad.cli.commands import main
 from jaxquad.errors import JaxquadError
 from tuning import config as tc
 from tuning.loop import Tuner, run

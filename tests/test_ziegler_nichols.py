@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from jaxquad import ziegler_nichols as Z
-from jaxquad.controllers import PDGains
-from jaxquad.rollout import simulate
+from jaxquad.studies import ziegler_nichols as Z
+from jaxquad.control.controllers import PDGains
+from jaxquad.simulation.rollout import simulate
 
 
 def test_growth_and_period_detection_on_known_signals():

@@ -18,7 +18,7 @@ def add_tune_parser(sub) -> None:
 def cmd_tune(args) -> int:
     """Tune with the config args.config into args.out; print the validation RMSE before and
     after.  Returns the exit status (0)."""
-    from jaxquad._io import check_out_dir, output_set
+    from jaxquad.io.files import check_out_dir, output_set
 
     from .config import load
     from .loop import OUTPUTS, run

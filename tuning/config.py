@@ -9,11 +9,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from jaxquad import _config
-from jaxquad import controllers as ctl
-from jaxquad import dynamics
-from jaxquad import scenarios as scn
-from jaxquad._config import ANY, NONNEGATIVE, POSITIVE, Key, Rule
+from jaxquad.io import schema as _config
+from jaxquad.control import controllers as ctl
+from jaxquad.model import dynamics
+from jaxquad.simulation import scenarios as scn
+from jaxquad.io.schema import ANY, NONNEGATIVE, POSITIVE, Key, Rule
 from jaxquad.errors import JaxquadError
 
 from .loop import AUTO_FORWARD_MAX, AUTO_REVERSE_MAX_BYTES, GRADIENTS, SCHEDULES

@@ -25,11 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxquad import _io
-from jaxquad._cache import BoundedCache
-from jaxquad import controllers as ctl
-from jaxquad import rollout as ro
-from jaxquad import scenarios as scn
+from jaxquad.io import files as _io
+from jaxquad.io.cache import BoundedCache
+from jaxquad.control import controllers as ctl
+from jaxquad.simulation import rollout as ro
+from jaxquad.simulation import scenarios as scn
 from jaxquad.errors import JaxquadError
 
 from .objective import (FORWARD_CHUNK, CostWeights, GainSpace, split_entry,
@@ -505,7 +505,7 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
     n_iter = top["iterations"]
     bar = None
     if progress:
-        from jaxquad._progress import progress_bar as tqdm
+        from jaxquad.io.progress import progress_bar as tqdm
 
         bar = tqdm(total=n_iter, initial=start, desc="tune", unit="it", dynamic_ncols=True)
     stopped_early = bool(best.get("stopped", False))
@@ -568,7 +568,7 @@ def report_figure(tuner: Tuner, history: list[dict], tuned, initial_cost: float)
     """
     import matplotlib.pyplot as plt
 
-    from jaxquad.plots import style
+    from jaxquad.studies.plots import style
 
     style()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))

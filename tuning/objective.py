@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxquad import rollout as ro
+from jaxquad.simulation import rollout as ro
 from jaxquad.errors import JaxquadError
 
 __all__ = ["CostWeights", "GainSpace", "aggregate", "make_objective",

@@ -26,15 +26,18 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from . import controllers as ctl
-from . import dynamics, guidance, metrics, so3
-from . import scenarios as scn
-from .errors import JaxquadError
-from .fence import make_fence
-from .params import VehicleParams, ardrone2, stack_params
-from ._pytree import tie_to
-from .trajectories import Reference
-from .vec import EXP_SMALL_MAX
+from jaxquad.control import controllers as ctl
+from jaxquad.model import dynamics
+from jaxquad.control import guidance
+from jaxquad.simulation import metrics
+from jaxquad.math import so3
+from jaxquad.simulation import scenarios as scn
+from jaxquad.errors import JaxquadError
+from jaxquad.math.fence import make_fence
+from jaxquad.model.params import VehicleParams, ardrone2, stack_params
+from jaxquad.math.pytree import tie_to
+from jaxquad.control.trajectories import Reference
+from jaxquad.math.vec import EXP_SMALL_MAX
 
 __all__ = ["RolloutConfig", "CheckpointAdjoint", "Log", "Result", "rollout", "rollout_batch",
            "run", "initial_state", "simulate", "simulate_batch", "sample_draws",
@@ -343,7 +346,7 @@ def control_step(cfg: RolloutConfig, inputs: tuple, carry: tuple, k: Array,
     t = k.astype(dtype) * cfg.control_dt
     ref = sc.trajectory(t)
     wind, exogenous = _disturbance(sc.disturbance, draw, batch_last)
-    # the step's shared values computed once (`jaxquad.fence`)
+    # the step's shared values computed once (`jaxquad.math.fence`)
     fence = make_fence((k < cfg.n_control).astype(dtype))
     x = fence(x)
     cs, out, ref = _control_law(cfg, gains, params, cs, x, ref, batch_last, fence)

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .errors import JaxquadError
+from jaxquad.errors import JaxquadError
 
 __all__ = [
     "Reference",

@@ -24,13 +24,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from . import so3
-from ._pytree import concrete_array, pytree_dataclass
-from .errors import JaxquadError
-from .fence import no_fence
-from .guidance import guidance_frame, heading_vector, limits, saturate_un
-from .params import VehicleParams
-from .trajectories import Reference
+from jaxquad.math import so3
+from jaxquad.math.pytree import concrete_array, pytree_dataclass
+from jaxquad.errors import JaxquadError
+from jaxquad.math.fence import no_fence
+from jaxquad.control.guidance import guidance_frame, heading_vector, limits, saturate_un
+from jaxquad.model.params import VehicleParams
+from jaxquad.control.trajectories import Reference
 
 __all__ = [
     "ControlOutput", "Controller", "STGains", "PDGains", "SMCGains", "LeeGains",
@@ -78,7 +78,7 @@ class Controller(NamedTuple):
     (the default, for a user's controller) it runs there under a `vmap` over that axis.
 
     With `takes_fence=True`, `update` takes a keyword `fence` (tree -> the same tree values,
-    `jaxquad.fence`), which the controller applies to the values that many others are computed
+    `jaxquad.math.fence`), which the controller applies to the values that many others are computed
     from, so that XLA:CPU computes each once instead of copying its arithmetic into every loop
     that reads it.  The rollout passes its fence; called elsewhere, `fence` is `no_fence`.
     """
@@ -192,7 +192,7 @@ class PDGains:
     """PD gains: position u_n = a_d - kp_n e_p - kd_n e_v; attitude on ZYX Euler angles.
 
     Attributes: kp_n (1/s^2), kd_n (1/s), kp_a (1/s^2), kd_a (1/s); scalars or per-axis.
-    All four are the Ziegler-Nichols gains of `jaxquad.ziegler_nichols.tune()` (cascade ZN;
+    All four are the Ziegler-Nichols gains of `jaxquad.studies.ziegler_nichols.tune()` (cascade ZN;
     tests/test_ziegler_nichols.py runs tune()'s two halves, `tune_attitude()` with 20 bisection
     steps and `tune_navigation()` on its gains, and checks each default within 3 % of the gain
     they give).  Attitude (P rule 0.5 Ku per loop, with the 200 Hz hold and one-period

@@ -49,7 +49,7 @@ gives velocity Ku = 42.9, Tu = 0.077 s but no clean position Ku (growth not mono
 its P-rule gains kp_n = 134.9, kd_n = 21.5 fail every comparison case within 0.6 s: at the
 scenarios' initial conditions (at rest, 0.3 m off a helix moving at 0.31 m/s) u_n saturates, R_d jumps by the tilt limit and the rotors saturate.  So `tune()` runs loops 3-4 on
 the flight itself (`flight_sims`): the first `NAV_DURATION` s of `NAV_SCENARIO` through
-`jaxquad.rollout` (the compared controller `controllers.pd`, fd desired rates, 1 kHz euler /
+`jaxquad.simulation.rollout` (the compared controller `controllers.pd`, fd desired rates, 1 kHz euler /
 200 Hz, every saturation), a 0.31 m/s velocity step and a 0.47 m position step.  Instability
 there is the growth of the speed error |v - v_ref| (`oscillation_growth` > 1), for the position
 loop too: a slow but stable position loop lags the moving reference, which inflates the
@@ -107,10 +107,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import dynamics, so3
-from .errors import JaxquadError
-from .params import VehicleParams, ardrone2
-from .trajectories import Reference
+from jaxquad.model import dynamics
+from jaxquad.math import so3
+from jaxquad.errors import JaxquadError
+from jaxquad.model.params import VehicleParams, ardrone2
+from jaxquad.control.trajectories import Reference
 
 __all__ = ["ZNResult", "tune", "tune_attitude", "tune_navigation", "oscillation_growth",
            "ZN_P_RULE", "ZN_VEL_RULE", "loop_sims", "flight_sims", "relay_position",
@@ -222,7 +223,7 @@ def _nav_loop(params, gains, ref_p, ref_v, dt, control_dt, n_control, pos):
     Returns:
       (n_control,) north position (m) or velocity (m/s) error series.
     """
-    from .controllers import pd
+    from jaxquad.control.controllers import pd
 
     con = pd()
     nsub = int(round(control_dt / dt))
@@ -355,7 +356,7 @@ def flight_sims(kp_a: float, kd_a: float, params: VehicleParams | None = None,
                 integrator: str = "euler"):
     """The navigation ZN experiments on the flight loop itself (module docstring).
 
-    Each flies the `scenario`'s first `duration` s through `jaxquad.rollout` with the
+    Each flies the `scenario`'s first `duration` s through `jaxquad.simulation.rollout` with the
     `controllers.pd` controller, the attitude PD (kp_a, kd_a) and every saturation.
 
     Args:
@@ -372,7 +373,8 @@ def flight_sims(kp_a: float, kd_a: float, params: VehicleParams | None = None,
       |v - v_ref| series, m/s; north velocity error series, m/s), with kp_n = 0, kd_n = K
       ("vel") or kp_n = K_vel K, kd_n = K_vel ("pos").
     """
-    from . import controllers, rollout, scenarios
+    from jaxquad.control import controllers
+    from jaxquad.simulation import rollout, scenarios
 
     sc = scenarios.get(scenario, duration=duration)
     params = rollout.default_params() if params is None else params
@@ -476,7 +478,7 @@ def relay_position(amplitude: float, params: VehicleParams | None = None, K_vel:
     Returns:
       (Ku, Tu): m/s per m and s; Tu is nan when no cycle settles.
     """
-    from .controllers import pd
+    from jaxquad.control.controllers import pd
 
     params = ardrone2() if params is None else params
     con, nsub = pd(heading="fixed"), int(round(control_dt / dt))

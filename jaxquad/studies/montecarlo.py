@@ -44,15 +44,16 @@ import jax.numpy as jnp
 import jaxlib
 import numpy as np
 
-from . import _config, _io
-from ._config import ANY, NONNEGATIVE, POSITIVE, Key, Rule
-from ._cache import BoundedCache
-from . import controllers as ctl
-from . import rollout as ro
-from . import scenarios as scn
-from . import dynamics, so3
-from .errors import JaxquadError
-from .params import ardrone2
+from jaxquad.io import schema as _config, files as _io
+from jaxquad.io.schema import ANY, NONNEGATIVE, POSITIVE, Key, Rule
+from jaxquad.io.cache import BoundedCache
+from jaxquad.control import controllers as ctl
+from jaxquad.simulation import rollout as ro
+from jaxquad.simulation import scenarios as scn
+from jaxquad.model import dynamics
+from jaxquad.math import so3
+from jaxquad.errors import JaxquadError
+from jaxquad.model.params import ardrone2
 
 __all__ = ["Study", "ControllerSpec", "SCHEMA", "OUTPUTS", "from_dict", "load", "run_study",
            "with_sensing", "SensingGains", "UNCERTAIN", "sample_study_draw", "traced_numbers",
@@ -793,7 +794,7 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
         idx = _indices(i * c, c, sharding)
         return [programs[(j, i < env_chunks)](nums, idx) for j in range(len(study.controllers))]
 
-    from ._progress import progress_bar as tqdm
+    from jaxquad.io.progress import progress_bar as tqdm
 
     bar = tqdm(total=n_chunks, initial=len(done), unit="chunk", disable=not progress,
                desc=f"montecarlo {n} draws")
@@ -858,9 +859,9 @@ def _summarize(study: Study, merged: dict, chunk: int, chunk_run: int) -> dict:
 
 def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
     """draws.npz, the three figures and summary.json in `out`, each atomically."""
-    # jaxquad.plots first: headless by default, but never over the backend Jupyter chose
+    # jaxquad.studies.plots first: headless by default, but never over the backend Jupyter chose
     # (matplotlib.use("Agg") here would hide every later figure of a notebook that ran a study)
-    from .plots import style
+    from jaxquad.studies.plots import style
     import matplotlib.pyplot as plt
 
     style()

@@ -18,7 +18,7 @@ import math
 import tomllib
 from typing import Any, Callable
 
-from .errors import JaxquadError
+from jaxquad.errors import JaxquadError
 
 __all__ = ["Rule", "Key", "Schema", "ANY", "POSITIVE", "NONNEGATIVE", "key_name", "read_toml",
            "check_number", "check_value", "validate"]
@@ -162,3 +162,25 @@ def validate(data: Any, schema: Schema) -> dict[str, dict[str, Any]]:
                     default = spec.check(key_name(s, k), default)
                 sections[s][k] = default
     return sections
+
+
+MIN_DURATION_S = 5e-3         # one control step (200 Hz)
+MAX_SIM_DURATION_S = 36000.0  # 10 h: the 200 Hz log alone then needs ~2.5 GB
+
+
+def positive(name: str, value: float | None) -> None:
+    """Refuse (one line naming --`name`) a given value that is not a finite number > 0."""
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise JaxquadError(f"--{name} must be a positive number (got {value})")
+
+
+def check_duration(value: float | None, most: float = MAX_SIM_DURATION_S) -> None:
+    """Refuse a --duration (s) outside [MIN_DURATION_S, `most`]; None (not given) passes.
+
+    Raises:
+      JaxquadError: one line naming --duration.
+    """
+    positive("duration", value)
+    if value is not None and not (MIN_DURATION_S <= value <= most):
+        raise JaxquadError(f"--duration must be between {MIN_DURATION_S} s (one control step) "
+                           f"and {most:g} s (got {value})")

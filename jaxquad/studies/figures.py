@@ -12,7 +12,7 @@ solid; R's columns are the forward f, binormal b and normal n vectors (R = [f b 
 paper's R_d = [f_g b_g n_g]).  The circle's yaw is shown wrapped to (-180, 180] deg, as the
 paper's Fig. 12 and 17; the lemniscate's continuously (unwrapped), as the paper's Fig. 23 says.
 
-The flights are the presets of `jaxquad.scenarios` (durations from the presets unless
+The flights are the presets of `jaxquad.simulation.scenarios` (durations from the presets unless
 `--duration`), default gains, the paper's nominal disturbance draw, RK4; each distinct flight is
 simulated once per call and shared by the figures that show it.
 """
@@ -26,7 +26,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import JaxquadError
+from jaxquad.errors import JaxquadError
 
 __all__ = ["FIGURES", "names", "resolve", "make_figures", "Flight", "Flights", "tracking_figure",
            "zoom_after_transient",
@@ -43,7 +43,7 @@ CONTROLLER_LABELS = {"st": "super-twisting", "pd": "PD", "smc": "conventional SM
 
 def _plt():
     """matplotlib.pyplot with jaxquad's plot style applied (imported on first use)."""
-    from . import plots
+    from jaxquad.studies import plots
 
     plots.style()
     import matplotlib.pyplot as plt
@@ -59,7 +59,7 @@ def _log_headroom(ax, decades: float = 1.5) -> None:
 
 def _legend_above(ax, **kw):
     """`plots.legend_above` (imported on first use)."""
-    from . import plots
+    from jaxquad.studies import plots
 
     return plots.legend_above(ax, **kw)
 
@@ -125,8 +125,8 @@ class Flights:
         if k not in self._cache:
             import jax
 
-            from .rollout import simulate
-            from .scenarios import get
+            from jaxquad.simulation.rollout import simulate
+            from jaxquad.simulation.scenarios import get
 
             sc = get(scenario, wind=wind, duration=self.duration)
             res = simulate(sc, controller, integrator=self.integrator)
@@ -208,7 +208,7 @@ def path3d_axes(ax, flight: Flight, label: str = "vehicle", ref: bool = True, **
     if ref:
         ax.plot(r[:, 0], r[:, 1], r[:, 2], label="reference", **REF)
     ax.plot(p[:, 0], p[:, 1], p[:, 2], label=label, lw=1.2, **kw)
-    from .plots import set_min_zspan
+    from jaxquad.studies.plots import set_min_zspan
 
     set_min_zspan(ax, r[:, 2], p[:, 2])
     ax.set_xlabel("x north (m)")
@@ -583,7 +583,7 @@ def make_figures(out: str | Path, only: list[str] | None = None, duration: float
     """
     import matplotlib.pyplot as plt
 
-    from . import _io
+    from jaxquad.io import files as _io
 
     selected = resolve(only)
     F = Flights(duration, integrator)
@@ -591,7 +591,7 @@ def make_figures(out: str | Path, only: list[str] | None = None, duration: float
     written: list[Path] = []
     bar = None
     if progress:
-        from ._progress import progress_bar as tqdm
+        from jaxquad.io.progress import progress_bar as tqdm
 
         bar = tqdm(selected, desc="figures", unit="fig", dynamic_ncols=True)
     for name in (bar if bar is not None else selected):
@@ -615,8 +615,8 @@ def _cmd_figures(args) -> int:
         for n in names():
             print(n)
         return 0
-    from . import _io
-    from .cli import check_duration  # the bounds `simulate` and `compare` apply
+    from jaxquad.io import files as _io
+    from jaxquad.io.schema import check_duration  # the bounds `simulate` and `compare` apply
 
     if args.out is None:
         raise JaxquadError("--out is required (the folder for the figures)")

@@ -1,5 +1,5 @@
 """`jaxquad montecarlo CONFIG.toml --out DIR [--resume] [--quiet]`: a robustness study
-(`jaxquad.montecarlo`) from the command line."""
+(`jaxquad.studies.montecarlo`) from the command line."""
 
 from __future__ import annotations
 
@@ -23,8 +23,8 @@ def add_montecarlo_parser(sub) -> None:
 def cmd_montecarlo(args) -> int:
     """Run the study of args.config into args.out; print one line per controller and the
     wall time.  Returns the exit status (0)."""
-    from ._io import check_out_dir, output_set
-    from .montecarlo import OUTPUTS, load, run_study
+    from jaxquad.io.files import check_out_dir, output_set
+    from jaxquad.studies.montecarlo import OUTPUTS, load, run_study
 
     study = load(args.config)  # validated before anything is written
     # before the run: a bad --out must not waste it

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from ..errors import JaxquadError
+from jaxquad.errors import JaxquadError
 
 __all__ = ["add_bench_parser", "run", "closed_loop", "gradient_cost", "gradient_memory"]
 
@@ -81,9 +81,9 @@ def _setup(duration: float, integrator: str, batch: int, *, chunk: int = 0,
            steps: bool = False, seed: int = 0):
     import jax
 
-    from .. import controllers as ctl
-    from .. import rollout as ro
-    from .. import scenarios as scn
+    from jaxquad.control import controllers as ctl
+    from jaxquad.simulation import rollout as ro
+    from jaxquad.simulation import scenarios as scn
 
     sc = scn.get("circle", wind="persistent", duration=duration)
     con = ctl.make("st")
@@ -97,7 +97,7 @@ def _setup(duration: float, integrator: str, batch: int, *, chunk: int = 0,
 def _forward_fn(cfg):
     import jax
 
-    from .. import rollout as ro
+    from jaxquad.simulation import rollout as ro
 
     return jax.jit(lambda g, p, d: ro.rollout_batch(cfg, g, p, d).metrics.rmse_m)
 
@@ -107,7 +107,7 @@ def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
     """Closed-loop physics steps per second at each batch size and integrator."""
     import jax
 
-    from .. import rollout as ro
+    from jaxquad.simulation import rollout as ro
 
     rows = []
     for integ in integrators:
@@ -152,7 +152,7 @@ def gradient_cost(batch: int = 256, duration: float = 30.0, integrator: str = "e
         raise ValueError(f"unknown gradient modes {sorted(unknown)}; use some of {MODES}")
     import jax
 
-    from .. import rollout as ro
+    from jaxquad.simulation import rollout as ro
     from tuning.objective import (FORWARD_CHUNK, CostWeights, GainSpace, make_objective,
                                   value_and_grad_forward)
 
@@ -290,7 +290,7 @@ def _machine() -> dict:
 def _numpy_loop():
     """The NumPy baseline, `benchmarks/numpy_loop.py` of the checkout this package runs from
     (it is not part of the package: an independent oracle); None when it is not there."""
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "numpy_loop.py"
+    path = Path(__file__).resolve().parents[3] / "benchmarks" / "numpy_loop.py"
     if not path.is_file():
         return None
     spec = importlib.util.spec_from_file_location("jaxquad_numpy_loop", path)
@@ -384,9 +384,9 @@ def add_bench_parser(sub) -> None:
 
 
 def cmd_bench(args) -> int:
-    from .. import _io
+    from jaxquad.io import files as _io
 
-    from ..cli import MIN_DURATION_S
+    from jaxquad.io.schema import MIN_DURATION_S
 
     # (lowest, highest): counts from 1, horizons from one control step (a shorter one
     # simulates nothing and would report 0 steps/s)

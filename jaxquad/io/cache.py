@@ -1,4 +1,5 @@
-"""A small bounded cache for compiled programs kept within a process."""
+"""Caches of compiled programs: JAX's persistent cache on disk, and a small bounded one kept
+within a process."""
 
 from __future__ import annotations
 
@@ -49,3 +50,39 @@ class BoundedCache(Generic[V]):
     def clear(self) -> None:
         """Drop every entry."""
         self._d.clear()
+
+
+PERSISTENT_CACHE_BYTES = 4 * 2 ** 30  # the on-disk cache's bound (least recently used go first)
+
+
+def enable_persistent_cache(path: str | None = None, min_compile_s: float = 0.5) -> str | None:
+    """Turn on JAX's persistent compilation cache: a later process that compiles the same
+    program (same shapes, same configuration) loads it instead.
+
+    Several processes may share the cache at once: with a size bound JAX guards its reads and
+    writes with a file lock.
+
+    Args:
+      path: the cache's folder (default: $JAXQUAD_CACHE, else ~/.cache/jaxquad/xla).
+      min_compile_s: programs that compile faster than this are not stored, s.
+
+    Returns:
+      The folder in use, or None where it cannot be made (a read-only home must not stop a
+      simulation).
+    """
+    import os
+    from pathlib import Path
+
+    import jax
+
+    path = path or os.environ.get("JAXQUAD_CACHE") or str(Path.home() / ".cache" / "jaxquad"
+                                                           / "xla")
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        jax.config.update("jax_compilation_cache_max_size", PERSISTENT_CACHE_BYTES)
+    except Exception:
+        return None
+    return path

@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from ._pytree import concrete_array, is_concrete, pytree_dataclass
-from .errors import JaxquadError
+from jaxquad.math.pytree import concrete_array, is_concrete, pytree_dataclass
+from jaxquad.errors import JaxquadError
 
 __all__ = ["VehicleParams", "Structure", "ardrone2", "stack_params", "GRAVITY"]
 

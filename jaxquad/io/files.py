@@ -17,7 +17,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from .errors import JaxquadError
+from jaxquad.errors import JaxquadError
 
 
 class OutputError(OSError):

@@ -19,9 +19,9 @@ from typing import Callable, NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
-from . import so3
-from .fence import no_fence
-from .params import VehicleParams
+from jaxquad.math import so3
+from jaxquad.math.fence import no_fence
+from jaxquad.model.params import VehicleParams
 
 __all__ = ["Limits", "limits", "saturate_un", "heading_vector", "guidance_frame"]
 
@@ -129,7 +129,7 @@ def guidance_frame(u_n: Array, g: Array, h: Array, fence: Callable = no_fence) -
       u_n: (3,) (saturated) virtual position control, NED, m/s^2.
       g: gravity, m/s^2.
       h: (3,) heading vector (need not be unit).
-      fence: applied to n_g and b_g (`jaxquad.fence`; the identity by default).
+      fence: applied to n_g and b_g (`jaxquad.math.fence`; the identity by default).
 
     Returns:
       R_d (3, 3), body -> inertial, det +1.

@@ -9,7 +9,7 @@ file only.
 The products (`dot`, `matvec`, `matTvec`, `matmul`, `matTmul`, `matmulT`) are one broadcast
 multiply and one `jnp.sum` over the contracted axis: two operations per product, where a
 written-out form has 27 products, 18 sums and the splits and stacks around them.  The sums need
-XLA's YNNPACK fusions off, as `jaxquad.devices.use_cpu_cores` sets them: those fusions take
+XLA's YNNPACK fusions off, as `jaxquad.simulation.devices.use_cpu_cores` sets them: those fusions take
 large sums out of the loop kernels.  The other helpers read the entries of their operands once
 each, with `components` / `entries` (one `split`), never by indexing entry by entry: see
 `components` for what indexing costs a reverse-mode gradient.

@@ -11,9 +11,9 @@ import dataclasses
 import math
 from typing import Any
 
-from . import disturbances as dist
-from . import trajectories as traj
-from .errors import JaxquadError
+from jaxquad.model import disturbances as dist
+from jaxquad.control import trajectories as traj
+from jaxquad.errors import JaxquadError
 
 __all__ = ["Scenario", "SCENARIOS", "get", "with_duration", "names", "WINDS"]
 

@@ -37,7 +37,7 @@ the process at its first compile) and only where `XLA_FLAGS` does not set it alr
   components keep their full unrolling.  Results change in the last float32 bits (the kernels
   round differently).
 - No YNNPACK fusions (`--xla_cpu_experimental_ynn_fusion_type=`, an empty list; jaxlib in
-  `YNN_FLAG_RELEASES`).  They move large reductions -- the sums of `jaxquad.so3`'s products
+  `YNN_FLAG_RELEASES`).  They move large reductions -- the sums of `jaxquad.math.so3`'s products
   over a wide block of vehicles -- out of XLA's own code into library calls, and a while loop
   that contains one is then left out of the small-while-loop pass: the control loop would run
   thunk by thunk.
@@ -52,7 +52,7 @@ from __future__ import annotations
 import os
 import re
 
-from .errors import JaxquadError
+from jaxquad.errors import JaxquadError
 
 __all__ = ["use_cpu_cores", "usable_cores", "jaxlib_at_least", "has_avx512", "knows_ynn_flag",
            "backends_started", "REGION_FLAG", "SMALL_LOOP_BYTES", "LLVM_UNROLL_OPTIONS",

@@ -6,8 +6,8 @@ from typing import Any
 
 import numpy as np
 
-from .rollout import simulate
-from .ziegler_nichols import CLASSIC_PD_NAV
+from jaxquad.simulation.rollout import simulate
+from jaxquad.studies.ziegler_nichols import CLASSIC_PD_NAV
 
 __all__ = ["run_comparison", "comparison_table", "CASES", "CONTROLLER_NAMES", "ENTRIES"]
 
@@ -39,7 +39,7 @@ def run_comparison(duration: float | None = None, integrator: str = "rk4",
       "rmse_m" and "max_error_m" (m), "chattering_index" (N/s), "failed" and "fail_time_s"
       (s, None unless failed).
     """
-    from .scenarios import get
+    from jaxquad.simulation.scenarios import get
 
     rows = []
     for scenario, label in CASES:

@@ -35,8 +35,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from . import so3
-from .errors import JaxquadError
+from jaxquad.math import so3
+from jaxquad.errors import JaxquadError
 
 __all__ = [
     "Disturbance",

@@ -19,20 +19,19 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .controllers import CONTROLLERS
-from .dynamics import INTEGRATORS
-from .errors import JaxquadError
-from .scenarios import WINDS
+from jaxquad.control.controllers import CONTROLLERS
+from jaxquad.model.dynamics import INTEGRATORS
+from jaxquad.errors import JaxquadError
+from jaxquad.io.schema import MAX_SIM_DURATION_S, MIN_DURATION_S, check_duration, positive
+from jaxquad.simulation.scenarios import WINDS
 
 EXIT_USAGE = 2
 EXIT_IO = 1                  # the input was fine; writing the outputs failed (disk full, ...)
 SEED_MAX = 2 ** 63 - 1       # jax.random.key takes a 64-bit integer
-MIN_DURATION_S = 5e-3        # one control step (200 Hz)
 SIMULATE_OUTPUTS = ("log.npz", "flight.png", "metrics.json")
 COMPARE_OUTPUTS = ("comparison.json", "comparison.md")
 # the wind names (no "constant": its velocity can be given only in Python)
 SIMULATE_WINDS = WINDS
-MAX_SIM_DURATION_S = 36000.0  # 10 h: the 200 Hz log alone then needs ~2.5 GB
 
 
 class _Parser(argparse.ArgumentParser):
@@ -40,46 +39,11 @@ class _Parser(argparse.ArgumentParser):
         raise JaxquadError(message)
 
 
-def enable_compilation_cache() -> None:
-    """Turn on JAX's persistent compilation cache (a second run with the same shapes skips
-    compilation).  Location: $JAXQUAD_CACHE or ~/.cache/jaxquad/xla."""
-    import jax
-
-    path = os.environ.get("JAXQUAD_CACHE", str(Path.home() / ".cache" / "jaxquad" / "xla"))
-    try:
-        Path(path).mkdir(parents=True, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    except Exception:  # a read-only home must not stop a simulation
-        pass
-
-
 def _read_gains(path: str | None) -> dict | None:
     """The JSON object of a --gains file (None without one)."""
-    from . import _io
+    from jaxquad.io import files as _io
 
     return None if path is None else _io.read_json_object(path, "gains")
-
-
-def _positive(name: str, value: float | None) -> None:
-    """Refuse (one line naming --`name`) a given value that is not a finite number > 0."""
-    if value is not None and not (np.isfinite(value) and value > 0):
-        raise JaxquadError(f"--{name} must be a positive number (got {value})")
-
-
-def check_duration(value: float | None, most: float = MAX_SIM_DURATION_S) -> None:
-    """Refuse a --duration (s) outside [MIN_DURATION_S, `most`]; None (not given) passes.
-
-    Raises:
-      JaxquadError: one line naming --duration.
-    """
-    _positive("duration", value)
-    if value is not None and not (MIN_DURATION_S <= value <= most):
-        raise JaxquadError(f"--duration must be between {MIN_DURATION_S} s (one control step) "
-                           f"and {most:g} s (got {value})")
-
-
 
 
 def _seed(value: int | None) -> None:
@@ -90,13 +54,13 @@ def _seed(value: int | None) -> None:
 
 def cmd_scenarios(args) -> int:
     """Print the scenario presets and the wind names."""
-    from . import scenarios as scn
+    from jaxquad.simulation import scenarios as scn
 
     width = max(len(n) for n in scn.SCENARIOS)
     for name, sc in scn.SCENARIOS.items():
         print(f"{name:<{width}}  {sc.duration:5.1f} s  {sc.description}  [{sc.paper}]")
     print(f"\nwinds (simulate --wind): {', '.join(SIMULATE_WINDS)}  (a constant wind needs a "
-          "velocity: jaxquad.disturbances.ConstantWind(velocity=...) in Python)")
+          "velocity: jaxquad.model.disturbances.ConstantWind(velocity=...) in Python)")
     return 0
 
 
@@ -112,8 +76,8 @@ def wind_name(disturbance: Any, given: str | None = None) -> str:
     """
     if given is not None:
         return given
-    from . import disturbances as dist
-    from . import scenarios as scn
+    from jaxquad.model import disturbances as dist
+    from jaxquad.simulation import scenarios as scn
 
     for name in scn.WINDS:
         if type(disturbance) is dist.FAMILIES.get(name):
@@ -142,10 +106,10 @@ def cmd_simulate(args) -> int:
     """Simulate one flight; write log.npz, flight.png and metrics.json into args.out."""
     import jax
 
-    from . import controllers as ctl
-    from . import scenarios as scn
-    from . import _io
-    from .rollout import simulate
+    from jaxquad.control import controllers as ctl
+    from jaxquad.simulation import scenarios as scn
+    from jaxquad.io import files as _io
+    from jaxquad.simulation.rollout import simulate
 
     check_duration(args.duration)
     _seed(args.seed)
@@ -166,7 +130,7 @@ def cmd_simulate(args) -> int:
     arrays.update({f"ref_{k}": v for k, v in log.ref._asdict().items()})
     import matplotlib.pyplot as plt
 
-    from .plots import flight_figure
+    from jaxquad.studies.plots import flight_figure
 
     if m["failed"] and m["fail_time_s"] <= sc.transient:  # its metrics are 0, not a result
         score = f"no metrics, which start after {sc.transient:g} s"
@@ -191,8 +155,8 @@ def cmd_simulate(args) -> int:
 
 def cmd_compare(args) -> int:
     """Print the paper's controller comparison; with args.out also comparison.json and .md."""
-    from . import _io
-    from .compare import comparison_table, run_comparison
+    from jaxquad.io import files as _io
+    from jaxquad.studies.compare import comparison_table, run_comparison
 
     check_duration(args.duration)
     if args.out is not None:
@@ -209,16 +173,16 @@ def cmd_compare(args) -> int:
 
 
 _PLUGINS = (("tuning.cli", "add_tune_parser"),
-            ("jaxquad.montecarlo_cli", "add_montecarlo_parser"),
-            ("jaxquad.figures", "add_figures_parser"),
-            ("jaxquad.bench", "add_bench_parser"))
+            ("jaxquad.cli.montecarlo", "add_montecarlo_parser"),
+            ("jaxquad.studies.figures", "add_figures_parser"),
+            ("jaxquad.studies.bench", "add_bench_parser"))
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The `jaxquad` argument parser, with every subcommand (those of other modules too)."""
     p = _Parser(prog="jaxquad", description="Differentiable quadrotor navigation on SE(3): "
                 "simulate, compare and tune the paper's super-twisting controllers.")
-    from . import __version__
+    from jaxquad import __version__
 
     p.add_argument("--version", action="version", version=f"jaxquad {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -232,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--controller", default="st", choices=list(CONTROLLERS))
     s.add_argument("--wind", default=None, choices=SIMULATE_WINDS,
                    help="disturbance instead of the preset's (a constant wind needs a velocity: "
-                   "jaxquad.disturbances.ConstantWind(velocity=...) in Python)")
+                   "jaxquad.model.disturbances.ConstantWind(velocity=...) in Python)")
     s.add_argument("--gains", default=None, help="JSON object of gain values (or gains.json "
                    "from `jaxquad tune`)")
     s.add_argument("--duration", type=float, default=None, help="seconds")
@@ -266,10 +230,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     mistake (one line on stderr), 1 for a failed write, 130 when interrupted."""
     try:
         args = build_parser().parse_args(argv)
-        from .devices import use_cpu_cores
+        from jaxquad.simulation.devices import use_cpu_cores
 
-        use_cpu_cores()  # before JAX starts: one CPU device per core (see jaxquad.devices)
-        enable_compilation_cache()
+        use_cpu_cores()  # before JAX starts: one CPU device per core (see jaxquad.simulation.devices)
+        from jaxquad.io.cache import enable_persistent_cache
+
+        enable_persistent_cache()
         # Tracing a program allocates millions of short-lived objects, and at Python's default
         # thresholds (700, 10, 10) the collector runs often enough to slow a trace down.
         # Fewer, larger collections while the command runs; a caller's own thresholds come
@@ -284,7 +250,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         _print_error(str(e))
         return EXIT_USAGE
     except OSError as e:  # the system failed, not the input: a full disk while writing, ...
-        from ._io import os_error_line
+        from jaxquad.io.files import os_error_line
 
         _print_error(os_error_line(e))
         return EXIT_IO

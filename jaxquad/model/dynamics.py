@@ -26,10 +26,10 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from . import so3
-from ._pytree import tie_to
-from .params import VehicleParams
-from .vec import Mat3, Vec3, apply, exp_coefficients, exp_small, exp_small_e3, exp_with
+from jaxquad.math import so3
+from jaxquad.math.pytree import tie_to
+from jaxquad.model.params import VehicleParams
+from jaxquad.math.vec import Mat3, Vec3, apply, exp_coefficients, exp_small, exp_small_e3, exp_with
 
 __all__ = [
     "State", "Exogenous", "hover_state", "INTEGRATORS", "SPIN", "ROLL", "PITCH", "YAW",

@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from . import so3
-from .errors import JaxquadError
+from jaxquad.math import so3
+from jaxquad.errors import JaxquadError
 
 __all__ = ["Accumulator", "Metrics", "init", "accumulate", "summarize", "attitude_error",
            "FAILURE_ERROR_M", "SOURCES", "sums_for", "settle", "failure_margin"]

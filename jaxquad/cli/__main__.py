@@ -1,0 +1,7 @@
+"""`python -m jaxquad.cli ARGS`: the `jaxquad` command line."""
+
+import sys
+
+from jaxquad.cli.commands import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""References, the guidance frame and the controllers."""

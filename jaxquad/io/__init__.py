@@ -1,0 +1,1 @@
+"""Files, config schemas, caches and progress bars."""

@@ -1,0 +1,1 @@
+"""Mathematics: SO(3), 3-vectors in component form, pytree helpers, XLA fences."""

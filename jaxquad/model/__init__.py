@@ -1,0 +1,1 @@
+"""The vehicle: parameters, Newton-Euler dynamics, disturbances."""

@@ -1,0 +1,1 @@
+"""Scenarios, the closed-loop rollout, metrics, devices."""

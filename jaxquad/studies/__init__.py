@@ -1,0 +1,1 @@
+"""Studies built on rollouts: Monte Carlo, comparison, figures, Ziegler-Nichols, bench."""
