@@ -59,8 +59,9 @@ def enable_persistent_cache(path: str | None = None, min_compile_s: float = 0.5)
     """Turn on JAX's persistent compilation cache: a later process that compiles the same
     program (same shapes, same configuration) loads it instead.
 
-    Several processes may share the cache at once: with a size bound JAX guards its reads and
-    writes with a file lock.
+    Several processes may share the cache at once where the `filelock` package is installed
+    (the `dev` extra has it): JAX then bounds the cache's size and guards its reads and writes
+    with a file lock.  Without it the cache is unbounded and unlocked, fine for one process.
 
     Args:
       path: the cache's folder (default: $JAXQUAD_CACHE, else ~/.cache/jaxquad/xla).
@@ -70,6 +71,7 @@ def enable_persistent_cache(path: str | None = None, min_compile_s: float = 0.5)
       The folder in use, or None where it cannot be made (a read-only home must not stop a
       simulation).
     """
+    import importlib.util
     import os
     from pathlib import Path
 
@@ -82,7 +84,8 @@ def enable_persistent_cache(path: str | None = None, min_compile_s: float = 0.5)
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-        jax.config.update("jax_compilation_cache_max_size", PERSISTENT_CACHE_BYTES)
+        if importlib.util.find_spec("filelock") is not None:  # JAX's lock needs it
+            jax.config.update("jax_compilation_cache_max_size", PERSISTENT_CACHE_BYTES)
     except Exception:
         return None
     return path
