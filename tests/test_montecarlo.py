@@ -10,7 +10,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 import tomllib
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from subprocess_util import xla_flags_with_devices
+from subprocess_util import signal_after, xla_flags_with_devices
 
 import jaxquad.io.files as _io
 from jaxquad.control import controllers as C
@@ -76,25 +75,12 @@ def _interrupt(cfg: Path, out: Path, sig: int) -> subprocess.CompletedProcess:
         env["JAXQUAD_CACHE"] = _SESSION_CACHE
     first = out / ".checkpoint" / "chunk_000000.npz"
     for _ in range(3):
-        shutil.rmtree(out, ignore_errors=True)
-        p = subprocess.Popen([sys.executable, "-m", "jaxquad", "montecarlo", str(cfg), "--out",
-                              str(out), "--quiet"], env=env, cwd=ROOT,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        try:
-            deadline = time.monotonic() + 300
-            while p.poll() is None and not first.exists() and time.monotonic() < deadline:
-                time.sleep(0.005)
-            if p.poll() is None:
-                p.send_signal(sig)
-            _, err = p.communicate(timeout=120)
-        finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-        if (out / "summary.json").exists():
+        r = signal_after(["montecarlo", str(cfg), "--out", str(out), "--quiet"], out, first,
+                         sig, env, ROOT, done=out / "summary.json")
+        if r is None:
             continue  # it finished before the signal came
-        assert first.exists(), err[-2000:]
-        return subprocess.CompletedProcess(p.args, p.returncode, "", err)
+        assert first.exists(), r.stderr[-2000:]
+        return r
     pytest.fail("the study finished three times before it could be interrupted")
 
 

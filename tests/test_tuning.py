@@ -25,7 +25,7 @@ from tuning.objective import (FORWARD_CHUNK, CostWeights, GainSpace, aggregate,
                               make_objective, value_and_grad_forward)
 
 from jaxpr_util import primitive_counts
-from subprocess_util import xla_flags_with_devices
+from subprocess_util import signal_after, xla_flags_with_devices
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -300,9 +300,7 @@ def _interrupted(doc: dict, out: Path, sig: int) -> int:
     soon as its first checkpoint is on disk.  A run whose checkpoint reached the last iteration
     before the signal came is started again in a fresh `out` (at most 3 times).  Returns the
     iteration of the checkpoint the interrupted run left (fewer than the config's)."""
-    import shutil
     import signal
-    import time
     import tomllib
 
     text = _toml(doc)
@@ -314,21 +312,9 @@ def _interrupted(doc: dict, out: Path, sig: int) -> int:
         env["JAXQUAD_CACHE"] = _SESSION_CACHE
     ck = out / "checkpoint.npz"
     for _ in range(3):
-        shutil.rmtree(out, ignore_errors=True)
-        p = subprocess.Popen([sys.executable, "-m", "jaxquad", "tune", str(cfg), "--out",
-                              str(out), "--quiet"], env=env, cwd=ROOT,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        try:
-            deadline = time.monotonic() + 300
-            while p.poll() is None and not ck.exists() and time.monotonic() < deadline:
-                time.sleep(0.002)
-            if p.poll() is None:
-                p.send_signal(sig)
-            _, err = p.communicate(timeout=120)
-        finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        p = signal_after(["tune", str(cfg), "--out", str(out), "--quiet"], out, ck, sig, env,
+                         ROOT)
+        err = p.stderr
         assert ck.exists(), err[-2000:]
         assert p.returncode == (130 if sig == signal.SIGINT else -sig), err[-2000:]
         with np.load(ck) as z:

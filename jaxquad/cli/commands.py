@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import os
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -22,7 +21,7 @@ import numpy as np
 from jaxquad.control.controllers import CONTROLLERS
 from jaxquad.model.dynamics import INTEGRATORS
 from jaxquad.errors import JaxquadError
-from jaxquad.io.schema import MAX_SIM_DURATION_S, MIN_DURATION_S, check_duration, positive
+from jaxquad.io.schema import check_duration
 from jaxquad.simulation.scenarios import WINDS
 
 EXIT_USAGE = 2

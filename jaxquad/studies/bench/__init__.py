@@ -13,7 +13,6 @@ and step rate.
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.metadata
 import importlib.util
 import math
@@ -105,10 +104,6 @@ def _forward_fn(cfg):
 def closed_loop(batches, integrators=("euler", "rk4"), duration: float = 2.0,
                 repeats: int = 5, progress=None) -> list[dict]:
     """Closed-loop physics steps per second at each batch size and integrator."""
-    import jax
-
-    from jaxquad.simulation import rollout as ro
-
     rows = []
     for integ in integrators:
         for b in batches:
