@@ -180,18 +180,24 @@ def test_literal_paper_surface_diverges_where_corrected_converges():
     assert a_bad.max() > 90.0 or bool(bad.metrics.failed)
 
 
+# The circle's RMSE after 12 s (m), 3x what each controller flies (ST 0.016 mm, PD 3.9 mm,
+# SMC 0.061 mm, Lee 0.78 mm): a change that tracks worse by more than that fails.
+CIRCLE_RMSE_BOUND = {"st": 5e-5, "pd": 1.2e-2, "smc": 2e-4, "lee": 2.4e-3}
+
+
 @pytest.mark.parametrize("controller", ["st", "pd", "smc", "lee"])
 def test_every_controller_tracks_the_circle(controller):
     m = simulate("circle", controller, duration=12.0).metrics
     assert not bool(m.failed)
-    assert float(m.rmse_m) < 0.02, float(m.rmse_m)
+    assert float(m.rmse_m) < CIRCLE_RMSE_BOUND[controller], float(m.rmse_m)
 
 
 def test_every_desired_rate_method_converges():
     sc = scn.get("sim-nominal", duration=10.0)
     for rates in ("fd", "fd2", "jvp"):
         m = simulate(sc, C.super_twisting(rates=rates)).metrics
-        assert float(m.rmse_m) < 0.01, (rates, float(m.rmse_m))
+        # 3x the RMSE each flies (fd 0.018, fd2 0.028, jvp 0.025 mm)
+        assert float(m.rmse_m) < 8e-5, (rates, float(m.rmse_m))
 
 
 def test_per_axis_gains_are_accepted_and_act_per_axis():

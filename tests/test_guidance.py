@@ -102,7 +102,7 @@ def test_st_flies_a_waypoint_reversal_facing_its_legs():
     sc = scenarios.Scenario("reversal", w, disturbances.NoWind(), 10.0, 1.0)
     res = jaxquad.simulate(sc, controllers.super_twisting(rates="jvp"))
     assert not bool(res.metrics.failed)
-    assert float(res.metrics.rmse_m) < 0.01
+    assert float(res.metrics.rmse_m) < 2.7e-4  # 3x the 0.090 mm it flies
     t = np.asarray(res.log.t)
     yaw = np.asarray(jax.vmap(so3.euler_zyx)(jnp.asarray(res.log.R)))[:, 0]
     for t_mid, want in ((2.0, 0.0), (8.0, np.pi)):  # mid-leg: facing the leg

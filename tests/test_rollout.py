@@ -11,15 +11,15 @@ from jaxquad.errors import JaxquadError
 
 
 def test_circle_tracking_numbers():
-    """Issue numbers, small version: circle RMSE after 5 s < 1 cm, yaw within 5 deg of the
-    path tangent; with the persistent wind RMSE < 5 cm, max < 15 cm, saturated < 1 %."""
+    """The circle's tracking after the 5 s transient, within 3x of what it flies: RMSE 0.0145
+    mm, the yaw 0.13 deg off the path tangent; in the persistent wind RMSE 1.09 mm, the largest
+    error 1.9 mm, no saturation."""
     m = ro.simulate("circle", duration=15.0).metrics
-    # the heading error is measured (0.13 deg), not skipped: a check that can fail both ways
-    assert float(m.rmse_m) < 0.01 and 0.01 < float(m.heading_error_max_deg) < 5.0
+    assert float(m.rmse_m) < 4.5e-5 and 0.05 < float(m.heading_error_max_deg) < 0.4
     m = ro.simulate("circle", wind="persistent", duration=15.0).metrics
-    assert float(m.rmse_m) < 0.05
-    assert float(np.max(m.max_abs_error_m)) < 0.15
-    assert float(m.saturation_fraction) < 0.01
+    assert 3e-4 < float(m.rmse_m) < 3.3e-3
+    assert float(np.max(m.max_abs_error_m)) < 5.7e-3
+    assert float(m.saturation_fraction) == 0.0
 
 
 def test_log_fields_and_shapes():

@@ -465,8 +465,8 @@ def super_twisting(surface: str = "corrected", rates: str = "fd", heading: str =
       rates: "fd" (default) -- the paper's finite difference of R_d with dOmega_d = 0 --,
         "fd2" (the same Omega_d, and dOmega_d by a finite difference of it) or "jvp" (Omega_d
         exact by forward-mode differentiation of the guidance map, dOmega_d by a finite
-        difference of it).  "fd" is the default because it tracks better in every preset
-        (BENCHMARKS.md): the exact derivative also carries the fast ST switching term into
+        difference of it).  "fd" is the default because it tracks better in every preset:
+        the exact derivative also carries the fast ST switching term into
         Omega_d, and its backward-differenced dOmega_d adds noise, while the one-step lag of
         "fd" is absorbed by the ST.  Its dOmega_d = 0 for the same reason: the second
         difference of R_d is mostly noise ("fd2" tracks as "fd" with more chattering).

@@ -195,7 +195,7 @@ def _gusts_within(family: Any, before: Scenario, after: Scenario) -> Any:
     """A disturbance family for a shortened flight: Gaussian gusts moved into it.
 
     Gusts whose window no longer fits (their centre plus two of the widest sigmas past the
-    end) are moved into the flight, keeping their place relative to its measured part,
+    end) are moved into the flight, keeping their place relative to the part its metrics cover,
     [transient, duration]: so `--duration 6` on sim-gust still has its gust (its centre at
     10 s would fall after the end, and the run would be the undisturbed one).
 
