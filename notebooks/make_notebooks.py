@@ -57,7 +57,7 @@ import numpy as np
 import matplotlib.pyplot as plt
 from jaxquad.simulation import rollout, scenarios
 from jaxquad.studies import figures
-from jaxquad.studies.plots import flight_figure
+from jaxquad.io.plots import flight_figure
 
 for name in scenarios.names():
     sc = scenarios.get(name)
@@ -322,7 +322,7 @@ import matplotlib.pyplot as plt
 from jaxquad.control import controllers as C, guidance
 from jaxquad.simulation import rollout, scenarios
 from jaxquad.math import so3
-from jaxquad.studies import plots
+from jaxquad.io import plots
 plots.style()  # jaxquad's figure style
 
 # Hover without wind, starting with a 15 deg roll error (the test of the claim).
@@ -430,7 +430,8 @@ OUT = Path(os.environ.get("JAXQUAD_NB_OUT", "out/notebook-03"))  # study outputs
 import numpy as np
 import matplotlib.pyplot as plt
 from IPython.display import Image, display
-from jaxquad.studies import montecarlo, plots
+from jaxquad.io import plots
+from jaxquad.studies import montecarlo
 from tuning import config as tuning_config
 from tuning.loop import run as tune
 plots.style()

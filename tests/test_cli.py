@@ -333,7 +333,7 @@ def test_wind_name_is_the_cli_name():
 def test_failed_run_records_when_and_says_so_in_the_title(tmp_path, monkeypatch):
     """A run that fails inside the transient has every metric 0: metrics.json's fail_time_s
     (before transient_s) tells it from a perfect run, and the figure's title says it failed."""
-    import jaxquad.studies.plots as plots
+    import jaxquad.io.plots as plots
 
     titles, real = [], plots.flight_figure
 

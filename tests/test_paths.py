@@ -56,9 +56,11 @@ def test_component_algebra_matches_the_array_algebra(a, b, m):
     np.testing.assert_allclose(vec.apply_T(MM, A).array(), M.T @ a, atol=1e-5)
     np.testing.assert_allclose((MM @ MM).array(), M @ M, atol=1e-5)
     np.testing.assert_allclose((2.0 * A - B + A).array(), 3 * a - b, atol=1e-6)
-    np.testing.assert_allclose(vec.exp_small(A).array(), so3.exp(jnp.asarray(a)), atol=1e-6)
-    np.testing.assert_allclose(vec.exp_small_e3(A).array(),
-                               np.asarray(so3.exp(jnp.asarray(a)))[:, 2], atol=1e-6)
+    w = a / max(1.0, float(np.linalg.norm(a)))  # `exp_small`'s range: |w| <= 1 rad
+    W = vec.Vec3.of(w)
+    np.testing.assert_allclose(vec.exp_small(W).array(), so3.exp(jnp.asarray(w)), atol=1e-6)
+    np.testing.assert_allclose(vec.exp_small_e3(W).array(),
+                               np.asarray(so3.exp(jnp.asarray(w)))[:, 2], atol=1e-6)
 
 
 def test_exp_coefficients_and_their_given_derivative_match_the_closed_forms(x64):

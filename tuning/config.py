@@ -9,17 +9,33 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from jaxquad.io import schema as _config
+import optax
+
 from jaxquad.control import controllers as ctl
+from jaxquad.errors import JaxquadError
+from jaxquad.io import schema
+from jaxquad.io.schema import ANY, NONNEGATIVE, POSITIVE, Key, Rule
 from jaxquad.model import dynamics
 from jaxquad.simulation import scenarios as scn
-from jaxquad.io.schema import ANY, NONNEGATIVE, POSITIVE, Key, Rule
-from jaxquad.errors import JaxquadError
 
-from .loop import AUTO_FORWARD_MAX, AUTO_REVERSE_MAX_BYTES, GRADIENTS, SCHEDULES
 from .objective import AGGREGATES
 
-__all__ = ["TuneConfig", "load", "from_dict", "SCHEMA"]
+__all__ = ["TuneConfig", "load", "from_dict", "SCHEMA", "SCHEDULES", "GRADIENTS",
+           "AUTO_FORWARD_MAX", "AUTO_REVERSE_MAX_BYTES"]
+
+# optimizer.schedule: name -> (peak learning rate, steps) -> optax schedule
+SCHEDULES = {
+    "constant": lambda lr, steps: optax.constant_schedule(lr),
+    "cosine": lambda lr, steps: optax.cosine_decay_schedule(lr, max(steps, 1), alpha=0.05),
+    "exponential": lambda lr, steps: optax.exponential_decay(
+        lr, transition_steps=max(steps, 1), decay_rate=0.1),
+}
+# tune.gradient: how the tuner differentiates the objective (`Tuner.gradient` resolves "auto")
+GRADIENTS = ("auto", "reverse", "forward")
+AUTO_FORWARD_MAX = 2  # tune.gradient = "auto": forward mode up to this many tuned gains
+# tune.gradient = "auto" also keeps forward mode (whose memory does not grow with the horizon)
+# when reverse mode's stored carries would pass this many bytes.
+AUTO_REVERSE_MAX_BYTES = 2e9
 
 # Upper bounds keep a typo from becoming an overflow or an out-of-memory crash: a draw count
 # of 2**40 or a seed beyond 64 bits would otherwise fail deep inside JAX with a traceback.
@@ -29,7 +45,7 @@ _ITERATIONS = Rule("in [1, 1000000]", lambda v: 1 <= v <= 1_000_000)
 _DURATION = Rule("in [0.005, 1e5] s (at least one 5 ms control step)",
                  lambda v: 5e-3 <= v <= 1e5)
 
-SCHEMA: _config.Schema = {
+SCHEMA: schema.Schema = {
     "": {
         "scenario": Key(str, "circle", ANY, "a preset name (jaxquad scenarios)"),
         "wind": Key(str, None, ANY, "override the preset's disturbance "
@@ -111,7 +127,7 @@ def from_dict(data: dict[str, Any]) -> TuneConfig:
     Raises:
       JaxquadError: a mistake, in one line naming the key.
     """
-    sections = _config.validate(data, SCHEMA)
+    sections = schema.validate(data, SCHEMA)
     gains = sections["tune"]["gains"]
     if gains is not None:
         if not gains or not all(isinstance(g, str) for g in gains):
@@ -123,7 +139,7 @@ def from_dict(data: dict[str, Any]) -> TuneConfig:
         if (not isinstance(b, list) or len(b) != 2
                 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in b)):
             raise JaxquadError(f"config key tune.bounds.{g} must be [lo, hi] (got {b!r})")
-        b = [_config.check_number(f"tune.bounds.{g}", x) for x in b]
+        b = [schema.check_number(f"tune.bounds.{g}", x) for x in b]
         if not (0 < b[0] < b[1]):
             raise JaxquadError(f"config key tune.bounds.{g} must satisfy 0 < lo < hi (got {b})")
     return TuneConfig(sections)
@@ -131,4 +147,4 @@ def from_dict(data: dict[str, Any]) -> TuneConfig:
 
 def load(path: str) -> TuneConfig:
     """Read and validate a TOML file."""
-    return from_dict(_config.read_toml(path))
+    return from_dict(schema.read_toml(path))

@@ -18,7 +18,7 @@ import math
 import sys
 import zipfile
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -35,8 +35,8 @@ from jaxquad.errors import JaxquadError
 from .objective import (FORWARD_CHUNK, CostWeights, GainSpace, split_entry,
                         make_objective, value_and_grad_forward)
 
-if TYPE_CHECKING:  # tuning.config reads this module's registries
-    from .config import TuneConfig
+from .config import (AUTO_FORWARD_MAX, AUTO_REVERSE_MAX_BYTES, GRADIENTS, SCHEDULES,
+                     TuneConfig)
 
 __all__ = ["OUTPUTS", "PRIMARY_GAINS", "SCHEDULES", "GRADIENTS", "Tuner", "cached_tuner", "run",
            "report_figure", "reverse_mode_bytes"]
@@ -49,15 +49,6 @@ PRIMARY_GAINS = {
 }
 
 
-# optimizer.schedule: name -> (peak learning rate, steps) -> optax schedule
-SCHEDULES = {
-    "constant": lambda lr, steps: optax.constant_schedule(lr),
-    "cosine": lambda lr, steps: optax.cosine_decay_schedule(lr, max(steps, 1), alpha=0.05),
-    "exponential": lambda lr, steps: optax.exponential_decay(
-        lr, transition_steps=max(steps, 1), decay_rate=0.1),
-}
-# tune.gradient: how the tuner differentiates the objective (`Tuner.gradient` resolves "auto")
-GRADIENTS = ("auto", "reverse", "forward")
 
 
 def _optimizer(name: str, schedule) -> optax.GradientTransformation:
@@ -89,10 +80,6 @@ def _optimizer(name: str, schedule) -> optax.GradientTransformation:
     return tx
 
 
-AUTO_FORWARD_MAX = 2  # tune.gradient = "auto": forward mode up to this many tuned gains
-# tune.gradient = "auto" also keeps forward mode (whose memory does not grow with the horizon)
-# when reverse mode's stored carries would pass this many bytes.
-AUTO_REVERSE_MAX_BYTES = 2e9
 # Bytes a reverse-mode gradient stores per training draw and simulated second: 121 MB per 64
 # draws x 60 s with every control step checkpointed, 1,127 MB with none; chunks
 # (remat_chunk > 0) store ~10 MB whatever the horizon.
@@ -568,7 +555,7 @@ def report_figure(tuner: Tuner, history: list[dict], tuned, initial_cost: float)
     """
     import matplotlib.pyplot as plt
 
-    from jaxquad.studies.plots import style
+    from jaxquad.io.plots import style
 
     style()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))

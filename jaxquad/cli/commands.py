@@ -129,7 +129,7 @@ def cmd_simulate(args) -> int:
     arrays.update({f"ref_{k}": v for k, v in log.ref._asdict().items()})
     import matplotlib.pyplot as plt
 
-    from jaxquad.studies.plots import flight_figure
+    from jaxquad.io.plots import flight_figure
 
     if m["failed"] and m["fail_time_s"] <= sc.transient:  # its metrics are 0, not a result
         score = f"no metrics, which start after {sc.transient:g} s"

@@ -1,1 +1,1 @@
-"""Files, config schemas, caches and progress bars."""
+"""Files, config schemas, caches, progress bars and plot styles."""

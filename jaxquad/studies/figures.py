@@ -43,7 +43,7 @@ CONTROLLER_LABELS = {"st": "super-twisting", "pd": "PD", "smc": "conventional SM
 
 def _plt():
     """matplotlib.pyplot with jaxquad's plot style applied (imported on first use)."""
-    from jaxquad.studies import plots
+    from jaxquad.io import plots
 
     plots.style()
     import matplotlib.pyplot as plt
@@ -59,7 +59,7 @@ def _log_headroom(ax, decades: float = 1.5) -> None:
 
 def _legend_above(ax, **kw):
     """`plots.legend_above` (imported on first use)."""
-    from jaxquad.studies import plots
+    from jaxquad.io import plots
 
     return plots.legend_above(ax, **kw)
 
@@ -208,7 +208,7 @@ def path3d_axes(ax, flight: Flight, label: str = "vehicle", ref: bool = True, **
     if ref:
         ax.plot(r[:, 0], r[:, 1], r[:, 2], label="reference", **REF)
     ax.plot(p[:, 0], p[:, 1], p[:, 2], label=label, lw=1.2, **kw)
-    from jaxquad.studies.plots import set_min_zspan
+    from jaxquad.io.plots import set_min_zspan
 
     set_min_zspan(ax, r[:, 2], p[:, 2])
     ax.set_xlabel("x north (m)")

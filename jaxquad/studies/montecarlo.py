@@ -859,9 +859,9 @@ def _summarize(study: Study, merged: dict, chunk: int, chunk_run: int) -> dict:
 
 def _write_outputs(study, merged, summary, t_series, out: Path) -> None:
     """draws.npz, the three figures and summary.json in `out`, each atomically."""
-    # jaxquad.studies.plots first: headless by default, but never over the backend Jupyter chose
+    # jaxquad.io.plots first: headless by default, but never over the backend Jupyter chose
     # (matplotlib.use("Agg") here would hide every later figure of a notebook that ran a study)
-    from jaxquad.studies.plots import style
+    from jaxquad.io.plots import style
     import matplotlib.pyplot as plt
 
     style()
