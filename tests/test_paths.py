@@ -184,8 +184,8 @@ def test_batch_last_block_matches_vmapped_rollouts(x64, name, wind, con, options
 
 
 def test_blocks_of_any_width_and_narrow_batches_fly_the_same_runs(x64):
-    """A batch split into blocks (`chunk`), one block, and a batch too narrow for a block
-    (a vmap of the one-vehicle rollout) give the same runs."""
+    """One batch-last block and blocks too narrow for the layout (`chunk=2`: a vmap of the
+    one-vehicle rollout in each) give the same runs."""
     sc = scn.get("circle", wind="gust", duration=0.5)
     cfg = ro.RolloutConfig(sc, C.make("st"), integrator="euler", log=False)
     p = ro.default_params(jnp.float64)

@@ -74,7 +74,7 @@ class Controller(NamedTuple):
     on component-first arrays with the vehicles on their last axis ((3, B) vectors, (3, 3, B)
     matrices, (B,) scalars; the gains and parameters with a last axis of B or 1, the reference
     of 1), as the built-in controllers do (they use `so3`'s helpers and elementwise
-    arithmetic only); `rollout_batch` then calls it so (`rollout._rollout_block`).  Otherwise
+    arithmetic only); `rollout_batch` then calls it so (its batch-last blocks).  Otherwise
     (the default, for a user's controller) it runs there under a `vmap` over that axis.
 
     With `takes_fence=True`, `update` takes a keyword `fence` (tree -> the same tree values,
