@@ -140,32 +140,9 @@ MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
         "io-in-place", "atomic_write writes the target directly (no temporary, no rename)",
         (Edit("jaxquad/io/files.py",
-              '''    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, mode) as f:
-            writer(f)
-            f.flush()
-            # mkstemp creates the file 0600; give it the mode open() would (0666 less the umask)
-            os.fchmod(f.fileno(), 0o666 & ~_umask())
-            os.fsync(f.fileno())
-        pending = _ACTIVE_SET.get()
-        if pending is not None and pending.holds(path):
-            key = Path(os.path.abspath(path))
-            earlier = pending.pending.pop(key, None)
-            if earlier is not None:  # written twice in the set: the last content wins
-                _unlink_quietly(earlier)
-            pending.pending[key] = tmp
-        else:
-            os.replace(tmp, path)
-    except BaseException as e:
-        _unlink_quietly(tmp)
-        if isinstance(e, OSError) and e.filename in (None, tmp):
-            e.filename = str(path)  # a writer's error names no file; the temporary is no help
-        raise
-''',
-              '''    with open(path, mode) as f:
-        writer(f)
-'''),),
+              '''    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)''',
+              # the "temporary" is the target itself: written in place, renamed onto itself
+              '''    fd, tmp = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666), str(path)'''),),
         ("tests/test_cli.py::test_output_set_defers_only_its_files", GUARDS)),
 )
 
