@@ -34,6 +34,7 @@ from jaxquad.math import so3
 from jaxquad.simulation import scenarios as scn
 from jaxquad.simulation import sensing as sen
 from jaxquad.errors import JaxquadError
+from jaxquad.io.progress import compiling
 from jaxquad.math.fence import make_fence
 from jaxquad.model.params import VehicleParams, ardrone2, check_params, stack_params
 from jaxquad.math.pytree import tie_to
@@ -875,7 +876,7 @@ def _with_sensing(cfg: RolloutConfig, draws: Any, key: Array | None, n: int | No
 
 def simulate(scenario="circle", controller="st", gains=None, params=None, key=None, *,
              wind=None, duration=None, dt=1e-3, control_dt=5e-3, integrator="rk4",
-             log=True, sensing=None) -> Result:
+             log=True, sensing=None, progress: bool = False) -> Result:
     """Simulate one flight (jitted; compiled once per configuration).
 
     Args:
@@ -893,6 +894,8 @@ def simulate(scenario="circle", controller="st", gains=None, params=None, key=No
       sensing: what the controller reads, as `RolloutConfig.sensing` (None: the true state).
         The sensing draw comes from `sensing.sensing_key(key)` (the disturbance from `key`
         itself), or is `sensing.nominal` for key None.
+      progress: say on stderr that the flight is compiling and running, once it has taken a
+        second (`jaxquad.io.progress.compiling`); the call then waits for the result.
 
     Returns:
       `Result(log, metrics)` of the run, its metrics `metrics.finalize`d: if the vehicle was
@@ -910,14 +913,17 @@ def simulate(scenario="circle", controller="st", gains=None, params=None, key=No
     sc, con, gains, params = _resolve(scenario, controller, gains, params, wind, duration)
     cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log, sensing=sensing)
     draw = sc.disturbance.nominal() if key is None else sc.disturbance.sample(key)
-    res = run(cfg, gains, params, _with_sensing(cfg, draw, key, None))
+    with compiling(f"simulate {sc.name}", quiet=not progress):
+        res = run(cfg, gains, params, _with_sensing(cfg, draw, key, None))
+        if progress:
+            jax.block_until_ready(res)
     return res._replace(metrics=metrics.finalize(res.metrics))
 
 
 def simulate_batch(scenario="circle", controller="st", gains=None, params=None, key=None,
                    n: int = 64, *, wind=None, duration=None, dt=1e-3, control_dt=5e-3,
                    integrator="rk4", log=False, batch_gains=False, batch_params=False,
-                   sensing=None) -> Result:
+                   sensing=None, progress: bool = False) -> Result:
     """Simulate `n` flights over disturbance draws from `key` (vmapped, jitted).
 
     Args:
@@ -961,6 +967,9 @@ def simulate_batch(scenario="circle", controller="st", gains=None, params=None, 
     cfg = RolloutConfig(sc, con, None, dt, control_dt, integrator, log, sensing=sensing)
     key = jax.random.key(0) if key is None else key
     draws = _with_sensing(cfg, sample_draws(sc.disturbance, key, n), key, n)
-    res = _run_batch(cfg, gains, params, draws, (0 if batch_gains else None,
-                                                 0 if batch_params else None))
+    with compiling(f"simulate {sc.name} x {n}", quiet=not progress):
+        res = _run_batch(cfg, gains, params, draws, (0 if batch_gains else None,
+                                                     0 if batch_params else None))
+        if progress:
+            jax.block_until_ready(res)
     return res._replace(metrics=metrics.finalize(res.metrics))
