@@ -37,6 +37,7 @@ from jaxquad.io.provenance import environment
 from jaxquad.control import controllers as ctl
 from jaxquad.simulation import rollout as ro
 from jaxquad.simulation import scenarios as scn
+from jaxquad.simulation.devices import compile_parallel
 from jaxquad.studies import montecarlo as mc
 from jaxquad.errors import JaxquadError
 
@@ -199,6 +200,7 @@ class Tuner:
       cost_and_grad: jitted (theta, train_draws) -> (training cost, d cost / d theta).
       apply_update: jitted (theta, optimizer state, gradient) -> (theta, optimizer state).
       evaluate_objective: jitted (theta, draws) -> (cost, (each scenario's per-draw metrics)).
+      precompiled: whether `precompile` has compiled the programs above.
 
     Raises:
       JaxquadError: a config the loop cannot run (unknown scenario, wind, gain or optimizer);
@@ -277,6 +279,7 @@ class Tuner:
             return optax.apply_updates(theta, updates), opt_state
 
         self.apply_update = apply
+        self.precompiled = False  # `precompile` has run
 
     def evaluate(self, theta, draws) -> tuple[float, dict[str, Any]]:
         """Objective and RMSE summary: per scenario the mean RMSE of the draws that did not
@@ -585,6 +588,7 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
 
     with compiling("the tuner's programs", quiet=not progress):
         tuner = cached_tuner(cfg)
+        precompile(tuner)
         top, t = cfg[""], cfg["tune"]
         out = Path(out) if out is not None else None
         theta, opt_state = tuner.theta0, tuner.tx.init(tuner.theta0)
@@ -636,6 +640,25 @@ def run(cfg: TuneConfig, out: str | Path | None = None, resume: bool = False,
     if out is not None:
         _write_outputs(out, tuner, result, history, tuned_gains)
     return result
+
+
+def precompile(tuner: Tuner) -> None:
+    """Compile a run's programs at once, in parallel threads (`devices.compile_parallel`): the
+    gradient, the objective and, with [verify], each scenario's verification study.  The
+    study's programs take the gains as an argument, so the initial gains stand in for the
+    tuned ones.  `run` calls it; the later calls then find their programs compiled.  Once per
+    Tuner (`cached_tuner` keeps one per config)."""
+    if tuner.precompiled:
+        return
+    tuner.precompiled = True
+    jobs = {"gradient": tuner.cost_and_grad.lower(tuner.theta0, tuner.train_draws),
+            "objective": tuner.evaluate_objective.lower(tuner.theta0, tuner.val_draws)}
+    if tuner.cfg["verify"]["draws"] > 0:
+        g = tuner.space.gain_values(tuner.initial_gains)
+        for f in tuner.flights:
+            jobs.update(mc.lower_study(verify_study(tuner, f, {"initial": g, "tuned": g})))
+    compiled = compile_parallel(jobs)
+    mc.add_compiled({k: v for k, v in compiled.items() if k not in ("gradient", "objective")})
 
 
 def verify_study(tuner: Tuner, flight: Flight, result: dict[str, Any]):

@@ -101,6 +101,28 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def compile_parallel(lowered: dict, workers: int | None = None) -> dict:
+    """Compile lowered programs in parallel threads: XLA:CPU compiles one program on one core,
+    so a run that needs several programs waits for the longest one, not for their sum.
+
+    Args:
+      lowered: {key: `jax.stages.Lowered`} (a jitted function's `.lower(...)`).
+      workers: threads (default: `usable_cores()`).
+
+    Returns:
+      {key: `jax.stages.Compiled`}.  A jitted function called with the arguments it was
+      lowered for reuses its compiled program.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    if not lowered:
+        return {}
+    n = max(1, min(len(lowered), workers or usable_cores()))
+    with ThreadPoolExecutor(n) as pool:
+        futures = {key: pool.submit(low.compile) for key, low in lowered.items()}
+        return {key: fut.result() for key, fut in futures.items()}
+
+
 def use_cpu_cores(n: int | None = None) -> int:
     """Ask for `n` host-platform CPU devices and the rollout's XLA:CPU settings before JAX starts.
 

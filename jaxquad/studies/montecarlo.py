@@ -58,7 +58,7 @@ from jaxquad.model import vehicles
 
 __all__ = ["Study", "ControllerSpec", "SCHEMA", "OUTPUTS", "from_dict", "load", "run_study",
            "with_sensing", "SensingGains", "UNCERTAIN", "sample_study_draw", "traced_numbers",
-           "program_key", "FlightInputs", "flight_inputs", "flight_controller", "flight_args"]
+           "program_key", "lower_study", "add_compiled", "FlightInputs", "flight_inputs", "flight_controller", "flight_args"]
 
 # --- configuration -----------------------------------------------------------------------------
 
@@ -441,9 +441,10 @@ def traced_numbers(study: Study) -> dict:
 
 
 def program_key(study: Study) -> str:
-    """A hash of what the compiled chunk program depends on (everything but the
-    `traced_numbers`, the draw count and the chunking): two studies with the same key share
-    one compilation."""
+    """A hash of what the compiled chunk programs depend on besides the controller (everything
+    but the `traced_numbers`, the draw count, the chunking and the controllers): two studies
+    with the same key share one compilation per controller name and gains shape, whatever
+    the gains' values."""
     d = study.as_dict()
     for k in ("seed", "draws", "chunk", "envelope_draws"):
         d.pop(k)
@@ -452,7 +453,9 @@ def program_key(study: Study) -> str:
     noise, lmax, _ = _sensing_static(study)
     d["sensing"] = (noise, lmax)
     d["initial"] = {k: v > 0 for k, v in study["initial"].items()}
-    d["controllers"] = [{"name": c.name, "gains": c.gains} for c in study.controllers]
+    # the controllers are not in it: each one's chunk program is keyed by its name and the
+    # shapes of its gains (`_gains_signature`), the gains' values being an argument
+    d.pop("controllers", None)
     # the float width too: a float32 program cannot run the same study under x64
     d["x64"] = bool(jax.config.jax_enable_x64)
     d["vehicle_params"] = _vehicle_record(study)  # compiled in as constants
@@ -636,19 +639,18 @@ def flight_args(study: Study, gains, inputs: FlightInputs, numbers: dict | None 
     return g, params, (g_ax, 0 if mismatch else None), inputs.x0
 
 
-def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding, envelope: bool):
-    """A jitted function: (numbers, draw indices (chunk,)) -> per-draw results (dict of
-    arrays); with `envelope` also each draw's decimated error series (a logged rollout, of
-    which XLA keeps only the position error)."""
+def _make_chunk_fn(study: Study, name: str, sharding, envelope: bool):
+    """A jitted function: (numbers, gains, draw indices (chunk,)) -> per-draw results (dict of
+    arrays) of controller `name` flying with those gains; with `envelope` also each draw's
+    decimated error series (a logged rollout, of which XLA keeps only the position error)."""
     top = study[""]
     sc = _scenario(study)
-    con = flight_controller(study, spec.name)
+    con = flight_controller(study, name)
     cfg = ro.RolloutConfig(sc, con, None, log=envelope, **_rollout_cfg_args(top))
-    gains = _gains(study, spec)
     stride = _stride(cfg.n_control)
 
-    def fn(nums, indices):
-        inputs = jax.vmap(lambda i: flight_inputs(study, spec.name, i, nums))(indices)
+    def fn(nums, gains, indices):
+        inputs = jax.vmap(lambda i: flight_inputs(study, name, i, nums))(indices)
         g, params, axes, x0 = flight_args(study, gains, inputs, nums)
         res = ro.rollout_batch(cfg, g, params, inputs.draw, axes, x0)
         info = inputs.info
@@ -675,38 +677,110 @@ def _make_chunk_fn(study: Study, spec: ControllerSpec, sharding, envelope: bool)
 _FN_CACHE: BoundedCache = BoundedCache(16)
 
 
-def _chunk_fn(study: Study, j: int, sharding, envelope: bool):
-    """`_make_chunk_fn`, cached per (study structure, controller, sharding): a rerun (a resume,
-    a notebook changing a fraction or the seed) reuses the compiled function."""
-    return _FN_CACHE.get_or_make((program_key(study), j, sharding, envelope),
-                                 lambda: _make_chunk_fn(study, study.controllers[j], sharding,
-                                                        envelope))
+def _gains_signature(gains) -> tuple:
+    """What a controller's chunk program depends on in its gains: their tree and leaf shapes
+    and dtypes (scalar and per-axis gains are different programs), not their values."""
+    leaves, tree = jax.tree_util.tree_flatten(gains)
+    return str(tree), tuple((np.shape(x), str(jnp.asarray(x).dtype)) for x in leaves)
+
+
+def _program_id(study: Study, j: int, gains, sharding, envelope: bool) -> tuple:
+    return (program_key(study), study.controllers[j].name, _gains_signature(gains), sharding,
+            envelope)
+
+
+def _chunk_fn(study: Study, j: int, gains, sharding, envelope: bool):
+    """`_make_chunk_fn` for controller j, cached per (study structure, controller name, gains
+    shapes, sharding): a rerun (a resume, a notebook changing a fraction, the seed or the
+    gains) and another controller of the same kind (a tuner's initial and tuned gains) reuse
+    the compiled function."""
+    return _FN_CACHE.get_or_make(_program_id(study, j, gains, sharding, envelope),
+                                 lambda: _make_chunk_fn(study, study.controllers[j].name,
+                                                        sharding, envelope))
 
 
 _EXE_CACHE: BoundedCache = BoundedCache(16)
 
 
-def _compile(study: Study, sharding, kinds, nums, idx) -> dict:
-    """{(controller index, envelope): compiled chunk program} for the programs a run needs,
-    lowered one after the other and compiled in parallel threads (XLA compiles a program on
-    one core)."""
-    from concurrent.futures import ThreadPoolExecutor
+class _Plan(NamedTuple):
+    """How a run of a study is laid out: draws per chunk as run `c`, `n_chunks`, the first
+    `env_chunks` chunks logging the error series, the traced numbers and each controller's
+    gains (the chunk programs' arguments besides the draw indices)."""
 
-    out, jobs = {}, {}
+    sharding: Any
+    ndev: int
+    asked: int
+    c: int
+    n_chunks: int
+    env_chunks: int
+    nums: dict
+    gains: list
+
+
+def _plan(study: Study, chunk: int | None) -> _Plan:
+    top = study[""]
+    n = top["draws"]
+    sharding, ndev = _mesh_sharding()
+    if chunk is not None:  # the override meets the config key's rule (0 fell back to it)
+        _config.check_value(SCHEMA, "", "chunk", chunk)
+    asked = top["chunk"] if chunk is None else chunk
+    c, n_chunks = _chunking(n, asked, ndev)
+    env_chunks = -(-min(top["envelope_draws"], n) // c)  # the first chunks log the errors
+    # When a chunk's logged positions are small (c x steps x 3 floats <= 256 MB), every chunk
+    # runs the logging program and the other one is never built: one trace and compilation
+    # fewer for a per-step store.
+    steps = int(round(top["duration"] / top["control_dt"]))
+    if env_chunks and c * steps * 12 <= 256e6:
+        env_chunks = n_chunks
+    return _Plan(sharding, ndev, asked, c, n_chunks, env_chunks, traced_numbers(study),
+                 [_gains(study, spec) for spec in study.controllers])
+
+
+def _lowered(study: Study, plan: _Plan, kinds) -> tuple[dict, dict]:
+    """({(controller index, envelope): program id}, {program id: lowered program} for those
+    not compiled yet): controllers of one kind and gains shape share one program."""
+    idx = _indices(0, plan.c, plan.sharding)
+    keys, jobs = {}, {}
     for j in range(len(study.controllers)):
         for env in kinds:
-            key = (program_key(study), j, sharding, env, idx.shape)
-            if key in _EXE_CACHE:
-                out[(j, env)] = _EXE_CACHE[key]
-            else:
-                jobs[(j, env), key] = _chunk_fn(study, j, sharding, env)[0].lower(nums, idx)
-    if jobs:
-        workers = max(1, min(len(jobs), os.cpu_count() or 1))
-        with ThreadPoolExecutor(workers) as pool:
-            futures = {k: pool.submit(low.compile) for k, low in jobs.items()}
-            for (jk, key), fut in futures.items():
-                out[jk] = _EXE_CACHE[key] = fut.result()
-    return out
+            key = _program_id(study, j, plan.gains[j], plan.sharding, env) + (idx.shape,)
+            keys[(j, env)] = key
+            if key not in _EXE_CACHE and key not in jobs:
+                fn = _chunk_fn(study, j, plan.gains[j], plan.sharding, env)[0]
+                jobs[key] = fn.lower(plan.nums, plan.gains[j], idx)
+    return keys, jobs
+
+
+def lower_study(study: Study | dict, chunk: int | None = None) -> dict:
+    """The chunk programs that a run of `study` (from its first chunk) would compile, lowered
+    and not yet compiled: {program id: `jax.stages.Lowered`}.  Compile them with
+    `devices.compile_parallel` (alongside other programs) and hand the result to
+    `add_compiled`; `run_study` then starts without compiling.
+
+    Args:
+      study: a `Study` or a dict of config keys (validated here).
+      chunk: as in `run_study`.
+    """
+    study = from_dict(study) if not isinstance(study, Study) else study
+    plan = _plan(study, chunk)
+    kinds = sorted({i < plan.env_chunks for i in range(plan.n_chunks)})
+    return _lowered(study, plan, kinds)[1]
+
+
+def add_compiled(compiled: dict) -> None:
+    """Keep compiled chunk programs ({program id: `jax.stages.Compiled`}, from `lower_study`'s
+    ids) for the runs of this process."""
+    for key, exe in compiled.items():
+        _EXE_CACHE[key] = exe
+
+
+def _compile(study: Study, plan: _Plan, kinds) -> dict:
+    """{(controller index, envelope): compiled chunk program} for the programs a run needs."""
+    from jaxquad.simulation.devices import compile_parallel
+
+    keys, jobs = _lowered(study, plan, kinds)
+    add_compiled(compile_parallel(jobs))
+    return {jk: _EXE_CACHE[key] for jk, key in keys.items()}
 
 
 # --- execution ---------------------------------------------------------------------------------
@@ -837,11 +911,9 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
     study = from_dict(study) if not isinstance(study, Study) else study
     top = study[""]
     n = top["draws"]
-    sharding, ndev = _mesh_sharding()
-    if chunk is not None:  # the override meets the config key's rule (0 fell back to it)
-        _config.check_value(SCHEMA, "", "chunk", chunk)
-    asked = top["chunk"] if chunk is None else chunk
-    c, n_chunks = _chunking(n, asked, ndev)
+    plan = _plan(study, chunk)
+    sharding, c, n_chunks, env_chunks = plan.sharding, plan.c, plan.n_chunks, plan.env_chunks
+    nums, gains = plan.nums, plan.gains
     primary = jax.process_index() == 0
     ck_dir = Path(out) / ".checkpoint" if out is not None else None
     if out is not None:
@@ -851,31 +923,22 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
     if out is not None:
         # Same chunk size, device count and compiler (jaxlib, XLA settings: they change the
         # float rounding): the same compiled program, bit-identical results.
-        meta = {"fingerprint": study.fingerprint(), "chunk": c, "draws": n, "devices": ndev,
-                "jaxlib": jaxlib.__version__, "xla_flags": os.environ.get("XLA_FLAGS", "")}
+        meta = {"fingerprint": study.fingerprint(), "chunk": c, "draws": n,
+                "devices": plan.ndev, "jaxlib": jaxlib.__version__, "xla_flags": os.environ.get("XLA_FLAGS", "")}
         done = _reusable_chunks(Path(out), meta, n_chunks, resume, primary)
 
     env = top["envelope_draws"]
-    env_chunks = -(-min(env, n) // c)  # the first chunks also log the error series
-    # When a chunk's logged positions are small (c x steps x 3 floats <= 256 MB), every chunk
-    # runs the logging program and the other one is never built: one trace and compilation
-    # fewer for a per-step store.
-    steps = int(round(top["duration"] / top["control_dt"]))
-    if env_chunks and c * steps * 12 <= 256e6:
-        env_chunks = n_chunks
-
-    nums = traced_numbers(study)
     todo = [i for i in range(n_chunks) if i not in done]
     from jaxquad.io.progress import compiling
 
     with compiling(f"the study's programs ({len(study.controllers)} controllers)",
                    quiet=not progress):
-        programs = _compile(study, sharding, sorted({i < env_chunks for i in todo}), nums,
-                            _indices(0, c, sharding))
+        programs = _compile(study, plan, sorted({i < env_chunks for i in todo}))
 
     def dispatch(i):  # asynchronous: returns device arrays still being computed
         idx = _indices(i * c, c, sharding)
-        return [programs[(j, i < env_chunks)](nums, idx) for j in range(len(study.controllers))]
+        return [programs[(j, i < env_chunks)](nums, gains[j], idx)
+                for j in range(len(study.controllers))]
 
     from jaxquad.io.progress import progress_bar as tqdm
 
@@ -898,7 +961,7 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
 
     merged = {k: np.concatenate([results[i][k] for i in range(n_chunks) if k in results[i]])
               for k in results[0]}
-    summary = _summarize(study, merged, asked, c)
+    summary = _summarize(study, merged, plan.asked, c)
     if out is not None and primary:
         _write_outputs(study, merged, summary, _t_series(study), Path(out))
         shutil.rmtree(ck_dir, ignore_errors=True)
