@@ -8,8 +8,9 @@ draws.  After the robust run:
         [--json FILE]
 
 1. Tunes a copy of the robust config without its [uncertainty], [sensing] and [verify] tables
-   (the same scenarios, winds, draws, optimizer and cost: the nominal vehicle, perfect
-   sensing), with `tuning.loop.run`.
+   and its derivative window `tune.truncate_s` (the same scenarios, winds, draws, optimizer
+   and cost: the nominal vehicle, perfect sensing, the exact gradient), with
+   `tuning.loop.run`.
 2. Flies the default and the nominal-tuned gains on the robust config's verification study of
    each scenario (`tuning.loop.verify`: `verify_study`'s draws from `verify_seed(draws.seed)`
    under the robust config's uncertainty, `montecarlo.run_study`), exactly as its [verify]
@@ -37,14 +38,16 @@ NOMINAL_DROPS = ("uncertainty", "sensing", "verify")
 
 
 def nominal_config(path: str):
-    """The `TuneConfig` of the robust config at `path` with the `NOMINAL_DROPS` tables
-    removed (a vehicle file resolved from the config's folder, as `tuning.config.load`)."""
+    """The `TuneConfig` of the robust config at `path` with the `NOMINAL_DROPS` tables and
+    tune.truncate_s (a window for noisy flights) removed (a vehicle file resolved from the
+    config's folder, as `tuning.config.load`)."""
     from jaxquad.io import schema
     from tuning.config import from_dict
 
     data = schema.read_toml(path)
     for t in NOMINAL_DROPS:
         data.pop(t, None)
+    data.get("tune", {}).pop("truncate_s", None)
     return from_dict(data, base_dir=Path(path).resolve().parent)
 
 

@@ -698,12 +698,16 @@ def valid_mc_dict(draw):
                                     _num(0.0, 0.999999)),
                           st.builds(lambda v: {"dist": "normal", "std": v}, _nonneg)),
              "uncertainty")
-    for k in ("position", "velocity", "attitude", "rates"):
+    for k in ("position", "velocity", "rates"):
         some(k, _nonneg, "sensing")
-    if draw(st.booleans()):
-        lo = draw(st.integers(0, 1000))
+    some("attitude", _num(0.0, 0.1), "sensing")
+    if draw(st.booleans()):  # at most 1000 control steps and 1 s of delay
+        most = min(1000, int(1.0 / control_dt) + 1)
+        while most * control_dt > 1.0:
+            most -= 1
+        lo = draw(st.integers(0, most))
         _set(doc, "sensing", "latency", lo)
-        some("latency_max", st.integers(lo, 1000), "sensing")
+        some("latency_max", st.integers(lo, most), "sensing")
     for k in ("position", "attitude"):
         some(k, _nonneg, "initial")
     return doc
@@ -739,7 +743,10 @@ def mc_case(draw):
 @given(mc_case(), st.booleans())
 # the ends of the ranges, every run
 @example(({"seed": 2 ** 63 - 1, "draws": 10 ** 7, "duration": 5e-3, "chunk": 65536,
-           "sensing": {"latency": 1000}}, None), False)
+           "sensing": {"latency": 200}}, None), False)
+@example(({"duration": 0.5, "sensing": {"latency": 201}}, ["sensing.latency"]), False)
+@example(({"duration": 0.5, "control_dt": 2e-3, "sensing": {"latency_max": 1000}},
+          ["sensing.latency_max"]), False)
 @example(({"seed": 2 ** 63, "duration": 0.5}, ["seed"]), False)
 @example(({"draws": 10 ** 7 + 1, "duration": 0.5}, ["draws"]), True)
 def test_fuzz_montecarlo_loader_and_cli(stubs, case, through_cli):

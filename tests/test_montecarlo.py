@@ -259,30 +259,37 @@ def test_numbers_reuse_the_compiled_program():
 
 
 def test_zero_noise_zero_latency_is_the_plain_rollout():
-    """The wrapper with a latency buffer but latency 0, and the wrapper with noise switched on
-    but std 0 (and the nominal model), fly the plain controller to float32 rounding (not bit
-    for bit: XLA fuses the three programs differently; seen 1.3e-5 relative in the RMSE)."""
-    sc = scn.get("circle", wind="persistent", duration=2.0)
-    st = C.super_twisting()
-    params = ro.default_params()
-    draw = sc.disturbance.sample(jax.random.key(4))
-    g = mc.SensingGains(st.default_gains(), jax.random.key(1), jnp.int32(0), jnp.zeros(4))
-
-    def run(con, gains):
-        return ro.rollout(ro.RolloutConfig(sc, con, integrator="euler", log=False), gains,
-                          params, draw).metrics
+    """A study's flights with every part of its sensing chain on but zero (noise std 0, a
+    3-step command ring read at latency 0) and the controller designed for a nominal vehicle
+    equal to the flown one fly the plain rollout to float32 rounding (not bit for bit: XLA
+    fuses the programs differently)."""
+    base = dict(scenario="circle", wind="persistent", duration=2.0, draws=3, seed=4,
+                envelope_draws=0)
+    plain = mc.from_dict(base)
+    sensed = mc.from_dict(dict(base, uncertainty={"mass": 0.1}, sensing={
+        "position": 1e-3, "velocity": 1e-2, "attitude": 1e-3, "rates": 1e-2, "latency_max": 3}))
+    cfg = mc.flight_rollout_config(sensed, "st", log=False)
+    assert cfg.sensing is not None and cfg.sensing.command_delay_max_ms == pytest.approx(15.0)
+    assert isinstance(cfg.controller, C.Controller)
+    nums = dict(mc.traced_numbers(sensed), std=np.zeros(4, np.float32),
+                latency=np.asarray([0, 1], np.int32))
+    nums["unc"] = dict(nums["unc"], mass=np.zeros((), nums["unc"]["mass"].dtype))
+    idx = jnp.arange(3, dtype=jnp.int32)
+    gains = C.super_twisting().default_gains()
 
     @jax.jit
-    def all_runs():
-        buffered = mc.with_sensing(st, (False,) * 4, 3)
-        noisy = mc.with_sensing(st, (True,) * 4, 0, model=params)
-        return (run(st, st.default_gains()), run(buffered, g),
-                run(noisy, g._replace(latency=None)))
+    def both():
+        out = []
+        for study, n, c in ((plain, None, mc.flight_rollout_config(plain, "st", log=False)),
+                            (sensed, nums, cfg)):
+            inputs = jax.vmap(lambda i: mc.flight_inputs(study, "st", i, n))(idx)
+            g, p, axes, x0 = mc.flight_args(study, gains, inputs)
+            out.append(ro.rollout_batch(c, g, p, inputs.draw, axes, x0).metrics)
+        return out
 
-    plain, buffered, noisy = all_runs()
-    for x, y, z in zip(plain, buffered, noisy):
+    a, b = both()
+    for x, y in zip(a, b):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-7)
-        np.testing.assert_allclose(np.asarray(x), np.asarray(z), rtol=1e-4, atol=1e-6)
 
 
 def test_study_without_errors_matches_plain_rollout(tmp_path):

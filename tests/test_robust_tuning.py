@@ -68,7 +68,11 @@ def test_draws_are_the_study_sampler_with_the_tuners_keys():
     # the draws fly the perturbed plant: masses spread over +- 10 %, latencies 0 and 1 both
     m = np.asarray(train.factors["mass"])
     assert np.all(np.abs(m - 1) <= 0.1) and np.ptp(m) > 0.02
-    assert set(np.asarray(tuner.train_draws[0].latency).tolist()) <= {0, 1}
+    assert set(np.asarray(train.latency).tolist()) <= {0, 1}
+    # ... each flown as the sensing draw's command delay, whole control steps
+    delay = np.asarray(tuner.train_draws[0].draw.sensing.delay)
+    np.testing.assert_allclose(delay[:, 2], np.asarray(train.latency) * 5e-3, rtol=1e-6)
+    assert np.all(delay[:, :2] == 0)
 
 
 def test_a_truncated_gradient_stays_finite_where_the_flight_amplifies_noise():
@@ -97,7 +101,7 @@ def test_gradient_with_noise_latency_and_mismatch_matches_central_differences_fl
                         "cost": {"saturation": 0.0, "failure": 0.0}, **WORLD})
     tuner = Tuner(cfg)
     assert tuner.gradient == "reverse" and tuner.theta0.dtype == jnp.float64
-    assert tuner.train_draws[0].key is not None and tuner.train_draws[0].latency is not None
+    assert tuner.flights[0].rollout_cfg.sensing is not None  # noise and latency on
     f = jax.jit(lambda th: tuner.objective(th, tuner.train_draws)[0])
     theta = tuner.theta0 + jnp.array([0.1, -0.2, 0.15, 0.05])
     value, g = tuner.cost_and_grad(theta, tuner.train_draws)

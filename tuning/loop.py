@@ -186,8 +186,8 @@ class Tuner:
 
     The draws of each scenario are those of its Monte Carlo study (`TuneConfig.study`: the
     config's [uncertainty], [sensing] and [initial] tables): each flight flies its perturbed
-    vehicle from its offset start, and the controller, designed for the nominal vehicle, sees
-    the noisy, delayed measurements (`montecarlo.flight_controller`).  The objective is the
+    vehicle from its offset start, and the controller, designed for the nominal vehicle, reads
+    the study's sensing chain (`montecarlo.flight_rollout_config`).  The objective is the
     sum over the scenarios of weight x the aggregate of their draws' costs.
 
     Attributes used by `run`:
@@ -224,8 +224,8 @@ class Tuner:
         for e in entries:
             study = cfg.study(e, seed=d["seed"])
             sc = scn.get(e["name"], wind=e["wind"], duration=e["duration"])
-            rcfg = ro.RolloutConfig(sc, mc.flight_controller(study, top["controller"]),
-                                    log=False, integrator=top["integrator"])
+            rcfg = mc.flight_rollout_config(study, top["controller"], log=False,
+                                            integrator=top["integrator"])
             # the derivative's window in control steps (tune.truncate_s; 0: the whole flight)
             window = min(t["truncate_s"] / rcfg.control_dt, rcfg.n_control)
             window = max(1, round(window)) if 0 < window < rcfg.n_control else 0

@@ -287,10 +287,10 @@ def make_objective(cfg: ro.RolloutConfig, space: GainSpace, params, weights: Cos
     chunk: vehicles per vmapped block (`rollout.rollout_batch`; None: its default); the same
     objective to float rounding.  `FORWARD_CHUNK` for a forward-mode gradient.
     study: a Monte Carlo `Study` whose world the draws sample: `draws` are then its
-    `montecarlo.FlightInputs` (perturbed vehicles, initial offsets, sensing keys and
-    latencies, leading axis draws) and cfg's controller its `montecarlo.flight_controller`,
-    which flies the perturbed plant on noisy, delayed measurements with the nominal model;
-    `params` is then unused.  None: `draws` are disturbance draws, `params` flown by all."""
+    `montecarlo.FlightInputs` (perturbed vehicles, initial offsets, sensing draws, leading
+    axis draws) and cfg its `montecarlo.flight_rollout_config`: the perturbed plant flown on
+    the study's sensing chain by a controller designed for the nominal vehicle; `params` is
+    then unused.  None: `draws` are disturbance draws, `params` flown by all."""
     if measure not in ("all", "cost"):
         raise JaxquadError(f"measure must be 'all' or 'cost', got {measure!r}")
     names = cost_metrics(weights) if measure == "cost" else None

@@ -937,7 +937,7 @@ def simulate_batch(scenario="circle", controller="st", gains=None, params=None, 
         them, or one whose leaves have a leading axis n (each one vehicle's shape after it).  Each run's controller is given that
         run's true parameters (the same `params` go to the control law and to the physics): a
         batch over vehicles models no parameter error.  For a controller designed for other
-        parameters than it flies, see `montecarlo.with_sensing(con, model=...)` (the
+        parameters than it flies, see `montecarlo.designed_for(con, model)` (the
         Monte-Carlo study's vehicle uncertainty uses it).
       key: PRNG key of the disturbance draws; None means random draws from key 0
         (`jax.random.key(0)`), not the nominal draw that `simulate` flies with key=None.

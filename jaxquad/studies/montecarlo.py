@@ -51,18 +51,22 @@ from jaxquad.io.provenance import environment, gains_record
 from jaxquad.control import controllers as ctl
 from jaxquad.simulation import rollout as ro
 from jaxquad.simulation import scenarios as scn
+from jaxquad.simulation import sensing as chain
 from jaxquad.model import dynamics
 from jaxquad.math import so3
 from jaxquad.errors import JaxquadError
 from jaxquad.model import vehicles
 
 __all__ = ["Study", "ControllerSpec", "SCHEMA", "OUTPUTS", "from_dict", "load", "run_study",
-           "with_sensing", "SensingGains", "UNCERTAIN", "sample_study_draw", "traced_numbers",
-           "program_key", "lower_study", "add_compiled", "FlightInputs", "flight_inputs", "flight_controller", "flight_args"]
+           "designed_for", "study_sensing", "UNCERTAIN", "sample_study_draw", "traced_numbers",
+           "program_key", "lower_study", "add_compiled", "FlightInputs", "flight_inputs",
+           "flight_controller", "flight_rollout_config", "flight_args"]
 
 # --- configuration -----------------------------------------------------------------------------
 
 _LATENCY = Rule("in [0, 1000]", lambda v: 0 <= v <= 1000)
+# the longest latency, s: the sensing chain's longest link delay
+MAX_LATENCY_S = 1.0
 
 # Uncertain vehicle parameters: config key -> VehicleParams field.
 UNCERTAIN = {"mass": "mass", "inertia": "inertia", "arm": "arm",
@@ -135,7 +139,8 @@ SCHEMA: _config.Schema = {
     "sensing": {
         "position": Key(float, 0.0, NONNEGATIVE, "position noise std, m (per axis)"),
         "velocity": Key(float, 0.0, NONNEGATIVE, "velocity noise std, m/s (per axis)"),
-        "attitude": Key(float, 0.0, NONNEGATIVE, "attitude noise std, rad (R exp(hat(n)))"),
+        "attitude": Key(float, 0.0, chain.SCHEMA_KEYS["attitude_std"].rule,
+                        "attitude noise std, rad (R exp(hat(n)))"),
         "rates": Key(float, 0.0, NONNEGATIVE, "body-rate noise std, rad/s"),
         "latency": Key(int, 0, _LATENCY, "control latency, whole control steps"),
         "latency_max": Key(int, None, _LATENCY, "if set: latency uniform in [latency, "
@@ -272,6 +277,12 @@ def from_dict(data: dict[str, Any], base_dir: str | os.PathLike | None = None) -
     if sen["latency_max"] is not None and sen["latency_max"] < sen["latency"]:
         raise JaxquadError(f"config key sensing.latency_max ({sen['latency_max']}) must be >= "
                            f"sensing.latency ({sen['latency']})")
+    lmax = sen["latency"] if sen["latency_max"] is None else sen["latency_max"]
+    if lmax * top["control_dt"] > MAX_LATENCY_S:
+        name = "latency" if sen["latency_max"] is None else "latency_max"
+        raise JaxquadError(f"config key sensing.{name} ({lmax} control steps of "
+                           f"{top['control_dt']} s) must be at most {MAX_LATENCY_S:g} s of "
+                           "delay")
     # the vehicle read now, a file by its path as resolved (relative: to `base_dir` too)
     top["vehicle"] = vehicles.resolve_vehicle(top["vehicle"], base_dir)[1]
     if top["duration"] < top["control_dt"]:
@@ -304,90 +315,36 @@ def _rollout_cfg_args(top: dict) -> dict:
     return dict(dt=top["dt"], control_dt=top["control_dt"], integrator=top["integrator"])
 
 
-# --- sensing: noise and latency as a controller wrapper -----------------------------------------
+# --- the controller's model of the vehicle ------------------------------------------------------
 
 
-class SensingGains(NamedTuple):
-    """The wrapped controller's "gains": the inner gains plus this draw's sensing.
+def designed_for(con: ctl.Controller, model: Any) -> ctl.Controller:
+    """`con` designed for the vehicle `model` (`VehicleParams`) whatever vehicle it flies: its
+    init and update see `model` in place of the flown parameters (a vehicle-parameter error
+    is an error the controller does not know about).  Same gains as `con`."""
 
-    inner: the controller's gains; key: PRNG key of the measurement noise (None without noise);
-    latency: () int32, control steps (None without latency); std: (4,) noise std of position
-    (m), velocity (m/s), attitude (rad) and body rates (rad/s) (None without noise).
-    """
+    def init(gains, params, state, ref):
+        return con.init(gains, model, state, ref)
 
-    inner: Any
-    key: Any = None
-    latency: Any = None
-    std: Any = None
-
-
-class _SensingState(NamedTuple):
-    inner: Any
-    key: Any     # None without noise
-    buffer: Any  # ControlOutput with a leading axis max_latency + 1 (None without latency)
-    k: Any       # control steps taken (None without latency)
-
-
-def with_sensing(con: ctl.Controller, noise: tuple[bool, bool, bool, bool] = (False,) * 4,
-                 max_latency: int = 0, model: Any = None) -> ctl.Controller:
-    """`con` fed a noisy measurement, delayed by a per-draw latency, designed for a model.
-
-    Gains: `SensingGains`.  `noise` (static) says which of position, velocity, attitude, rates
-    get noise (the std comes with the draw); the attitude measurement is R exp(hat(n)).  The
-    output of step k is the one computed at step k - latency (the first output before that),
-    from a ring buffer of max_latency + 1 outputs.  With `model` (`VehicleParams`) the inner
-    controller sees those parameters instead of the true ones (a vehicle-parameter error is an
-    error the controller does not know about).  With no noise, max_latency 0 and no model the
-    wrapper adds no operation: the flight is the plain controller's, exactly.
-    """
-    noise = tuple(bool(x) for x in noise)
-    L = int(max_latency)
-    any_noise = any(noise)
-
-    def measure(key, std, state):
-        if not any_noise:
-            return key, state
-        key, sub = jax.random.split(key)
-        n = jax.random.normal(sub, (4, 3), state.p.dtype) * std[:, None].astype(state.p.dtype)
-        p, v, R, W = state.p, state.v, state.R, state.Omega
-        if noise[0]:
-            p = p + n[0]
-        if noise[1]:
-            v = v + n[1]
-        if noise[2]:
-            R = so3.matmul(R, so3.exp(n[2]))
-        if noise[3]:
-            W = W + n[3]
-        return key, state._replace(p=p, v=v, R=R, Omega=W)
-
-    def init(gains: SensingGains, params, state, ref):
-        params = params if model is None else model
-        inner = con.init(gains.inner, params, state, ref)
-        buf = None
-        if L > 0:
-            shapes = jax.eval_shape(lambda g, pa, c, s, r: con.update(g, pa, c, s, r, 5e-3)[1],
-                                    gains.inner, params, inner, state, ref)
-            buf = jax.tree_util.tree_map(lambda s: jnp.zeros((L + 1,) + s.shape, s.dtype),
-                                         shapes)
-        return _SensingState(inner, gains.key if any_noise else None, buf,
-                             jnp.zeros((), jnp.int32) if L > 0 else None)
-
-    def update(gains: SensingGains, params, cs: _SensingState, state, ref, dt):
-        params = params if model is None else model
-        key, meas = measure(cs.key, gains.std, state)
-        inner, out = con.update(gains.inner, params, cs.inner, meas, ref, dt)
-        buf = cs.buffer
-        if L > 0:
-            first = cs.k == 0
-            buf = jax.tree_util.tree_map(
-                lambda b, o: jnp.where(first, jnp.broadcast_to(o, b.shape), b), buf, out)
-            buf = jax.tree_util.tree_map(lambda b, o: b.at[cs.k % (L + 1)].set(o), buf, out)
-            lat = jnp.clip(gains.latency, 0, L)
-            j = (cs.k - lat) % (L + 1)
-            out = jax.tree_util.tree_map(lambda b: b[j], buf)
-        return _SensingState(inner, key, buf, cs.k + 1 if L > 0 else None), out
+    def update(gains, params, cs, state, ref, dt):
+        return con.update(gains, model, cs, state, ref, dt)
 
     return ctl.Controller(init, update, con.default_gains, con.name, con.heading)
+
+
+def study_sensing(study: Study) -> chain.Sensing | None:
+    """The sensing chain (`jaxquad.simulation.sensing`) of the study's [sensing] table: the
+    noise of every control step on the measured position, velocity, attitude (R exp(hat(n)))
+    and body rates, the controller reading the measurements (estimator "none"), and a latency
+    of whole control steps as the rotor-command link's delay (each draw's own, in
+    [latency, latency_max]).  None: the study senses the true state."""
+    noise, lmax, std = _sensing_static(study)
+    if not any(noise) and lmax == 0:
+        return None
+    T = study[""]["control_dt"]
+    return chain.Sensing(position_std=std[0], velocity_std=std[1] if noise[1] else None,
+                       attitude_std=std[2], gyro_std=std[3],
+                       command_delay_max_ms=lmax * T * 1e3 if lmax > 0 else None)
 
 
 # --- draws -------------------------------------------------------------------------------------
@@ -551,17 +508,16 @@ class FlightInputs(NamedTuple):
     """The random inputs of a study's flights, as the rollout takes them (`flight_inputs`;
     under vmap every leaf has a leading draws axis).
 
-    draw: the disturbance draw; params: the perturbed `VehicleParams` (None: the study has no
-    parameter errors, every flight flies the nominal vehicle); x0: the initial `State` (None:
-    no initial offsets, the scenario's); key: the sensing-noise PRNG key (None without noise);
-    latency: () int32 control steps (None without latency); info: the `DrawInfo`.
+    draw: the rollout's draw: the disturbance draw, or with sensing (`study_sensing`) a
+    `sensing.SensedDraw` of it and the flight's `sensing.SensingDraw`; params: the perturbed
+    `VehicleParams` (None: the study has no parameter errors, every flight flies the nominal
+    vehicle); x0: the initial `State` (None: no initial offsets, the scenario's); info: the
+    `DrawInfo`.
     """
 
     draw: Any
     params: Any
     x0: Any
-    key: Any
-    latency: Any
     info: DrawInfo
 
 
@@ -580,7 +536,6 @@ def flight_inputs(study: Study, name: str, index, numbers: dict | None = None
     """
     nums = traced_numbers(study) if numbers is None else numbers
     sc = _scenario(study)
-    noise, lmax, _ = _sensing_static(study)
     mismatch = _has_param_errors(study)
     ini = study["initial"]
     dtype = jnp.zeros(()).dtype
@@ -594,21 +549,38 @@ def flight_inputs(study: Study, name: str, index, numbers: dict | None = None
             x0 = x0._replace(p=x0.p + info.p0_offset)
         if ini["attitude"] > 0:
             x0 = x0._replace(R=so3.matmul(x0.R, so3.exp(info.att0_offset)))
-    return FlightInputs(draw, params if mismatch else None, x0,
-                        k_sen if any(noise) else None, info.latency if lmax > 0 else None,
-                        info)
+    spec = study_sensing(study)
+    if spec is not None:
+        # the settings are the traced numbers (one program for every std), the command
+        # link's delay the draw's whole number of control steps
+        s = chain.sample(spec, k_sen, dtype)
+        std = jnp.asarray(nums["std"], dtype)
+        noise = s.noise._replace(position=std[0], velocity=std[1], attitude=std[2],
+                                 gyro=std[3])
+        z = jnp.zeros((), dtype)
+        delay = jnp.stack([z, z, info.latency.astype(dtype) * study[""]["control_dt"]])
+        draw = chain.SensedDraw(draw, s._replace(noise=noise, delay=delay))
+    return FlightInputs(draw, params if mismatch else None, x0, info)
 
 
 def flight_controller(study: Study, name: str) -> ctl.Controller:
-    """The controller `name` as the study flies it: fed the noisy, delayed measurements and
-    designed for the nominal vehicle (`with_sensing`) where the study has sensing or parameter
-    errors, else the plain controller.  Its gains come from `flight_args`."""
-    noise, lmax, _ = _sensing_static(study)
-    mismatch = _has_param_errors(study)
+    """The controller `name` as the study flies it: designed for the nominal vehicle
+    (`designed_for`) where the study has parameter errors, else the plain controller.  What it
+    reads is the rollout's sensing (`study_sensing`).  Its gains come from `flight_args`."""
     inner = ctl.make(name)
-    if any(noise) or lmax > 0 or mismatch:
-        return with_sensing(inner, noise, lmax, _nominal_params(study) if mismatch else None)
+    if _has_param_errors(study):
+        return designed_for(inner, _nominal_params(study))
     return inner
+
+
+def flight_rollout_config(study: Study, name: str, **kwargs) -> ro.RolloutConfig:
+    """The `RolloutConfig` of the study's flights with controller `name`: its scenario, dt,
+    control_dt and integrator, `flight_controller` and `study_sensing`; `kwargs` set the
+    other fields (log, adjoint)."""
+    top = study[""]
+    args = dict(_rollout_cfg_args(top), sensing=study_sensing(study))
+    args.update(kwargs)
+    return ro.RolloutConfig(_scenario(study), flight_controller(study, name), **args)
 
 
 def flight_args(study: Study, gains, inputs: FlightInputs, numbers: dict | None = None):
@@ -618,35 +590,23 @@ def flight_args(study: Study, gains, inputs: FlightInputs, numbers: dict | None 
       study: the study.
       gains: the controller's gains (one set for every flight; may be traced).
       inputs: `flight_inputs` of the flights, with a leading draws axis B.
-      numbers: `traced_numbers(study)` (its noise std; None: computed here).
+      numbers: unused (the draws carry the traced numbers).
 
     Returns:
-      (gains for `flight_controller`, params, (gains axis, params axis), initial states or
-      None): `rollout_batch(cfg, g, params, inputs.draw, axes, x0)` flies them.
+      (gains, params, (gains axis, params axis), initial states or None):
+      `rollout_batch(flight_rollout_config(...), g, params, inputs.draw, axes, x0)` flies
+      them.
     """
-    nums = traced_numbers(study) if numbers is None else numbers
-    noise, lmax, _ = _sensing_static(study)
     mismatch = _has_param_errors(study)
-    per_draw = any(noise) or lmax > 0  # the wrapper's gains carry each draw's sensing
-    n = jax.tree_util.tree_leaves(inputs.draw)[0].shape[0]
-    if per_draw:
-        many = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), gains)
-        std = (jnp.broadcast_to(jnp.asarray(nums["std"]), (n, 4)) if any(noise) else None)
-        g, g_ax = SensingGains(many, inputs.key, inputs.latency, std), 0
-    else:
-        g, g_ax = (SensingGains(gains) if mismatch else gains), None
     params = inputs.params if mismatch else _nominal_params(study)
-    return g, params, (g_ax, 0 if mismatch else None), inputs.x0
+    return gains, params, (None, 0 if mismatch else None), inputs.x0
 
 
 def _make_chunk_fn(study: Study, name: str, sharding, envelope: bool):
     """A jitted function: (numbers, gains, draw indices (chunk,)) -> per-draw results (dict of
     arrays) of controller `name` flying with those gains; with `envelope` also each draw's
     decimated error series (a logged rollout, of which XLA keeps only the position error)."""
-    top = study[""]
-    sc = _scenario(study)
-    con = flight_controller(study, name)
-    cfg = ro.RolloutConfig(sc, con, None, log=envelope, **_rollout_cfg_args(top))
+    cfg = flight_rollout_config(study, name, log=envelope)
     stride = _stride(cfg.n_control)
 
     def fn(nums, gains, indices):
