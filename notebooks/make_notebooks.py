@@ -315,8 +315,8 @@ the same world. `tune.truncate_s` follows each gain's effect through windows of 
 seconds only: under sensing noise the exact gradient of a long flight overflows.
 
 The config below is `tuning/configs/robust.toml` at a smaller size. It is tuned twice: as it is
-(*robust*), and without its `[uncertainty]`, `[sensing]` and `[verify]` tables (*nominal*: the
-same scenarios, winds, draws, optimizer and cost).
+(*robust*), and without its `[uncertainty]`, `[sensing]` and `[verify]` tables and its window
+(*nominal*: the same scenarios, winds, draws, optimizer and cost).
 """),
     code('''
 from IPython.display import Image, display
@@ -330,15 +330,17 @@ ROBUST = {
     "draws": {"train": ROBUST_DRAWS, "validation": 2 * ROBUST_DRAWS, "seed": 0},
     "optimizer": {"name": "adam", "learning_rate": 0.05},
     "tune": {"gains": ["k_n", "k_a", "H_n", "H_a"], "checkpoint_every": 10,
-             "truncate_s": 1.0},
+             "truncate_s": 0.75},
     "cost": {"position": 1.0},
     "uncertainty": {"mass": 0.1, "inertia": 0.2},       # +-10 % mass, +-20 % inertia
     "sensing": {"position": 0.002, "velocity": 0.01,    # 2 mm, 1 cm/s noise
                 "latency": 0, "latency_max": 1},        # 0-1 control steps of delay
     "verify": {"draws": VERIFY_DRAWS},
 }
-# the nominal world: the same config without the tables that make the robust one
+# the nominal world: the same config without the tables that make the robust one, and with
+# the exact gradient (the window is for noisy flights)
 NOMINAL = {k: v for k, v in ROBUST.items() if k not in ("uncertainty", "sensing", "verify")}
+NOMINAL["tune"] = {k: v for k, v in ROBUST["tune"].items() if k != "truncate_s"}
 robust_cfg = tuning_config.from_dict(ROBUST)
 robust = tune(robust_cfg, OUT / "robust", progress=False)   # gains.json, verify/, ...
 nominal = tune(tuning_config.from_dict(NOMINAL), progress=False)
