@@ -297,14 +297,12 @@ def make_objective(cfg: ro.RolloutConfig, space: GainSpace, params, weights: Cos
     if study is not None:
         from jaxquad.studies import montecarlo as mc
 
-        nums = mc.traced_numbers(study)
-
     def objective(theta, draws):
         gains = space.to_gains(theta)
         if study is None:
             m = ro.rollout_batch(cfg, gains, params, draws, chunk=chunk, metrics=names).metrics
         else:
-            g, p, axes, x0 = mc.flight_args(study, gains, draws, nums)
+            g, p, axes, x0 = mc.flight_args(study, gains, draws)
             m = ro.rollout_batch(cfg, g, p, draws.draw, axes, x0, chunk=chunk,
                                  metrics=names).metrics
         return aggregate(per_draw_cost(m, weights), kind, alpha), m

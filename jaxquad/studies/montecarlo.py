@@ -583,14 +583,14 @@ def flight_rollout_config(study: Study, name: str, **kwargs) -> ro.RolloutConfig
     return ro.RolloutConfig(_scenario(study), flight_controller(study, name), **args)
 
 
-def flight_args(study: Study, gains, inputs: FlightInputs, numbers: dict | None = None):
+def flight_args(study: Study, gains, inputs: FlightInputs):
     """The `rollout.rollout_batch` arguments of a batch of a study's flights.
 
     Args:
       study: the study.
       gains: the controller's gains (one set for every flight; may be traced).
-      inputs: `flight_inputs` of the flights, with a leading draws axis B.
-      numbers: unused (the draws carry the traced numbers).
+      inputs: `flight_inputs` of the flights, with a leading draws axis B (they carry the
+        traced numbers).
 
     Returns:
       (gains, params, (gains axis, params axis), initial states or None):
@@ -611,7 +611,7 @@ def _make_chunk_fn(study: Study, name: str, sharding, envelope: bool):
 
     def fn(nums, gains, indices):
         inputs = jax.vmap(lambda i: flight_inputs(study, name, i, nums))(indices)
-        g, params, axes, x0 = flight_args(study, gains, inputs, nums)
+        g, params, axes, x0 = flight_args(study, gains, inputs)
         res = ro.rollout_batch(cfg, g, params, inputs.draw, axes, x0)
         info = inputs.info
         m = res.metrics
