@@ -281,6 +281,13 @@ def tune_case(draw, small_draws=False, late=False):
 
 # --- a small TOML writer (tomllib reads only) ----------------------------------------------------
 
+def _toml_str(s: str) -> str:
+    """A TOML basic string of s: JSON's escapes, but characters beyond the BMP written as
+    themselves (JSON's surrogate-pair escapes are not TOML's) and DEL escaped (TOML refuses it
+    bare)."""
+    return json.dumps(s, ensure_ascii=False).replace("\x7f", "\\u007f")
+
+
 def _toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -293,18 +300,18 @@ def _toml_value(v) -> str:
             return "inf" if v > 0 else "-inf"
         return repr(v)
     if isinstance(v, str):
-        return json.dumps(v)  # JSON string escapes are TOML basic-string escapes
+        return _toml_str(v)
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{ " + ", ".join(f"{json.dumps(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
+        return "{ " + ", ".join(f"{_toml_str(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
     raise TypeError(v)
 
 
 def to_toml(doc: dict) -> str:
-    top = [f"{json.dumps(k)} = {_toml_value(v)}" for k, v in doc.items()
+    top = [f"{_toml_str(k)} = {_toml_value(v)}" for k, v in doc.items()
            if not isinstance(v, dict) or k not in tc.SCHEMA or not k]
-    tables = [f"[{k}]\n" + "\n".join(f"{json.dumps(kk)} = {_toml_value(vv)}" for kk, vv in v.items())
+    tables = [f"[{k}]\n" + "\n".join(f"{_toml_str(kk)} = {_toml_value(vv)}" for kk, vv in v.items())
               for k, v in doc.items() if isinstance(v, dict) and k in tc.SCHEMA and k]
     return "\n".join(top + [""] + tables) + "\n"
 
@@ -433,7 +440,7 @@ def test_fuzz_tune_cli_toml(stubs, case, resume):
     doc, expect = case
     with tempfile.TemporaryDirectory() as d:
         path, out = Path(d) / "c.toml", Path(d) / "out"
-        path.write_text(to_toml(doc))
+        path.write_text(to_toml(doc), encoding="utf-8")
         rc, _, err = run_cli(["tune", str(path), "--out", str(out), "--quiet"]
                              + (["--resume"] if resume else []))
         if resume and expect is None:  # a valid config, but a fresh folder: nothing to resume
@@ -766,7 +773,7 @@ def test_fuzz_montecarlo_loader_and_cli(stubs, case, through_cli):
         return
     with tempfile.TemporaryDirectory() as d:
         path, out = Path(d) / "mc.toml", Path(d) / "out"
-        path.write_text(to_toml(doc))
+        path.write_text(to_toml(doc), encoding="utf-8")
         rc, _, err = run_cli(["montecarlo", str(path), "--out", str(out), "--quiet"])
         check_result(rc, err, None if expect == "maybe" and rc == 0 else
                      ([] if expect == "maybe" else expect), out)
@@ -1011,13 +1018,15 @@ def vehicle_case(draw):
 
 @fuzz(N_VEHICLE)
 @given(vehicle_case(), st.sampled_from(["simulate", "tune"]))
+# a string beyond the BMP (the file writer once escaped it as JSON's surrogate pair)
+@example(({"aero_moment": "\U00010000"}, ["aero_moment"]), "simulate")
 def test_fuzz_vehicle_files(stubs, case, command):
     doc, expect = case
     with tempfile.TemporaryDirectory() as d:
         base = Path(d)
         path = base / "vehicle.toml"
-        path.write_text("\n".join(f"{json.dumps(k)} = {_toml_value(v)}" for k, v in doc.items())
-                        + "\n")
+        path.write_text("\n".join(f"{_toml_str(k)} = {_toml_value(v)}" for k, v in doc.items())
+                        + "\n", encoding="utf-8")
         out = base / "out"
         if command == "simulate":
             argv = ["simulate", "circle", "--vehicle", str(path), "--out", str(out), "--quiet"]
