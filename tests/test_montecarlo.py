@@ -252,6 +252,32 @@ def test_sensing_noise_and_latency_change_results(good_run, tmp_path):
     assert np.all(d1["st/rmse_m"] != d0["st/rmse_m"])
 
 
+def test_a_study_flies_the_sensing_chains_own_table():
+    """[sensing] written with the chain's keys (a preset and changes, docs/sensing.md) is that
+    chain: `study_sensing` is `sensing.from_table` of the table, each draw's sensing is the
+    chain's own sampler's (`sensing.sample` of the draw's sensing key), the compiled program is
+    another than the noise keys' or a changed table's, and the flights differ from perfect
+    sensing's on the same draws."""
+    from jaxquad.simulation import sensing as chain
+
+    base = dict(BASE, duration=0.5, draws=2, envelope_draws=0)
+    table = {"preset": "mocap", "dropout": 0.05}
+    st = mc.from_dict(dict(base, sensing=table))
+    assert mc.study_sensing(st) == chain.from_table(table) != chain.PRESETS["mocap"]
+    inputs = mc.flight_inputs(st, "st", jnp.int32(1))
+    _, _, k_sen = mc.sample_study_draw(st, jnp.int32(1))
+    want = chain.sample(chain.from_table(table), k_sen)
+    for x, y in zip(jax.tree_util.tree_leaves(inputs.draw.sensing),
+                    jax.tree_util.tree_leaves(want)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    keys = {mc.program_key(mc.from_dict(dict(base, sensing=t)))
+            for t in (table, {"preset": "mocap"}, {"position": 0.002}, {})}
+    assert len(keys) == 4
+    sensed = mc.run_study(st, None, progress=False)["controllers"]["st"]["rmse_m"]["mean"]
+    plain = mc.run_study(base, None, progress=False)["controllers"]["st"]["rmse_m"]["mean"]
+    assert sensed != pytest.approx(plain, rel=1e-3)
+
+
 def test_numbers_reuse_the_compiled_program():
     """Studies that differ only in fractions / std / seed share one compiled chunk program."""
     a, b = mc.from_dict(BASE), mc.from_dict(dict(GOOD, seed=9))
@@ -376,6 +402,9 @@ def _write(tmp_path, text):
     ('controllers = [{name = "st", gains = "null.json"}]\n', "gain k_n must be a number"),
     ("[sensing]\nlatency = 3\nlatency_max = 1\n", "latency_max"),
     ("[sensing]\nlatency = 1.5\n", "sensing.latency must be an integer"),
+    ('[sensing]\npreset = "mocap"\nposition = 0.1\n', "sensing.position and sensing.preset"),
+    ('[sensing]\npreset = "nope"\n', "sensing.preset must be one of perfect, mocap"),
+    ("[sensing]\nmocap_rate_hz = 5000.0\n", "sensing.mocap_rate_hz (5000"),
     ("[initial]\nspin = 1.0\n", "unknown config key initial.spin"),
     ("draws = [\n", "cannot parse"),
     ("draws = 1099511627776\n", "draws must be in [1, 1e7]"),

@@ -6,8 +6,9 @@ is reproducible from (seed, i) alone: its key is `fold_in(key(seed), i)`, split 
   * the disturbance draw (`scenario.disturbance.sample`),
   * the vehicle-parameter errors (mass, inertia per axis, arm, thrust and torque coefficients,
     motor lag; +- uniform fractions or relative normal std),
-  * the sensing (position / velocity / attitude / body-rate noise at every control step, a
-    control latency in whole control steps),
+  * the sensing (position / velocity / attitude / body-rate noise at every control step and a
+    control latency in whole control steps, or the sensing chain's own table: its delays,
+    biases and noise stream),
   * the initial-state offsets (position, attitude; uniform per axis),
 
 so a study draws the same random inputs whatever its chunk size, device count or interruption
@@ -67,6 +68,8 @@ __all__ = ["Study", "ControllerSpec", "SCHEMA", "OUTPUTS", "from_dict", "load", 
 _LATENCY = Rule("in [0, 1000]", lambda v: 0 <= v <= 1000)
 # the longest latency, s: the sensing chain's longest link delay
 MAX_LATENCY_S = 1.0
+# The [sensing] keys of the study's own noise model; the others are the chain's table.
+NOISE_KEYS = ("position", "velocity", "attitude", "rates", "latency", "latency_max")
 
 # Uncertain vehicle parameters: config key -> VehicleParams field.
 UNCERTAIN = {"mass": "mass", "inertia": "inertia", "arm": "arm",
@@ -145,6 +148,9 @@ SCHEMA: _config.Schema = {
         "latency": Key(int, 0, _LATENCY, "control latency, whole control steps"),
         "latency_max": Key(int, None, _LATENCY, "if set: latency uniform in [latency, "
                            "latency_max] per draw"),
+        # or the sensing chain's own table (docs/sensing.md), not mixed with the keys above
+        **{k: dataclasses.replace(key, default=None, help=f"the chain's {k} (docs/sensing.md)")
+           for k, key in chain.SCHEMA["sensing"].items()},
     },
     "initial": {
         "position": Key(float, 0.0, NONNEGATIVE, "initial position offset, uniform +- m per "
@@ -277,6 +283,13 @@ def from_dict(data: dict[str, Any], base_dir: str | os.PathLike | None = None) -
     if sen["latency_max"] is not None and sen["latency_max"] < sen["latency"]:
         raise JaxquadError(f"config key sensing.latency_max ({sen['latency_max']}) must be >= "
                            f"sensing.latency ({sen['latency']})")
+    chain_keys = [k for k in chain.SCHEMA["sensing"] if sen[k] is not None]
+    noise_keys = [k for k in NOISE_KEYS if sen[k] != SCHEMA["sensing"][k].default]
+    if chain_keys and noise_keys:
+        raise JaxquadError(f"config keys sensing.{noise_keys[0]} and sensing.{chain_keys[0]}: "
+                           "[sensing] takes the study's noise keys ("
+                           + ", ".join(NOISE_KEYS) + ") or the sensing chain's table "
+                           "(docs/sensing.md), not both")
     lmax = sen["latency"] if sen["latency_max"] is None else sen["latency_max"]
     if lmax * top["control_dt"] > MAX_LATENCY_S:
         name = "latency" if sen["latency_max"] is None else "latency_max"
@@ -288,9 +301,9 @@ def from_dict(data: dict[str, Any], base_dir: str | os.PathLike | None = None) -
     if top["duration"] < top["control_dt"]:
         raise JaxquadError(f"config key duration ({top['duration']} s) must be at least one "
                            f"control period (control_dt = {top['control_dt']} s)")
-    cfg_probe = _rollout_cfg_args(top)
+    cfg_probe = dict(_rollout_cfg_args(top), sensing=_chain_table(sections))
     ro.RolloutConfig(scn.get(top["scenario"], wind=top["wind"], duration=top["duration"]),
-                     ctl.make("st"), **cfg_probe)  # dt / control_dt / integrator checks
+                     ctl.make("st"), **cfg_probe)  # dt / control_dt / integrator / rates
     base = Path(base_dir) if base_dir is not None else None
     specs = _controllers(top["controllers"], base)
     return Study(sections, specs)
@@ -332,12 +345,24 @@ def designed_for(con: ctl.Controller, model: Any) -> ctl.Controller:
     return ctl.Controller(init, update, con.default_gains, con.name, con.heading)
 
 
+def _chain_table(sections) -> chain.Sensing | None:
+    """The `Sensing` of a [sensing] table written with the chain's keys (a `Study` or its
+    validated sections); None where it uses the study's noise keys or none."""
+    sen = sections["sensing"]
+    table = {k: sen[k] for k in chain.SCHEMA["sensing"] if sen[k] is not None}
+    return chain.from_table(table) if table else None
+
+
 def study_sensing(study: Study) -> chain.Sensing | None:
     """The sensing chain (`jaxquad.simulation.sensing`) of the study's [sensing] table: the
     noise of every control step on the measured position, velocity, attitude (R exp(hat(n)))
     and body rates, the controller reading the measurements (estimator "none"), and a latency
     of whole control steps as the rotor-command link's delay (each draw's own, in
-    [latency, latency_max]).  None: the study senses the true state."""
+    [latency, latency_max]).  A table written with the chain's keys (a `preset` and the keys
+    of docs/sensing.md) is that chain as it is.  None: the study senses the true state."""
+    table = _chain_table(study)
+    if table is not None:
+        return chain.resolve(table)
     noise, lmax, std = _sensing_static(study)
     if not any(noise) and lmax == 0:
         return None
@@ -408,7 +433,8 @@ def program_key(study: Study) -> str:
     d["uncertainty"] = {k: (v["dist"], v.get("fraction", v.get("std")) > 0)
                         for k, v in study["uncertainty"].items()}
     noise, lmax, _ = _sensing_static(study)
-    d["sensing"] = (noise, lmax)
+    table = _chain_table(study)
+    d["sensing"] = (noise, lmax, None if table is None else table.as_dict())
     d["initial"] = {k: v > 0 for k, v in study["initial"].items()}
     # the controllers are not in it: each one's chunk program is keyed by its name and the
     # shapes of its gains (`_gains_signature`), the gains' values being an argument
@@ -551,15 +577,17 @@ def flight_inputs(study: Study, name: str, index, numbers: dict | None = None
             x0 = x0._replace(R=so3.matmul(x0.R, so3.exp(info.att0_offset)))
     spec = study_sensing(study)
     if spec is not None:
-        # the settings are the traced numbers (one program for every std), the command
-        # link's delay the draw's whole number of control steps
         s = chain.sample(spec, k_sen, dtype)
-        std = jnp.asarray(nums["std"], dtype)
-        noise = s.noise._replace(position=std[0], velocity=std[1], attitude=std[2],
-                                 gyro=std[3])
-        z = jnp.zeros((), dtype)
-        delay = jnp.stack([z, z, info.latency.astype(dtype) * study[""]["control_dt"]])
-        draw = chain.SensedDraw(draw, s._replace(noise=noise, delay=delay))
+        if _chain_table(study) is None:
+            # the study's noise keys: the settings are the traced numbers (one program for
+            # every std), the command link's delay the draw's whole number of control steps
+            std = jnp.asarray(nums["std"], dtype)
+            noise = s.noise._replace(position=std[0], velocity=std[1], attitude=std[2],
+                                     gyro=std[3])
+            z = jnp.zeros((), dtype)
+            delay = jnp.stack([z, z, info.latency.astype(dtype) * study[""]["control_dt"]])
+            s = s._replace(noise=noise, delay=delay)
+        draw = chain.SensedDraw(draw, s)
     return FlightInputs(draw, params if mismatch else None, x0, info)
 
 
