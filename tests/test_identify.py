@@ -42,8 +42,21 @@ def flight():
 
 
 @pytest.fixture(scope="module")
-def fit(flight):
-    return idf.identify(flight, NOMINAL)
+def fit_and_compiles(flight):
+    """The fit of the flight, and how many programs its optimizer steps compiled."""
+    before = idf._optimizer_step._cache_size()
+    result = idf.identify(flight, NOMINAL)
+    return result, idf._optimizer_step._cache_size() - before
+
+
+@pytest.fixture(scope="module")
+def fit(fit_and_compiles):
+    return fit_and_compiles[0]
+
+
+def test_the_optimizer_steps_of_a_fit_share_one_program(fit_and_compiles):
+    """The first step's state is typed as the later steps' (no second compile of the step)."""
+    assert fit_and_compiles[1] <= 1
 
 
 @pytest.fixture(scope="module")

@@ -68,6 +68,33 @@ def test_an_interrupt_during_the_renames_of_a_set_waits_for_the_last(tmp_path):
     assert (out / "a.txt").read_text() == "A" and (out / "b.txt").read_text() == "B"
 
 
+@pytest.mark.parametrize("when", ["during the renames", "after them"])
+def test_an_interrupt_once_the_results_land_ends_nothing(tmp_path, when):
+    """A command's final set of outputs (`final=True`) in place: Ctrl-C during its renames or
+    after them lets the command finish and exit 0, with its outputs, not 130 beside them."""
+    r = _run(_script(f"""
+        import os, signal, sys, time
+        from pathlib import Path
+        from jaxquad.io import files
+        out = Path("out")
+        real = os.replace
+        def slow_replace(src, dst):
+            if {when == "during the renames"}:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.3)  # the watcher has seen it by now
+            real(src, dst)
+        os.replace = slow_replace
+        with files.output_set(out, ("a.txt", "b.txt"), final=True):
+            files.write_text(out / "a.txt", "A")
+            files.write_text(out / "b.txt", "B")
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.3)
+        print("done")
+    """), tmp_path)
+    assert r.returncode == 0 and r.stdout == "done\n" and r.stderr == "", r.stderr
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.txt", "b.txt"]
+
+
 def test_an_interrupt_during_a_file_waits_for_it_whole(tmp_path):
     r = _run(_script("""
         import os, signal, time

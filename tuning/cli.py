@@ -49,7 +49,7 @@ def cmd_tune(args) -> int:
         # The results land together or not at all; the checkpoint files are left out of the
         # set, since --resume needs each one on disk the moment it is written.
         results = tuple(n for n in OUTPUTS if n not in checkpoints)
-        with output_set(out, results):
+        with output_set(out, results, final=True):
             res = run(cfg, out, resume=args.resume, progress=not args.quiet)
     v = res["validation"]
     several = " (weighted mean over the scenarios)" if len(res["scenarios"]) > 1 else ""

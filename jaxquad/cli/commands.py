@@ -210,7 +210,7 @@ def cmd_simulate(args) -> int:
         fig = flight_figure(log, title, fail_time=m["fail_time_s"])
         try:
             # all three or none: a failed write must not leave new files beside an old run's
-            with _io.output_set(out, SIMULATE_OUTPUTS):
+            with _io.output_set(out, SIMULATE_OUTPUTS, final=True):
                 _io.write_npz(out / "log.npz", **arrays)
                 _io.save_figure(fig, out / "flight.png")
                 _io.write_json(out / "metrics.json", m)
@@ -244,7 +244,7 @@ def cmd_compare(args) -> int:
             record = {"rows": rows, "duration_s": args.duration, "integrator": args.integrator,
                       **vehicle_provenance(vehicle_source, vehicle),
                       "environment": environment()}
-            with _io.output_set(out, COMPARE_OUTPUTS):  # both or neither
+            with _io.output_set(out, COMPARE_OUTPUTS, final=True):  # both or neither
                 _io.write_json(out / "comparison.json", record)
                 _io.write_text(out / "comparison.md", table + "\n")
     return 0

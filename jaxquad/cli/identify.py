@@ -113,7 +113,7 @@ def cmd_identify(args) -> int:
         from jaxquad.model.vehicles import vehicle_to_toml
 
         try:
-            with _io.output_set(out, OUTPUTS):  # the three together or none
+            with _io.output_set(out, OUTPUTS, final=True):  # the three together or none
                 _io.write_text(out / "vehicle.toml",
                                f"# identified by jaxquad identify from {Path(args.log).name}, "
                                f"starting from {args.vehicle} (fit.json)\n"

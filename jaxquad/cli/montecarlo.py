@@ -47,7 +47,7 @@ def cmd_montecarlo(args) -> int:
                  if any((out / ".checkpoint").glob("chunk_*.npz")) else "")
         # summary.json, draws.npz and the plots land together or not at all (the chunk
         # checkpoints are not in the set: --resume needs them on disk as they are written)
-        with output_set(out, OUTPUTS):
+        with output_set(out, OUTPUTS, final=True):
             summary = run_study(study, out, progress=not args.quiet, resume=args.resume)
     wall = time.perf_counter() - t0
     for label, c in summary["controllers"].items():

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator
 import numpy as np
 
 from jaxquad.errors import JaxquadError
-from jaxquad.io.interrupt import at_interrupt, critical
+from jaxquad.io.interrupt import at_interrupt, critical, finished
 
 if TYPE_CHECKING:
     import argparse
@@ -167,7 +167,8 @@ def os_error_line(e: OSError) -> str:
 
 
 @contextlib.contextmanager
-def output_set(folder: str | os.PathLike, names: tuple[str, ...]) -> Iterator[None]:
+def output_set(folder: str | os.PathLike, names: tuple[str, ...], *,
+               final: bool = False) -> Iterator[None]:
     """Write the files `names` in `folder` as one set: all of them renamed into place, or none.
 
     Inside the block, `atomic_write` (and every helper here built on it) leaves each of them as
@@ -183,6 +184,8 @@ def output_set(folder: str | os.PathLike, names: tuple[str, ...]) -> Iterator[No
       folder: the output folder.
       names: the file names in it that form the set (other files are written at once, e.g. a
         checkpoint that must be on disk when it is written).
+      final: the set is the command's results: once it is in place, Ctrl-C no longer ends
+        the command (`jaxquad.io.interrupt.finished`), which then exits normally.
     """
     folder = Path(folder)
     created = []  # the folders a write in the set may create, innermost first
@@ -224,6 +227,8 @@ def output_set(folder: str | os.PathLike, names: tuple[str, ...]) -> Iterator[No
                                   f"{os_error_line(e)} ({i} of {len(items)} outputs renamed)"
                                   ) from e
         _fsync_dir(pending.folder)
+        if final:
+            finished()
 
 
 def to_jsonable(x: Any) -> Any:

@@ -12,7 +12,10 @@ through JAX, no interpreter shutdown under running compiler threads).
 What must not be cut short runs under `critical()`: writing one output file (a temporary, then
 its rename) and renaming a set of outputs into place.  An interrupt that comes during one is
 carried out when the last critical block ends, so that an interrupted command leaves its
-earlier outputs or its new ones, whole, and no temporary file.
+earlier outputs or its new ones, whole, and no temporary file.  Once a command's results are
+in place it calls `finished()`: an interrupt from then on (or one held back by the renames of
+those results) ends nothing, so that a run whose outputs landed exits 0, never 130 with a
+complete set of outputs.
 
 Only a process's entry point calls `exit_on_interrupt` (`jaxquad.cli.console_main`); code that
 calls `jaxquad.cli.main` in its own process (a notebook, a test) keeps Python's
@@ -28,7 +31,7 @@ import sys
 import threading
 from typing import Callable, Iterator
 
-__all__ = ["exit_on_interrupt", "critical", "at_interrupt", "set_hint", "message",
+__all__ = ["exit_on_interrupt", "critical", "finished", "at_interrupt", "set_hint", "message",
            "EXIT_INTERRUPTED"]
 
 EXIT_INTERRUPTED = 130
@@ -38,6 +41,7 @@ _depth = 0            # critical blocks open
 _pending = False      # an interrupt came during one
 _installed = False
 _exiting = False      # the watcher is ending the process
+_finished = False     # the command's results are in place: interrupts end nothing
 _cleanups: list[Callable[[], None]] = []
 _hint: Callable[[], str] | None = None
 
@@ -89,6 +93,8 @@ def _interrupted() -> None:
     """An interrupt arrived: exit, or defer to the end of the open critical blocks."""
     global _pending, _exiting
     with _lock:
+        if _finished:
+            return
         if _depth > 0:
             _pending = True
             return
@@ -112,11 +118,21 @@ def critical() -> Iterator[None]:
     finally:
         with _lock:
             _depth -= 1
-            due = _depth == 0 and _pending
+            due = _depth == 0 and _pending and not _finished
             if due:
                 _exiting = True
         if due:
             _exit_now()
+
+
+def finished() -> None:
+    """Say that the command's results are in place: an interrupt from here on, or one held
+    back by an open critical block, no longer ends the process (the command goes on to its
+    normal exit).  Without `exit_on_interrupt` it does nothing."""
+    global _finished
+    with _lock:
+        if _installed:
+            _finished = True
 
 
 def exit_on_interrupt() -> bool:

@@ -571,7 +571,10 @@ def _identify(log, start, settings: Settings, progress, state, checkpoint, every
     x_scale = jnp.concatenate([scale, jnp.tile(jnp.repeat(sigma, 3), W)])
     opt = _optimizer(settings.optimizer, settings.learning_rate)
     x0 = jnp.zeros(z0.shape[0] + 12 * W, jnp.float64)
-    it, x, opt_state, history = 0, x0, opt.init(x0), []
+    # strongly typed like the state a step returns (optax's line search starts a weak int),
+    # so that the first step's program serves every later one
+    opt_state = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), opt.init(x0))
+    it, x, history = 0, x0, []
     if state is not None:  # a checkpoint's (iteration, x, optimizer state's leaves, history)
         leaves, treedef = jax.tree_util.tree_flatten(opt_state)
         it, x, saved, history = state
