@@ -621,6 +621,7 @@ def _cmd_figures(args) -> int:
             print(n)
         return 0
     from jaxquad.io import files as _io
+    from jaxquad.io.interrupt import finished
     from jaxquad.io.schema import check_duration  # the bounds `simulate` and `compare` apply
 
     if args.out is None:
@@ -646,6 +647,7 @@ def _cmd_figures(args) -> int:
                                                  for fmt in formats), force=args.force):
         paths = make_figures(args.out, selected, args.duration, args.integrator, args.dpi,
                              progress=not args.quiet, formats=formats, params=params)
+        finished()  # every figure is written: Ctrl-C from here stops nothing
     print(f"{len(selected)} figures ({len(paths)} files) in {time.perf_counter() - t0:.1f} s "
           f"-> {args.out}")
     return 0

@@ -905,7 +905,7 @@ def cmd_bench(args) -> int:
     """Measure the sections the flags ask for (see the module docstring), printing a line per
     measurement and a summary table; with --json, the file as `run` writes it."""
     from jaxquad.io import files as _io
-    from jaxquad.io.interrupt import set_hint
+    from jaxquad.io.interrupt import finished, set_hint
 
     _check_limits(args)
     if args.json is not None:
@@ -924,6 +924,7 @@ def cmd_bench(args) -> int:
     res = run(chosen, tuple(args.skip),
               progress=None if args.quiet else (lambda msg: print(msg, flush=True)),
               out=args.json, quick=args.quick, vehicle=args.vehicle)
+    finished()  # every section measured and written: Ctrl-C from here stops nothing
     print()
     print(summary(res))
     if args.json:
