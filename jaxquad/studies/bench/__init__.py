@@ -924,7 +924,7 @@ def cmd_bench(args) -> int:
     res = run(chosen, tuple(args.skip),
               progress=None if args.quiet else (lambda msg: print(msg, flush=True)),
               out=args.json, quick=args.quick, vehicle=args.vehicle)
-    finished()  # every section measured and written: Ctrl-C from here stops nothing
+    finished()  # every section is written: Ctrl-C from here stops nothing
     print()
     print(summary(res))
     if args.json:
