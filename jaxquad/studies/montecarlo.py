@@ -355,7 +355,7 @@ def _chain_table(sections) -> chain.Sensing | None:
 
 def study_sensing(study: Study) -> chain.Sensing | None:
     """The sensing chain (`jaxquad.simulation.sensing`) of the study's [sensing] table: the
-    noise of every control step on the measured position, velocity, attitude (R exp(hat(n)))
+    noise of every control step on the sensed position, velocity, attitude (R exp(hat(n)))
     and body rates, the controller reading the measurements (estimator "none"), and a latency
     of whole control steps as the rotor-command link's delay (each draw's own, in
     [latency, latency_max]).  A table written with the chain's keys (a `preset` and the keys
