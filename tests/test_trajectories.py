@@ -10,7 +10,7 @@ import jax.experimental
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from jaxquad.control import trajectories as tr
@@ -309,11 +309,18 @@ def test_waypoints_turn_over_a_hold_and_a_constant_yaw_is_kept():
 
 @settings(max_examples=40, deadline=None)
 @given(st.floats(0.0, 1.0))
+@example(0.9985068328612334)  # a slope rounded to -1.2e-5 in float32
 def test_septic_step_monotone_and_bounded(tau):
+    # float32 rounding bounds: eps times the sum of the |coefficients| of s (209) and of s'
+    # (1120); over a grid of 2e5 points the errors reach a quarter of them (6.1e-6, 3.4e-5)
+    eps = float(np.finfo(np.float32).eps)
+    tau = float(np.float32(tau))
     s = float(tr.septic_step(jnp.float32(tau)))
-    assert -1e-5 <= s <= 1 + 1e-5  # float32 rounding of the polynomial near tau = 1
     ds = float(jax.grad(tr.septic_step)(jnp.float32(tau)))
-    assert ds >= -1e-5
+    exact = tau**4 * (35.0 + tau * (-84.0 + tau * (70.0 - 20.0 * tau)))
+    slope = 140.0 * tau**3 * (1.0 - tau) ** 3  # >= 0: monotone
+    assert abs(s - exact) <= 209 * eps and -209 * eps <= s <= 1 + 209 * eps
+    assert abs(ds - slope) <= 1120 * eps
 
 
 def test_septic_step_is_the_rest_to_rest_septic(x64):
