@@ -42,28 +42,45 @@ def flight():
 
 
 @pytest.fixture(scope="module")
-def fit_and_compiles(flight):
-    """The fit of the flight, and how many programs its optimizer steps compiled."""
-    before = idf._optimizer_step._cache_size()
-    result = idf.identify(flight, NOMINAL)
-    return result, idf._optimizer_step._cache_size() - before
-
-
-@pytest.fixture(scope="module")
-def fit(fit_and_compiles):
-    return fit_and_compiles[0]
-
-
-def test_the_optimizer_steps_of_a_fit_share_one_program(fit_and_compiles):
-    """The first step's state is typed as the later steps' (no second compile of the step)."""
-    assert fit_and_compiles[1] <= 1
-
-
-@pytest.fixture(scope="module")
 def csv_log(flight, tmp_path_factory):
     path = tmp_path_factory.mktemp("log") / "flight.csv"
     write_flight_log(path, flight)
     return path
+
+
+@pytest.fixture(scope="module")
+def cli_fit(csv_log, tmp_path_factory):
+    """`jaxquad identify` of the flight's CSV log: its output folder, the `Fit` it computed
+    (one fit serves the CLI's tests and the fit's own), and how many programs its optimizer
+    steps compiled."""
+    out = tmp_path_factory.mktemp("cli") / "id"
+    real, fits = idf.identify, []
+
+    def kept(*args, **kw):
+        fits.append(real(*args, **kw))
+        return fits[-1]
+
+    before = idf._optimizer_step._cache_size()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(idf, "identify", kept)
+        assert main(["identify", str(csv_log), "--out", str(out), "--quiet"]) == 0
+    assert len(fits) == 1
+    return out, fits[0], idf._optimizer_step._cache_size() - before
+
+
+@pytest.fixture(scope="module")
+def fit(cli_fit):
+    return cli_fit[1]
+
+
+@pytest.fixture(scope="module")
+def cli_out(cli_fit):
+    return cli_fit[0]
+
+
+def test_the_optimizer_steps_of_a_fit_share_one_program(cli_fit):
+    """The first step's state is typed as the later steps' (no second compile of the step)."""
+    assert cli_fit[2] <= 1
 
 
 def test_the_hidden_vehicle_is_recovered_within_tolerance_and_three_sigma(fit):
@@ -118,13 +135,6 @@ def test_a_fit_continued_from_a_checkpoint_is_the_uninterrupted_fit(flight):
     for name in whole.estimates:
         np.testing.assert_array_equal(resumed.estimates[name], whole.estimates[name])
     assert resumed.history == whole.history
-
-
-@pytest.fixture(scope="module")
-def cli_out(csv_log, tmp_path_factory):
-    out = tmp_path_factory.mktemp("cli") / "id"
-    assert main(["identify", str(csv_log), "--out", str(out), "--quiet"]) == 0
-    return out
 
 
 def test_cli_writes_a_vehicle_file_that_flies_the_fitted_vehicle(csv_log, cli_out, capsys):
