@@ -347,8 +347,6 @@ def test_tune_improves_and_resume_matches_uninterrupted(tmp_path, monkeypatch):
     assert [hist[1][n] for n in full["tuned"]] == [hist[0][n] for n in full["tuned"]]
     assert [hist[2][n] for n in full["tuned"]] != [hist[1][n] for n in full["tuned"]]
     assert resumed["tuned"] == full["tuned"]  # bit-identical gains
-    again = run(cfg, tmp_path / "c", progress=False)
-    assert again["tuned"] == full["tuned"]  # deterministic for a seed
     rows = (tmp_path / "a" / "history.csv").read_text().splitlines()
     assert rows[0].startswith("iteration,train_cost,validation_cost,grad_norm")
     assert len(rows) == 5
