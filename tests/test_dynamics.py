@@ -220,8 +220,10 @@ def test_gyroscopic_moment_vanishes_when_balanced(x64):
                                rtol=1e-12, atol=1e-18)
 
 
-def test_jit_vmap_grad_open_loop():
-    p = ardrone2().astype(jnp.float32)
+def test_jit_vmap_grad_open_loop(x64):
+    """The open-loop rollout under jit, vmap and grad: the vmapped values are the flights one by
+    one, and the gradient is the central difference (float64)."""
+    p = ardrone2()
     s0 = D.hover_state(p)
     cmds = jnp.tile(jnp.array([1.0, 1.05, 1.0, 1.05]), (1000, 1))
 
@@ -232,7 +234,13 @@ def test_jit_vmap_grad_open_loop():
 
     winds = jax.random.normal(jax.random.key(0), (64, 3))
     vals = jax.jit(jax.vmap(loss, in_axes=(None, 0)))(1.0, winds)
-    assert vals.shape == (64,) and np.all(np.isfinite(vals))
-    assert len(set(np.asarray(vals).round(6))) > 1
+    one = jax.jit(loss)
+    for i in (0, 1, 63):
+        np.testing.assert_allclose(vals[i], one(1.0, winds[i]), rtol=1e-12)
+    assert np.ptp(np.asarray(vals)) > 0.2  # the winds change the flight (a spread of 0.69)
     g = jax.jit(jax.grad(loss))(1.0, winds[0])
-    assert np.isfinite(g) and g != 0
+    h = 1e-5
+    fd = (one(1.0 + h, winds[0]) - one(1.0 - h, winds[0])) / (2 * h)
+    # 8.19 for this wind; the difference quotient agrees to 5.8e-11
+    assert 4.0 < float(g) < 16.0
+    np.testing.assert_allclose(g, fd, rtol=2e-10)
