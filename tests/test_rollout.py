@@ -119,7 +119,7 @@ def test_failure_is_flagged_and_metrics_stay_finite():
     con = C.super_twisting(surface="paper")
     m = ro.simulate(sc, con).metrics
     assert bool(m.failed)
-    assert np.isfinite(float(m.fail_time))
+    assert 0.12 < float(m.fail_time) < 0.48  # lost at 0.24 s
     assert all(np.all(np.isnan(np.asarray(getattr(m, k)))) for k in M.SCORES)
     raw = ro.run(ro.RolloutConfig(sc, con), C.STGains(), ro.default_params(),
                  sc.disturbance.nominal()).metrics  # the same program
