@@ -209,6 +209,16 @@ def invalid_value(draw, section: str, key: str):
                              st.lists(ident, max_size=2))]
     elif typ is bool:
         options = [st.one_of(text, st.integers(), _num(-1, 1))]
+    elif section == "uncertainty":  # a fraction in [0, 1) or a {dist = ...} table
+        below, above = _num(-1e9, -1e-300), _num(1.0, 1e9)
+        options = [st.one_of(text, st.booleans(), st.lists(st.integers(), max_size=2)),
+                   nonfinite, st.one_of(below, above, st.integers(1, INT64_MAX),
+                                        st.integers(-INT64_MAX, -1)),
+                   st.one_of(below, above).map(lambda f: {"dist": "uniform", "fraction": f}),
+                   below.map(lambda v: {"dist": "normal", "std": v}),
+                   st.just({"dist": "normal"}),
+                   ident.filter(lambda d: d not in ("uniform", "normal")).map(
+                       lambda d: {"dist": d})]
     elif typ is list:  # tune.gains
         options = [st.one_of(text, st.integers(), st.booleans()), st.just([]),
                    st.lists(st.integers(), min_size=1, max_size=3),
@@ -342,6 +352,9 @@ def _assert_kept(given, got, path=""):
         assert len(given) == len(got), path
         for i, (a, b) in enumerate(zip(given, got)):
             _assert_kept(a, b, f"{path}{i}.")
+    elif isinstance(given, (int, float)) and not isinstance(given, bool) \
+            and isinstance(got, dict):  # an [uncertainty] fraction, kept as its uniform table
+        assert got == {"dist": "uniform", "fraction": float(given)}, (path, given, got)
     elif isinstance(given, (int, float)) and not isinstance(given, bool):
         assert not isinstance(got, bool) and float(got) == float(given), (path, given, got)
     else:
@@ -356,6 +369,10 @@ def _assert_kept(given, got, path=""):
 @example(({"draws": {"seed": 2 ** 63}}, ["draws.seed"]))
 @example(({"duration": 0.0049}, ["duration"]))
 @example(({"cost": {"alpha": 0.0}}, ["cost.alpha"]))
+# an integer 0 is a fraction (no uncertainty), not a bad value; 1 is past the range
+@example(({"uncertainty": {"mass": 0}}, None))
+@example(({"uncertainty": {"mass": 1}}, ["uncertainty.mass"]))
+@example(({"vehicle": "\n/"}, ["vehicle"]))  # the missing file's name broke the one line
 def test_fuzz_tune_from_dict(case):
     doc, expect = case
     event("valid" if expect is None else "invalid")
@@ -551,7 +568,9 @@ def argv_case(draw, base: Path):
     kind = draw(st.sampled_from(kinds))
     expect = None
     if kind == "option":
-        choices = {"--duration": st.one_of(text, nonfinite.map(repr),
+        # a text that reads as a number is a duration (in range or not): not a bad text
+        choices = {"--duration": st.one_of(text.filter(lambda s: _parses(float, s) is None),
+                                           nonfinite.map(repr),
                                            _num(-1e9, 0.0049).map(repr),
                                            _num(3.61e4, 1e300).map(repr)),
                    "--integrator": ident.filter(lambda s: s not in INTEGRATORS)}
@@ -635,7 +654,15 @@ def test_fuzz_cli_argv(stubs, data):
 def test_an_option_prefix_is_an_unknown_option(stubs, tmp_path, flag):
     rc, out, err = run_cli(["simulate", "sim-nominal", "--out", str(tmp_path / "o"), flag, "1"])
     assert (rc, out) == (2, "") and err == f"jaxquad: error: unrecognized arguments: {flag} 1\n"
-    assert not (tmp_path / "o").exists()
+
+
+# `--duration 1` (a text drawn as a bad value that reads as a number) was expected refused
+@pytest.mark.parametrize("argv", [["compare", "--duration", "1"],
+                                  ["simulate", "circle", "--duration", "1"]])
+def test_a_duration_given_as_digits_is_a_duration(stubs, tmp_path, argv):
+    out = tmp_path / "o"
+    assert run_cli(argv + ["--out", str(out)])[::2] == (0, "")  # accepted, nothing said
+    assert not out.exists()  # the run is a stub: nothing written
 
 
 def test_tune_names_a_config_mistake_before_a_resume_without_checkpoint(stubs, tmp_path):

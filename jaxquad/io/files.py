@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 import numpy as np
 
-from jaxquad.errors import JaxquadError
+from jaxquad.errors import JaxquadError, shown
 from jaxquad.io.interrupt import at_interrupt, critical, finished
 
 if TYPE_CHECKING:
@@ -353,13 +353,13 @@ def read_json_object(path: str | os.PathLike, what: str = "gains") -> dict:
         with open(path) as f:
             data = json.load(f, object_pairs_hook=_no_duplicate_keys)
     except FileNotFoundError:
-        raise JaxquadError(f"{what} file not found: {path}")
+        raise JaxquadError(f"{what} file not found: {shown(path)}")
     except IsADirectoryError:
-        raise JaxquadError(f"{what} path is a folder, not a file: {path}")
+        raise JaxquadError(f"{what} path is a folder, not a file: {shown(path)}")
     except (OSError, ValueError) as e:  # ValueError: a NUL in the name, bad UTF-8, bad JSON
-        raise JaxquadError(f"cannot read {what} file {path}: {e}".splitlines()[0])
+        raise JaxquadError(f"cannot read {what} file {shown(path)}: {e}".splitlines()[0])
     if not isinstance(data, dict):
-        raise JaxquadError(f"{what} file {path} must hold a JSON object")
+        raise JaxquadError(f"{what} file {shown(path)} must hold a JSON object")
     return data
 
 

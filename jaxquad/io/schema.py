@@ -18,7 +18,7 @@ import math
 import tomllib
 from typing import Any, Callable
 
-from jaxquad.errors import JaxquadError
+from jaxquad.errors import JaxquadError, shown
 
 __all__ = ["Rule", "Key", "Schema", "ANY", "POSITIVE", "NONNEGATIVE", "key_name", "read_toml",
            "check_number", "check_value", "validate"]
@@ -79,13 +79,13 @@ def read_toml(path) -> dict:
         with open(path, "rb") as f:
             return tomllib.load(f)
     except FileNotFoundError:
-        raise JaxquadError(f"config file not found: {path}")
+        raise JaxquadError(f"config file not found: {shown(path)}")
     except IsADirectoryError:
-        raise JaxquadError(f"config path is a folder, not a file: {path}")
+        raise JaxquadError(f"config path is a folder, not a file: {shown(path)}")
     except tomllib.TOMLDecodeError as e:
-        raise JaxquadError(f"cannot parse {path}: {e}".splitlines()[0])
+        raise JaxquadError(f"cannot parse {shown(path)}: {e}".splitlines()[0])
     except (OSError, ValueError) as e:  # ValueError: bad UTF-8, or a NUL in the name
-        raise JaxquadError(f"cannot read config {path}: {e}".splitlines()[0])
+        raise JaxquadError(f"cannot read config {shown(path)}: {e}".splitlines()[0])
 
 
 def check_number(name: str, value: Any) -> float:

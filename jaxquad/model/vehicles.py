@@ -24,7 +24,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from jaxquad.errors import JaxquadError
+from jaxquad.errors import JaxquadError, shown
 from jaxquad.math.pytree import concrete_array
 from jaxquad.model.params import VehicleParams, ardrone2, check_params
 
@@ -255,11 +255,11 @@ def resolve_vehicle(spec: Any = None, base_dir: str | os.PathLike | None = None
         p = _find(s, base_dir) if s else None
         found = p is not None and _exists(p)
         if not found and not (isinstance(spec, os.PathLike) or _looks_like_path(s)):
-            shown = repr(s[:60]) + ("..." if len(s) > 60 else "")
-            raise JaxquadError(f"unknown vehicle {shown}: a preset ({', '.join(PRESETS)}) or a "
+            quoted = repr(s[:60]) + ("..." if len(s) > 60 else "")
+            raise JaxquadError(f"unknown vehicle {quoted}: a preset ({', '.join(PRESETS)}) or a "
                                "vehicle file (.toml)")
         if not found:
-            raise JaxquadError(f"vehicle file not found: {s}")
+            raise JaxquadError(f"vehicle file not found: {shown(s)}")
         from jaxquad.io.schema import read_toml
 
         try:
@@ -267,11 +267,11 @@ def resolve_vehicle(spec: Any = None, base_dir: str | os.PathLike | None = None
             # a file may hold its fields at the top level or in one [vehicle] table
             if set(doc) == {"vehicle"} and isinstance(doc["vehicle"], dict):
                 doc = doc["vehicle"]
-            params = _from_table(doc, "", f"vehicle file {s}")
+            params = _from_table(doc, "", f"vehicle file {shown(s)}")
         except JaxquadError as e:
             msg = str(e)
             raise JaxquadError(msg if msg.startswith("vehicle file") else
-                               f"vehicle file {s}: {msg}") from None
+                               f"vehicle file {shown(s)}: {msg}") from None
         return params, str(p.resolve())
     raise JaxquadError(f"a vehicle is a preset name, a .toml file, a table or a VehicleParams "
                        f"(got {type(spec).__name__})")
