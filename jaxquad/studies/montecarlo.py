@@ -55,7 +55,7 @@ from jaxquad.simulation import scenarios as scn
 from jaxquad.simulation import sensing as chain
 from jaxquad.model import dynamics
 from jaxquad.math import so3
-from jaxquad.errors import JaxquadError
+from jaxquad.errors import JaxquadError, shown
 from jaxquad.model import vehicles
 
 __all__ = ["Study", "ControllerSpec", "SCHEMA", "OUTPUTS", "from_dict", "load", "run_study",
@@ -906,7 +906,7 @@ def run_study(study: Study | dict, out: str | os.PathLike | None = None, progres
     ck_dir = Path(out) / ".checkpoint" if out is not None else None
     if out is not None:
         if Path(out).exists() and not Path(out).is_dir():
-            raise JaxquadError(f"--out {out} exists and is not a folder")
+            raise JaxquadError(f"--out {shown(out)} exists and is not a folder")
     done: dict[int, dict] = {}
     if out is not None:
         # Same chunk size, device count and compiler (jaxlib, XLA settings: they change the
