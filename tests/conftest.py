@@ -1,4 +1,5 @@
 import atexit
+import gc
 import os
 import shutil
 import tempfile
@@ -55,6 +56,18 @@ for _flag, _value in _SUITE_OPTIONS.items():
 N_DEVICES = use_cpu_cores()
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# Python's cyclic garbage collector at its default thresholds runs every 700 allocations, and
+# each full collection rescans every long-lived object (modules, JAX's cached jaxprs and
+# executables), while tracing makes millions of short-lived ones.  The suite collects seldom,
+# and what exists once the tests are collected is left out of the scans.
+gc.set_threshold(50_000, 20, 100)
+
+
+def pytest_collection_finish(session):
+    gc.collect()
+    gc.freeze()
+
 
 # Full-size studies only when asked for; CI runs the small versions of the same tests.
 FULL = os.environ.get("JAXQUAD_FULL", "") == "1"

@@ -33,8 +33,10 @@ MC_STUDY = {"scenario": "circle", "wind": "persistent", "duration": 3.0, "draws"
             "envelope_draws": 12}
 
 _SCRIPT = r'''
-import json, sys, time, traceback
+import gc, json, sys, time, traceback
 import jax
+
+gc.set_threshold(50_000, 20, 100)  # as the suite's own processes (tests/conftest.py)
 
 out = {"devices": len(jax.devices()), "cpu_s": {}}
 
