@@ -2,6 +2,7 @@ import atexit
 import gc
 import os
 import shutil
+import sys
 import tempfile
 
 import jax
@@ -69,6 +70,21 @@ def pytest_collection_finish(session):
     gc.freeze()
 
 
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    # An xdist worker has reported every result by now.  Its normal exit would free each of
+    # the programs it compiled one by one (JAX's atexit teardown), and the run's end waits
+    # for it; the operating system reclaims them at once.
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        atexit.register(_end_worker)
+
+
+def _end_worker() -> None:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
 # Full-size studies only when asked for; CI runs the small versions of the same tests.
 FULL = os.environ.get("JAXQUAD_FULL", "") == "1"
 
@@ -84,14 +100,16 @@ def x64():
 # subprocesses and the notebook kernels (they inherit JAXQUAD_CACHE): a program that several
 # tests build compiles once.  The first process of the run (pytest's controller) makes it and
 # removes it at exit; JAX locks a size-bounded cache's entries across processes.  A user's own
-# JAXQUAD_CACHE is not used: a run starts cold, as CI does.
+# JAXQUAD_CACHE is not used: a run starts cold, as CI does.  Programs are stored above the
+# CLI's own threshold (`enable_persistent_cache`'s default), which the in-process CLI tests
+# set anyway: the many that compile faster cost more to write than to compile again.
 if os.environ.get("JAXQUAD_TEST_RUN_CACHE") is None:
     _CACHE_DIR = tempfile.mkdtemp(prefix="jaxquad-test-xla-")
     os.environ["JAXQUAD_TEST_RUN_CACHE"] = _CACHE_DIR
     atexit.register(shutil.rmtree, _CACHE_DIR, ignore_errors=True)
 _CACHE_DIR = os.environ["JAXQUAD_TEST_RUN_CACHE"]
 os.environ["JAXQUAD_CACHE"] = _CACHE_DIR
-enable_persistent_cache(_CACHE_DIR, min_compile_s=0.0)
+enable_persistent_cache(_CACHE_DIR)
 
 
 def _cpu_quota() -> int | None:
