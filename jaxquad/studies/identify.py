@@ -270,16 +270,22 @@ def _fly(params: VehicleParams, u: dict, win: Windows, dx, rotor0, dt: float, n_
     return traj._replace(Omega=traj.Omega + bias)
 
 
-def _residuals(base, z_unravel, z, win: Windows, dx, rotor0, sigma, dt, n_sub):
-    """One window's weighted residuals: (L + 1) x 12, the first row its initial state's
-    (the logged initial state as a measurement), then (model - log) / noise per sample."""
+def _window(base, z_unravel, z, win: Windows, dx, rotor0, sigma, dt, n_sub):
+    """One window's weighted residuals, (L + 1) x 12: the first row its initial state's (the
+    logged initial state as a measurement), then (model - log) / noise per sample; and the
+    `dynamics.State` the model flew there (`_fly`)."""
     u = z_unravel(z)
     traj = _fly(vehicle(base, u["theta"]), u, win, dx, rotor0, dt, n_sub)
     att = jax.vmap(lambda Rm, R: so3.skew_vee(Rm.T @ R))(win.R, traj.R)
     rows = jnp.concatenate([(traj.p - win.p) / sigma[0], (traj.v - win.v) / sigma[1],
                             att / sigma[2], (traj.Omega - win.Omega) / sigma[3]], axis=1)
     first = dx / jnp.repeat(sigma, 3)
-    return jnp.concatenate([first[None, :], rows], axis=0)
+    return jnp.concatenate([first[None, :], rows], axis=0), traj
+
+
+def _residuals(base, z_unravel, z, win: Windows, dx, rotor0, sigma, dt, n_sub):
+    """One window's weighted residuals (`_window`)."""
+    return _window(base, z_unravel, z, win, dx, rotor0, sigma, dt, n_sub)[0]
 
 
 class _Problem(NamedTuple):
@@ -303,6 +309,15 @@ def _all_residuals(pb: _Problem, z, win: Windows, dx, sigma):
     r0 = _rotor0(pb, z, win)
     return jax.vmap(lambda w, d, r: _residuals(pb.base, pb.unravel, z, w, d, r, sigma, pb.dt,
                                                pb.n_sub))(win, dx, r0)
+
+
+def _fitted(pb: _Problem, z, win: Windows, dx, sigma):
+    """Every window's weighted residuals (W, L + 1, 12) and the model's p, v, R, Omega there
+    ((W, L, ...) each)."""
+    r0 = _rotor0(pb, z, win)
+    res, traj = jax.vmap(lambda w, d, r: _window(pb.base, pb.unravel, z, w, d, r, sigma, pb.dt,
+                                                 pb.n_sub))(win, dx, r0)
+    return res, (traj.p, traj.v, traj.R, traj.Omega)
 
 
 def _objective(r, z, prior_scale, xp: Any = jnp):
@@ -502,17 +517,13 @@ def _problem(data: _Data, fit: tuple[str, ...], dt: float, n_sub: int) -> _Probl
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
 def _residuals_program(data, win, z, dx, sigma, *, fit, dt, n_sub):
-    return _all_residuals(_problem(data, fit, dt, n_sub), z, win, dx, sigma)
+    # the model's states too: the refinement's costs and the fit's prediction, one program
+    return _fitted(_problem(data, fit, dt, n_sub), z, win, dx, sigma)
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
 def _system_program(data, win, z, dx, sigma, *, fit, dt, n_sub):
     return _system(_problem(data, fit, dt, n_sub), z, win, dx, sigma)
-
-
-@functools.partial(jax.jit, static_argnames=_STATIC)
-def _predict_program(data, win, z, dx, *, fit, dt, n_sub):
-    return _predict(_problem(data, fit, dt, n_sub), z, win, dx)
 
 
 def _split(x, x_scale, W: int):
@@ -608,7 +619,7 @@ def _identify(log, start, settings: Settings, progress, state, checkpoint, every
         return _system_program(data, win, z, dx, s, **static)
 
     def resid(z, dx, s):
-        return _residuals_program(data, win, z, dx, s, **static)
+        return _residuals_program(data, win, z, dx, s, **static)[0]
 
     def cost(z, dx, s):  # `_cost` from the residuals' program (one compile less)
         return float(_objective(np.asarray(resid(z, dx, s)), np.asarray(z), scale_np, np))
@@ -644,8 +655,9 @@ def _identify(log, start, settings: Settings, progress, state, checkpoint, every
     cov = np.linalg.inv(np.asarray(S))
     if not np.all(np.isfinite(cov)) or not np.all(np.isfinite(np.asarray(z))):
         raise JaxquadError("identify: the fit did not stay finite; try a shorter --window")
-    pred = jax.tree_util.tree_map(np.asarray, _predict_program(data, win, z, dx, **static))
-    return _result(pb, settings, z, dx, sigma, cov, left, history, resid, pred, win_np.start)
+    res, pred = jax.tree_util.tree_map(np.asarray,
+                                       _residuals_program(data, win, z, dx, sigma, **static))
+    return _result(pb, settings, z, dx, sigma, cov, left, history, res, pred, win_np.start)
 
 
 def _optimizer(name: str, learning_rate: float) -> Any:
@@ -658,16 +670,7 @@ def _optimizer(name: str, learning_rate: float) -> Any:
     return optax.with_extra_args_support(getattr(optax, name)(learning_rate))
 
 
-def _predict(pb: _Problem, z, win: Windows, dx):
-    """The fitted model's p, v, R, Omega over every window ((W, L, ...) each)."""
-    u = pb.unravel(z)
-    params = vehicle(pb.base, u["theta"])
-    r0 = _rotor0(pb, z, win)
-    traj = jax.vmap(lambda w, d, r: _fly(params, u, w, d, r, pb.dt, pb.n_sub))(win, dx, r0)
-    return traj.p, traj.v, traj.R, traj.Omega
-
-
-def _result(pb, settings, z, dx, sigma, cov, left, history, resid, pred, starts) -> Fit:
+def _result(pb, settings, z, dx, sigma, cov, left, history, res, pred, starts) -> Fit:
     u = pb.unravel(z)
     # numpy float64 leaves: the fit's values outside the float64 context too
     params = jax.tree_util.tree_map(np.asarray, vehicle(pb.base, u["theta"]))
@@ -701,8 +704,7 @@ def _result(pb, settings, z, dx, sigma, cov, left, history, resid, pred, starts)
             why[n] = w
     iw = np.asarray(layout["wind"], dtype=int)
     ib = np.asarray(layout["gyro_bias"], dtype=int)
-    r = np.asarray(resid(z, dx, sigma))[:, 1:, :] \
-        * np.repeat(np.asarray(sigma), 3)
+    r = res[:, 1:, :] * np.repeat(np.asarray(sigma), 3)
     residuals = {s: np.sqrt(np.mean(r[:, :, 3 * i:3 * i + 3] ** 2, axis=(0, 1)))
                  for i, s in enumerate(SIGNALS)}
     return Fit(params, estimates, ses, np.asarray(u["wind"]), sd[iw],
