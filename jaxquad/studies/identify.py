@@ -305,12 +305,6 @@ def _rotor0(pb: _Problem, z, win: Windows):
     return _rotor_states(params, pb.f_all, pb.first, pb.dt)[win.start]
 
 
-def _all_residuals(pb: _Problem, z, win: Windows, dx, sigma):
-    r0 = _rotor0(pb, z, win)
-    return jax.vmap(lambda w, d, r: _residuals(pb.base, pb.unravel, z, w, d, r, sigma, pb.dt,
-                                               pb.n_sub))(win, dx, r0)
-
-
 def _fitted(pb: _Problem, z, win: Windows, dx, sigma):
     """Every window's weighted residuals (W, L + 1, 12) and the model's p, v, R, Omega there
     ((W, L, ...) each)."""
@@ -318,6 +312,11 @@ def _fitted(pb: _Problem, z, win: Windows, dx, sigma):
     res, traj = jax.vmap(lambda w, d, r: _window(pb.base, pb.unravel, z, w, d, r, sigma, pb.dt,
                                                  pb.n_sub))(win, dx, r0)
     return res, (traj.p, traj.v, traj.R, traj.Omega)
+
+
+def _all_residuals(pb: _Problem, z, win: Windows, dx, sigma):
+    """Every window's weighted residuals (W, L + 1, 12) (`_fitted`)."""
+    return _fitted(pb, z, win, dx, sigma)[0]
 
 
 def _objective(r, z, prior_scale, xp: Any = jnp):
