@@ -101,8 +101,8 @@ def x64():
 # tests build compiles once.  The first process of the run (pytest's controller) makes it and
 # removes it at exit; JAX locks a size-bounded cache's entries across processes.  A user's own
 # JAXQUAD_CACHE is not used: a run starts cold, as CI does.  Programs are stored above the
-# CLI's own threshold (`enable_persistent_cache`'s default), which the in-process CLI tests
-# set anyway: the many that compile faster cost more to write than to compile again.
+# CLI's own compile-time threshold (`enable_persistent_cache`'s default): the in-process CLI
+# tests set it anyway, and from the start of the run it does not depend on the tests' order.
 if os.environ.get("JAXQUAD_TEST_RUN_CACHE") is None:
     _CACHE_DIR = tempfile.mkdtemp(prefix="jaxquad-test-xla-")
     os.environ["JAXQUAD_TEST_RUN_CACHE"] = _CACHE_DIR
